@@ -1,0 +1,50 @@
+# The Delta robot: one source of truth for the kinematics, the PyBullet plant, the CAN
+# bridge and the tests. Every numeric line is tagged: [paper ...] where the paper gives
+# the value, [assumption] where it does not (READING-NOTES.md, "missing numbers").
+geometry:
+  base_radius: 0.100          # m, shoulder joint axis to base centre [assumption]
+  plate_radius: 0.050         # m, forearm attachment to plate centre [assumption]
+  upper_arm: 0.380            # m [paper Table 1, L_a]
+  forearm: 0.205              # m [paper Table 1, L_b]
+  parallelogram_width: 0.040  # m, spacing of the two forearm rods [assumption]
+  arm_angles_deg: [0.0, 120.0, 240.0]  # deg, azimuth of arm i about the base z axis [assumption]
+  # The paper's path points are given in a task frame whose origin lies this far below
+  # the base plane (z = 0 cannot be the base plane: READING-NOTES.md).
+  task_frame_z: -0.440        # m [assumption]
+
+masses:
+  plate: 0.042                # kg [paper Table 1, m_n]
+  upper_arm: 0.098            # kg per arm [paper Table 1, m_br]
+  forearm: 0.028              # kg per forearm (both rods together) [paper Table 1, m_ab]
+  elbow: 0.015                # kg per elbow [paper Table 1, m_c]
+
+motor:                        # small brushed DC motor (Maxon RE 25 class) [assumption]
+  torque_constant: 0.0235     # N*m/A [assumption]
+  resistance: 2.32            # ohm, winding [assumption]
+  inductance: 0.00024         # H, neglected at 1 kHz (electrical tau ~0.1 ms) [assumption]
+  rotor_inertia: 1.08e-6      # kg*m^2 [assumption]
+  supply_voltage: 24.0        # V, drive bus voltage [assumption]
+  rated_torque: 0.0288        # N*m continuous, motor side [assumption]
+  peak_current: 4.0           # A, drive current limit [assumption]
+
+gear:
+  ratio: 12.0                 # joint turns 1 per 12 motor turns [paper section 4]
+  efficiency: 0.85            # planetary gearbox [assumption]
+  gear_inertia: 0.5e-7        # kg*m^2, motor side [assumption]
+
+friction:                     # joint side
+  coulomb: 0.05               # N*m [assumption]
+  viscous: 0.01               # N*m*s/rad [assumption]
+  smoothing_velocity: 0.005   # rad/s, tanh smoothing of the Coulomb term [assumption]
+
+encoder:
+  counts_per_rev: 4096        # motor-shaft counts per turn (1024 lines, quadrature) [assumption]
+  noise_std_counts: 0.0       # optional Gaussian noise on the count, before rounding [assumption]
+
+joint_limits:
+  lower: 0.60                 # rad, upper arm angle below the horizontal [assumption]
+  upper: 1.90                 # rad [assumption]
+  max_velocity: 30.0          # rad/s, beyond this the plant goes to its safe state [assumption]
+
+sampling_period: 0.001        # s [paper section 4, 1 kHz]
+gravity: 9.81                 # m/s^2 [assumption]

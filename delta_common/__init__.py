@@ -1,0 +1,1 @@
+"""Shared, ROS-free helpers: configuration files and their lookup."""
