@@ -38,7 +38,7 @@ def config_dir() -> Path:
         share = Path(get_package_share_directory(PACKAGE_NAME)) / "config"
         if share.is_dir():
             return share
-    except Exception:  # noqa: BLE001 - ament index absent or package not installed
+    except Exception:  # ament index absent or package not installed
         pass
     raise ConfigError(
         "cannot find the config folder: set DELTA_TDCFOS_CONFIG or install the package"
