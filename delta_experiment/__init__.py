@@ -1,0 +1,1 @@
+"""The paper's experiment: headless (plant + controller in one process) and over the graph."""

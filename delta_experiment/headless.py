@@ -1,0 +1,122 @@
+"""The paper's experiment in one process, no DDS: the plant and a control law in a loop.
+
+The loop order below is the contract that the lockstep graph reproduces message by
+message (``test_lockstep_equals_headless``):
+
+    state_0 = plant.reset(q0)                       # q0 = IK of the path's start point
+    for k in 0 .. n-1:
+        t_k = step_time(k)                          # delta_common.timebase
+        q_d, qd_d, qdd_d = reference.sample(t_k)    # trajectory node: /reference
+        tau_k = law.step(state_k.q, q_d, qd_d, qdd_d)   # controller node: /effort_command
+        state_{k+1} = plant.step(tau_k)             # simulator node: /joint_states
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from delta_common.config import load_robot, load_scenarios
+from delta_common.timebase import step_time
+from delta_control.laws import ControllerParams, make_law
+from delta_control.metrics import TrackingMetrics, tracking_metrics
+from delta_sim.plant import DeltaPlant
+from delta_traj.kinematics import DeltaGeometry, inverse
+from delta_traj.trajectory import JointReference, PickAndPlaceTrajectory
+
+#: Rest after the end of the path, so that settling errors are part of the record.
+DEFAULT_SETTLE_S = 0.2
+
+
+@dataclass
+class EpisodeRecord:
+    """Every sample of one run, step-aligned (row k = step k)."""
+
+    scenario: str
+    law: str
+    t: NDArray[np.float64]
+    q: NDArray[np.float64]          # measured (quantised) joint angles, what the controller saw
+    q_true: NDArray[np.float64]
+    q_d: NDArray[np.float64]
+    tau: NDArray[np.float64]        # commanded joint torque
+    tau_applied: NDArray[np.float64]
+    plate: NDArray[np.float64]      # true plate position, task frame
+    plate_d: NDArray[np.float64]    # desired plate position
+    wall_time_s: float = 0.0
+    fault: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def metrics(self) -> TrackingMetrics:
+        """Tracking metrics of the measured joint angles against the reference."""
+        return tracking_metrics(self.q_d, self.q)
+
+    @property
+    def steps_per_second(self) -> float:
+        return len(self.t) / self.wall_time_s if self.wall_time_s > 0 else float("nan")
+
+
+def start_position(geometry: DeltaGeometry, scenarios_cfg: dict[str, Any]) -> NDArray[np.float64]:
+    """Joint angles at the path's first waypoint: where every run (headless or graph) starts."""
+    path = scenarios_cfg["path"]
+    first = path["sequence"][0]
+    return inverse(geometry, np.asarray(path[f"point_{first}"], dtype=float))
+
+
+def run_episode(law_name: str, scenario: str, *, robot_cfg: dict[str, Any] | None = None,
+                scenarios_cfg: dict[str, Any] | None = None,
+                params: ControllerParams | None = None, seed: int = 0,
+                settle_s: float = DEFAULT_SETTLE_S, max_steps: int | None = None,
+                disturbances: dict[str, Any] | None = None) -> EpisodeRecord:
+    """Run one law on one scenario on the PyBullet plant; return every sample."""
+    robot_cfg = robot_cfg or load_robot()
+    scenarios_cfg = scenarios_cfg or load_scenarios()
+    params = params or ControllerParams.from_ros_params_file()
+    geometry = DeltaGeometry.from_config(robot_cfg)
+    trajectory = PickAndPlaceTrajectory.from_config(scenarios_cfg, scenario)
+    reference = JointReference(geometry, trajectory)
+    law = make_law(law_name, params)
+    period = float(robot_cfg["sampling_period"])
+    n = round((trajectory.duration + settle_s) / period) + 1
+    if max_steps is not None:
+        n = min(n, max_steps)
+
+    plant = DeltaPlant(robot_cfg, seed=seed, disturbances=disturbances)
+    state = plant.reset(start_position(geometry, scenarios_cfg))
+    law.reset(state.q)
+
+    t = np.empty(n)
+    q = np.empty((n, 3))
+    q_true = np.empty((n, 3))
+    q_d = np.empty((n, 3))
+    tau = np.empty((n, 3))
+    tau_applied = np.empty((n, 3))
+    plate = np.empty((n, 3))
+    fault = ""
+    started = time.perf_counter()
+    steps = n
+    for k in range(n):
+        t_k = step_time(k)
+        qk_d, qdk_d, qddk_d = reference.sample(t_k)
+        tau_k = law.step(state.q, qk_d, qdk_d, qddk_d)
+        t[k] = t_k
+        q[k] = state.q
+        q_true[k] = state.q_true
+        q_d[k] = qk_d
+        tau[k] = tau_k
+        tau_applied[k] = state.tau_applied
+        plate[k] = state.plate
+        state = plant.step(tau_k)
+        if getattr(state, "fault", ""):
+            fault = f"step {k + 1}: {state.fault}"
+            steps = k + 1
+            break
+    wall = time.perf_counter() - started
+    plate_d = trajectory.cartesian(t[:steps])[0]
+    plant.close() if hasattr(plant, "close") else None
+    return EpisodeRecord(scenario, law_name, t[:steps], q[:steps], q_true[:steps], q_d[:steps],
+                         tau[:steps], tau_applied[:steps], plate[:steps], plate_d, wall, fault)
