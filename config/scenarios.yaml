@@ -10,8 +10,13 @@ path:
   sequence: [a, b, a, c, a]      # [paper section 4]
   dwell: 0.2                     # s, rest at each waypoint [assumption]
   initial_rest: 0.2              # s, rest at (a) before the first move [assumption]
+  final_rest: 0.0                # s, rest at the last waypoint inside the trajectory [assumption]
+  # Rest-to-rest law along each arc: cycloidal | quintic | septic (docs/trajectory.md);
+  # each move's duration is set so that its peak Cartesian acceleration is the limit.
+  time_law: cycloidal            # [assumption, the paper gives no time law]
   cycles: 1                      # repetitions of the sequence [assumption]
 
+# Each scenario may override any key of `path` (e.g. cycles, dwell, time_law).
 scenarios:
   scenario1:
     peak_acceleration: 10.0      # m/s^2 [paper section 4.1]
