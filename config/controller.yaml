@@ -1,13 +1,18 @@
 # ROS 2 parameters file for the controller node (ros2 run ... --ros-args --params-file).
-# The same file is the default of the NumPy core (delta_control.laws), so there is one
-# source of truth. Gains from the paper's Table 2, identical for both laws.
+# The same file is the default of the NumPy core (delta_control.laws.ControllerParams), so
+# there is one source of truth: every law parameter must be present here. Per-joint gains
+# are lists of three doubles (joint_1..3). Gains from the paper's Table 2, identical for
+# TDCFOS and TDCIOS. Keys other than these belong to the node and are ignored by the core.
 delta_controller:
   ros__parameters:
-    law: tdcfos                   # tdcfos | tdcios | tdc
-    k_d: [1800.474, 1800.474, 1800.474]   # [paper Table 2]
-    k_p: [5.461, 5.461, 5.461]            # [paper Table 2]
-    m_bar: [0.001, 0.001, 0.001]          # [paper Table 2], kg*m^2 assumed
-    lambda_order: 0.1                     # [paper Table 2, TDCFOS]
-    gl_memory: 1000                       # GL short memory N, samples [assumption]
-    sampling_period: 0.001                # s [paper section 4]
-    tdc_k_p: 900.0                        # eq. 8 proportional gain of the TDC baseline [assumption]
+    law: tdcfos                           # tdcfos | tdcios | tdc
+    k_d: [1800.474, 1800.474, 1800.474]   # 1/s [paper Table 2]
+    k_p: [5.461, 5.461, 5.461]            # rad/s^2, switching gain [paper Table 2]
+    m_bar: [0.001, 0.001, 0.001]          # kg*m^2 [paper Table 2; units assumed]
+    lambda_order: 0.1                     # TDCFOS fractional order, 0 < lambda < 1 [paper Table 2]
+    gl_memory: 1000                       # GL short memory N, past samples (1 s) [assumption]
+    sampling_period: 0.001                # s, h = TDE delay L [paper section 4]
+    # Conventional TDC baseline (eq. 8 corrected: u = qdd_d + k_d*edot + k_p*e). The paper
+    # gives no TDC gains; Table 2's k_p is a sliding (switching) gain, so TDC has its own.
+    tdc_k_d: [1800.474, 1800.474, 1800.474]  # 1/s, same as Table 2 k_d [assumption]
+    tdc_k_p: [900.0, 900.0, 900.0]        # 1/s^2 [assumption]

@@ -1,0 +1,539 @@
+"""The three time-delay control laws: TDCFOS, TDCIOS and conventional TDC (pure NumPy).
+
+All three share the time-delay estimation of eq. 5 and the torque of eq. 27
+(``τ = τ_{t-L} - M̄ q̈_{t-L} + M̄ u``, see :mod:`delta_control.tde`) and differ in the
+desired acceleration ``u`` (``e = q_d - q``, READING-NOTES.md):
+
+* TDCFOS (eqs. 26-28): ``s = k_d e + D^{1-λ} e``, ``u = q̈_d + k_d D^{1+λ} e + k_p sign(s)``,
+  both GL derivatives (eqs. 24-25) from one history of ``e``
+  (:class:`delta_control.fractional.StreamingGL`);
+* TDCIOS (eq. 29, corrected): ``s = ė + k_d e``, ``u = q̈_d + k_d ė + k_p sign(s)`` — the
+  paper prints ``k_d e`` in ``u``, which does not give ``ṡ = H - k_p sign(s)``;
+* TDC (eq. 8, corrected): ``u = q̈_d + k_d ė + k_p e`` — the paper prints ``k_p q_t`` and
+  ``q̈_{t-L}`` in place of ``q̈_d``. It has its own gains ``tdc_k_d``, ``tdc_k_p``
+  (Table 2's ``k_p`` is a switching gain, not a proportional one).
+
+The controller sees only the measured (quantised) positions, its own past torques and the
+reference ``q_d, q̇_d, q̈_d``; ``ė = q̇_d - q̇`` with ``q̇`` the backward difference of the
+measured positions.
+
+Public API (other packages code against these names)::
+
+    params = ControllerParams.from_ros_params_file(path=None)   # config/controller.yaml
+    params = ControllerParams(k_p=10.0)                          # others from the file
+    law = make_law("tdcfos", params)                             # | "tdcios" | "tdc"
+    law.reset(q0)
+    tau = law.step(q_meas, q_d, qd_d, qdd_d)                     # one sample, (3,) N·m
+    law.diagnostics                                              # (9,) [s, N̂, u]
+
+No rclpy import here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import os
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, ClassVar, NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from delta_common import config as shared_config
+from delta_control.fractional import StreamingGL
+from delta_control.tde import TimeDelayEstimator
+
+__all__ = [
+    "DIAGNOSTIC_NAMES",
+    "JOINTS",
+    "LAW_NAMES",
+    "NODE_NAME",
+    "ControlLaw",
+    "ControllerInputError",
+    "ControllerParameterError",
+    "ControllerParams",
+    "LawDiagnostics",
+    "TDCFOSLaw",
+    "TDCIOSLaw",
+    "TDCLaw",
+    "benchmark_step",
+    "make_law",
+]
+
+JOINTS = 3
+Vector = NDArray[np.float64]
+NODE_NAME = "delta_controller"
+"""Node name whose ``ros__parameters`` hold the controller settings in controller.yaml."""
+
+DIAGNOSTIC_NAMES: tuple[str, ...] = tuple(
+    f"{quantity}_{joint}" for quantity in ("s", "n_hat", "u") for joint in (1, 2, 3)
+)
+"""Layout of :attr:`ControlLaw.diagnostics`: s_1..3, n_hat_1..3, u_1..3."""
+
+
+class ControllerParameterError(ValueError):
+    """A controller parameter is missing, of the wrong type or out of range."""
+
+    def __init__(self, parameter: str, message: str) -> None:
+        super().__init__(f"controller parameter '{parameter}': {message}")
+        self.parameter = parameter
+
+
+class ControllerInputError(ValueError):
+    """A control step got a badly shaped or non-finite input (or produced NaN/inf)."""
+
+
+_VECTOR_FIELDS = ("k_d", "k_p", "m_bar", "tdc_k_d", "tdc_k_p")
+
+
+@functools.lru_cache(maxsize=8)
+def _file_parameters(path: str) -> dict[str, Any]:
+    try:
+        return shared_config.load_ros_parameters(path, NODE_NAME)
+    except shared_config.ConfigError as exc:
+        raise ControllerParameterError("<file>", str(exc)) from None
+
+
+def _default_file() -> str:
+    return str(shared_config.config_path("controller"))
+
+
+def _positive_vector(name: str, value: Any) -> NDArray[np.float64]:
+    try:
+        array = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ControllerParameterError(name, f"must be numbers, got {value!r}") from None
+    if array.ndim == 0:
+        array = np.full(JOINTS, float(array))
+    if array.shape != (JOINTS,):
+        raise ControllerParameterError(
+            name, f"must be a scalar or {JOINTS} values (one per joint), got {value!r}"
+        )
+    if not np.all(np.isfinite(array)):
+        raise ControllerParameterError(name, f"must be finite, got {value!r}")
+    if not np.all(array > 0.0):
+        raise ControllerParameterError(name, f"must be > 0 on every joint, got {value!r}")
+    array.flags.writeable = False
+    return array
+
+
+def _real(name: str, value: Any) -> float:
+    if isinstance(value, bool):
+        raise ControllerParameterError(name, f"must be a number, got {value!r}")
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise ControllerParameterError(name, f"must be a number, got {value!r}") from None
+    if not math.isfinite(number):
+        raise ControllerParameterError(name, f"must be finite, got {value!r}")
+    return number
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ControllerParams:
+    """Validated controller settings; every field left out comes from config/controller.yaml.
+
+    Field names are the ROS parameter names of the controller node. Per-joint gains accept a
+    scalar (same on every joint) or three values and are stored as read-only ``(3,)`` arrays.
+
+    Attributes:
+        law: default law of the node, one of :data:`LAW_NAMES`.
+        k_d: surface/derivative gain of TDCFOS and TDCIOS [paper Table 2], 1/s.
+        k_p: switching gain of TDCFOS and TDCIOS [paper Table 2], rad/s².
+        m_bar: diagonal of the constant inertia estimate M̄ [paper Table 2], kg·m².
+        lambda_order: fractional order λ of TDCFOS, 0 < λ < 1 [paper Table 2].
+        gl_memory: GL short memory N (past samples in eq. 24), integer >= 1.
+        sampling_period: h = L, seconds.
+        tdc_k_d: derivative gain of the TDC baseline (eq. 8), 1/s.
+        tdc_k_p: proportional gain of the TDC baseline (eq. 8), 1/s².
+
+    Raises:
+        ControllerParameterError: naming the first bad parameter.
+    """
+
+    law: str | None = None
+    k_d: Any = None
+    k_p: Any = None
+    m_bar: Any = None
+    lambda_order: Any = None
+    gl_memory: Any = None
+    sampling_period: Any = None
+    tdc_k_d: Any = None
+    tdc_k_p: Any = None
+
+    FIELD_NAMES: ClassVar[tuple[str, ...]] = (
+        "law",
+        "k_d",
+        "k_p",
+        "m_bar",
+        "lambda_order",
+        "gl_memory",
+        "sampling_period",
+        "tdc_k_d",
+        "tdc_k_p",
+    )
+
+    def __post_init__(self) -> None:
+        missing = [name for name in self.FIELD_NAMES if getattr(self, name) is None]
+        if missing:
+            defaults = _file_parameters(_default_file())
+            for name in missing:
+                if name not in defaults:
+                    raise ControllerParameterError(
+                        name, f"not given and missing from {_default_file()}"
+                    )
+                object.__setattr__(self, name, defaults[name])
+        set_field = functools.partial(object.__setattr__, self)
+        law = self.law
+        if not isinstance(law, str) or law.strip().lower() not in LAW_NAMES:
+            raise ControllerParameterError(
+                "law", f"must be one of {', '.join(LAW_NAMES)}, got {law!r}"
+            )
+        set_field("law", law.strip().lower())
+        for name in _VECTOR_FIELDS:
+            set_field(name, _positive_vector(name, getattr(self, name)))
+        lam = _real("lambda_order", self.lambda_order)
+        if not 0.0 < lam < 1.0:
+            raise ControllerParameterError("lambda_order", f"must lie in (0, 1), got {lam}")
+        set_field("lambda_order", lam)
+        memory = self.gl_memory
+        if isinstance(memory, float) and memory.is_integer():
+            memory = int(memory)
+        if isinstance(memory, bool) or not isinstance(memory, (int, np.integer)):
+            raise ControllerParameterError("gl_memory", f"must be an integer, got {memory!r}")
+        if memory < 1:
+            raise ControllerParameterError("gl_memory", f"must be >= 1, got {memory}")
+        set_field("gl_memory", int(memory))
+        period = _real("sampling_period", self.sampling_period)
+        if period <= 0.0:
+            raise ControllerParameterError("sampling_period", f"must be > 0, got {period}")
+        set_field("sampling_period", period)
+
+    @classmethod
+    def from_mapping(cls, mapping: Mapping[str, Any]) -> ControllerParams:
+        """Build from a mapping of ROS parameters; keys that are not fields are ignored
+        (they belong to the node: topics, QoS, ``use_sim_time``...)."""
+        return cls(**{key: mapping[key] for key in cls.FIELD_NAMES if key in mapping})
+
+    @classmethod
+    def from_ros_params_file(
+        cls, path: str | os.PathLike[str] | None = None, node_name: str = NODE_NAME
+    ) -> ControllerParams:
+        """Read the ``ros__parameters`` of ``node_name`` from a ROS 2 params file.
+
+        ``path=None`` reads config/controller.yaml (through ``delta_common.config``);
+        fields the file does not set come from that default file.
+        """
+        file_path = _default_file() if path is None else str(Path(path))
+        if node_name == NODE_NAME:
+            mapping = _file_parameters(file_path)
+        else:
+            try:
+                mapping = shared_config.load_ros_parameters(file_path, node_name)
+            except shared_config.ConfigError as exc:
+                raise ControllerParameterError("<file>", str(exc)) from None
+        return cls.from_mapping(mapping)
+
+    def replace(self, **changes: Any) -> ControllerParams:
+        """A validated copy with some fields changed."""
+        return dataclasses.replace(self, **changes)
+
+    def to_ros_parameters(self) -> dict[str, Any]:
+        """Plain ``{name: value}`` (floats, ints, lists of floats) for ``declare_parameter``."""
+        out: dict[str, Any] = {}
+        for name in self.FIELD_NAMES:
+            value = getattr(self, name)
+            out[name] = [float(x) for x in value] if isinstance(value, np.ndarray) else value
+        return out
+
+    def __repr__(self) -> str:
+        fields = ", ".join(f"{k}={v!r}" for k, v in self.to_ros_parameters().items())
+        return f"ControllerParams({fields})"
+
+
+class LawDiagnostics(NamedTuple):
+    """Copies of one step's diagnostic values, each ``(3,)``."""
+
+    s: NDArray[np.float64]
+    n_hat: NDArray[np.float64]
+    u: NDArray[np.float64]
+
+
+def _vector_input(value: Any, name: str) -> NDArray[np.float64]:
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ControllerInputError(f"{name} must be {JOINTS} numbers, got {value!r}") from None
+    if array.shape != (JOINTS,):
+        raise ControllerInputError(f"{name} must have shape ({JOINTS},), got {array.shape}")
+    return array
+
+
+class ControlLaw(ABC):
+    """Common state and interface: TDE (eq. 5), torque (eq. 27), diagnostics.
+
+    ``step`` before any ``reset`` resets on its first measurement (robot at rest there).
+    After a :class:`ControllerInputError` the law re-arms the same way on the next step.
+    """
+
+    name: ClassVar[str] = ""
+
+    def __init__(self, params: ControllerParams) -> None:
+        if not isinstance(params, ControllerParams):
+            raise ControllerParameterError(
+                "params", f"must be a ControllerParams, got {type(params).__name__}"
+            )
+        self.params = params
+        self.period = params.sampling_period
+        self._diagnostics = np.zeros(3 * JOINTS, dtype=np.float64)
+        self._s = self._diagnostics[0:JOINTS]
+        self._n_hat = self._diagnostics[JOINTS : 2 * JOINTS]
+        self._u = self._diagnostics[2 * JOINTS : 3 * JOINTS]
+        self._diagnostics_view = self._diagnostics.view()
+        self._diagnostics_view.flags.writeable = False
+        self._tde = TimeDelayEstimator(params.m_bar, self.period, JOINTS, self._n_hat)
+        self._e = np.zeros(JOINTS, dtype=np.float64)
+        self._edot = np.zeros(JOINTS, dtype=np.float64)
+        self._switch = np.zeros(JOINTS, dtype=np.float64)
+        self._armed = False
+        self._first_sample = True
+
+    def reset(self, q0: ArrayLike) -> None:
+        """Start over with the robot at rest at ``q0`` (rad): position history ``q0``,
+        zero past torque, error history taken from the first step's error."""
+        q = _vector_input(q0, "q0")
+        if not np.all(np.isfinite(q)):
+            raise ControllerInputError(f"q0 must be finite, got {q}")
+        self._tde.reset(q)
+        self._diagnostics[:] = 0.0
+        self._e[:] = 0.0
+        self._edot[:] = 0.0
+        self._armed = True
+        self._first_sample = True
+        self._reset_law()
+
+    def _reset_law(self) -> None:  # noqa: B027 - optional hook
+        """Law-specific state reset (GL history)."""
+
+    def step(
+        self,
+        q_meas: NDArray[np.float64],
+        q_d: NDArray[np.float64],
+        qd_d: NDArray[np.float64],
+        qdd_d: NDArray[np.float64],
+    ) -> NDArray[np.float64]:
+        """One sample: measured position and reference in, joint torque (N·m, new array) out.
+
+        Raises:
+            ControllerInputError: an input is not 3 finite numbers.
+        """
+        shape = (JOINTS,)
+        if type(q_meas) is not np.ndarray or q_meas.shape != shape:
+            q_meas = _vector_input(q_meas, "q_meas")
+        if type(q_d) is not np.ndarray or q_d.shape != shape:
+            q_d = _vector_input(q_d, "q_d")
+        if type(qd_d) is not np.ndarray or qd_d.shape != shape:
+            qd_d = _vector_input(qd_d, "qd_d")
+        if type(qdd_d) is not np.ndarray or qdd_d.shape != shape:
+            qdd_d = _vector_input(qdd_d, "qdd_d")
+        if not self._armed:
+            self.reset(q_meas)
+        self._tde.update(q_meas)
+        self._desired_acceleration(q_meas, q_d, qd_d, qdd_d)
+        tau = self._tde.torque(self._u)
+        if not math.isfinite(np.dot(tau, tau)):
+            self._fail(q_meas, q_d, qd_d, qdd_d)
+        return tau.copy()
+
+    @abstractmethod
+    def _desired_acceleration(
+        self,
+        q_meas: NDArray[np.float64],
+        q_d: NDArray[np.float64],
+        qd_d: NDArray[np.float64],
+        qdd_d: NDArray[np.float64],
+    ) -> None:
+        """Write ``s`` and ``u`` of this sample (``self._s``, ``self._u``)."""
+
+    def _errors(
+        self, q_meas: NDArray[np.float64], q_d: NDArray[np.float64], qd_d: NDArray[np.float64]
+    ) -> None:
+        """``e = q_d - q`` (eq. 6) and ``ė = q̇_d - q̇`` (eq. 7, backward-difference q̇)."""
+        np.subtract(q_d, q_meas, out=self._e)
+        np.subtract(qd_d, self._tde.velocity, out=self._edot)
+
+    def _fail(self, *inputs: NDArray[np.float64]) -> None:
+        self._armed = False
+        for name, value in zip(("q_meas", "q_d", "qd_d", "qdd_d"), inputs, strict=True):
+            if not np.all(np.isfinite(value)):
+                raise ControllerInputError(f"{name} is not finite: {value}; law re-arms")
+        raise ControllerInputError(
+            f"{self.name}: non-finite torque (gains or inputs too large); law re-arms"
+        )
+
+    @property
+    def diagnostics(self) -> NDArray[np.float64]:
+        """Read-only ``(9,)`` view ``[s_1..3, n_hat_1..3, u_1..3]`` (:data:`DIAGNOSTIC_NAMES`)
+        of the last step, overwritten by the next step (copy it to keep it).
+
+        ``s`` is the sliding surface (eq. 26 / eq. 29); TDC has none and reports ``e``
+        there. ``n_hat`` is N̂ of eq. 5 (rad/s²), ``u`` the desired acceleration (rad/s²).
+        """
+        return self._diagnostics_view
+
+    def diagnostics_named(self) -> LawDiagnostics:
+        """Copies of the last step's ``s``, ``n_hat`` and ``u``."""
+        return LawDiagnostics(self._s.copy(), self._n_hat.copy(), self._u.copy())
+
+
+class TDCFOSLaw(ControlLaw):
+    """Proposed TDCFOS (eqs. 26-28): fractional surface and fractional derivative term."""
+
+    name = "tdcfos"
+
+    def __init__(self, params: ControllerParams) -> None:
+        super().__init__(params)
+        lam = params.lambda_order
+        self._k_d = np.array(params.k_d)
+        self._k_p = np.array(params.k_p)
+        self._gl = StreamingGL((1.0 - lam, 1.0 + lam), params.gl_memory, self.period, JOINTS)
+        derivatives = self._gl.latest()
+        self._d_surface = derivatives[0]  # D^{1-λ} e
+        self._d_law = derivatives[1]  # D^{1+λ} e
+
+    def _reset_law(self) -> None:
+        self._gl.reset(0.0)
+
+    def _desired_acceleration(
+        self, q_meas: Vector, q_d: Vector, qd_d: Vector, qdd_d: Vector
+    ) -> None:
+        if self._first_sample:
+            # The robot sat at rest before the start: constant error history.
+            np.subtract(q_d, q_meas, out=self._e)
+            if not np.all(np.isfinite(self._e)):
+                self._fail(q_meas, q_d, qd_d, qdd_d)
+            self._gl.reset(self._e)
+            self._first_sample = False
+        e = self._gl.push_difference(q_d, q_meas)  # e = q_d - q (eq. 6), in the history
+        s, u, switch = self._s, self._u, self._switch
+        np.multiply(self._k_d, e, out=s)
+        np.add(s, self._d_surface, out=s)  # eq. 26
+        np.sign(s, out=switch)
+        np.multiply(switch, self._k_p, out=switch)
+        np.multiply(self._k_d, self._d_law, out=u)
+        np.add(u, qdd_d, out=u)
+        np.add(u, switch, out=u)  # eq. 28
+
+
+class TDCIOSLaw(ControlLaw):
+    """Integer-order TDCIOS (eq. 29 corrected): ``u = q̈_d + k_d ė + k_p sign(ė + k_d e)``."""
+
+    name = "tdcios"
+
+    def __init__(self, params: ControllerParams) -> None:
+        super().__init__(params)
+        self._k_d = np.array(params.k_d)
+        self._k_p = np.array(params.k_p)
+
+    def _desired_acceleration(
+        self, q_meas: Vector, q_d: Vector, qd_d: Vector, qdd_d: Vector
+    ) -> None:
+        self._errors(q_meas, q_d, qd_d)
+        s, u, switch, edot = self._s, self._u, self._switch, self._edot
+        np.multiply(self._k_d, self._e, out=s)
+        np.add(s, edot, out=s)  # s = ė + k_d e
+        np.sign(s, out=switch)
+        np.multiply(switch, self._k_p, out=switch)
+        np.multiply(self._k_d, edot, out=u)
+        np.add(u, qdd_d, out=u)
+        np.add(u, switch, out=u)  # eq. 29 (k_d ė, not k_d e)
+
+
+class TDCLaw(ControlLaw):
+    """Conventional TDC (eq. 8 corrected): ``u = q̈_d + k_d ė + k_p e``, own gains.
+
+    No sliding surface: the ``s`` slot of the diagnostics carries ``e``.
+    """
+
+    name = "tdc"
+
+    def __init__(self, params: ControllerParams) -> None:
+        super().__init__(params)
+        self._k_d = np.array(params.tdc_k_d)
+        self._k_p = np.array(params.tdc_k_p)
+
+    def _desired_acceleration(
+        self, q_meas: Vector, q_d: Vector, qd_d: Vector, qdd_d: Vector
+    ) -> None:
+        self._errors(q_meas, q_d, qd_d)
+        u, term = self._u, self._switch
+        np.copyto(self._s, self._e)
+        np.multiply(self._k_d, self._edot, out=u)
+        np.multiply(self._k_p, self._e, out=term)
+        np.add(u, term, out=u)
+        np.add(u, qdd_d, out=u)  # eq. 8 with k_p e and q̈_d
+
+
+_LAWS: dict[str, type[ControlLaw]] = {cls.name: cls for cls in (TDCFOSLaw, TDCIOSLaw, TDCLaw)}
+LAW_NAMES: tuple[str, ...] = tuple(_LAWS)
+"""Valid law names for :func:`make_law` and the ``law`` parameter."""
+
+
+def make_law(name: str, params: ControllerParams | None = None) -> ControlLaw:
+    """A fresh law by name (``"tdcfos"``, ``"tdcios"``, ``"tdc"``; case-insensitive).
+
+    ``params=None`` uses ``ControllerParams.from_ros_params_file()``.
+
+    Raises:
+        ControllerParameterError: unknown name (the message lists the valid ones).
+    """
+    key = name.strip().lower() if isinstance(name, str) else None
+    if key not in _LAWS:
+        raise ControllerParameterError(
+            "law", f"unknown law {name!r}; valid: {', '.join(LAW_NAMES)}"
+        )
+    if params is None:
+        params = ControllerParams.from_ros_params_file()
+    return _LAWS[key](params)
+
+
+def benchmark_step(
+    law_name: str,
+    memory: int,
+    steps: int = 5000,
+    repeats: int = 3,
+    params: ControllerParams | None = None,
+) -> float:
+    """Microseconds per ``law.step`` at GL memory ``memory`` (best mean of ``repeats`` runs).
+
+    Inputs are precomputed (a 1 Hz sinusoidal reference and a lagging, quantised measured
+    position) so that only ``step`` is timed, as a node at 1 kHz would call it.
+    """
+    if steps < 1 or repeats < 1:
+        raise ValueError("steps and repeats must be >= 1")
+    base = params if params is not None else ControllerParams.from_ros_params_file()
+    law = make_law(law_name, base.replace(gl_memory=memory))
+    h = base.sampling_period
+    t = np.arange(steps)[:, None] * h
+    phase = np.array([0.0, 2.0, 4.0])
+    omega = 2.0 * np.pi
+    q_d = 1.0 + 0.2 * np.sin(omega * t + phase)
+    qd_d = 0.2 * omega * np.cos(omega * t + phase)
+    qdd_d = -0.2 * omega**2 * np.sin(omega * t + phase)
+    resolution = 2.0 * np.pi / 49152.0
+    q_meas = np.round((1.0 + 0.2 * np.sin(omega * (t - 0.002) + phase)) / resolution)
+    q_meas *= resolution
+    rows = [(q_meas[k], q_d[k], qd_d[k], qdd_d[k]) for k in range(steps)]
+    best = math.inf
+    for _ in range(repeats):
+        law.reset(q_meas[0])
+        start = time.perf_counter()
+        for q, qd, qv, qa in rows:
+            law.step(q, qd, qv, qa)
+        best = min(best, (time.perf_counter() - start) / steps * 1e6)
+    return best
