@@ -36,6 +36,7 @@ trajectory node or inside an array by :func:`sample_reference` in a headless run
 from __future__ import annotations
 
 import math
+import numbers
 from bisect import bisect_right
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -191,14 +192,15 @@ def _vec3(value: Any, what: str) -> Vec3:
     return (float(arr[0]), float(arr[1]), float(arr[2]))
 
 
-def _number(value: Any, what: str, *, minimum: float = 0.0, strict: bool = False) -> float:
+def _number(value: Any, what: str, *, minimum: float = 0.0, strict: bool = False,
+            error: type[TrajectoryError] = TrajectoryConfigError) -> float:
     try:
         x = float(value)
     except (TypeError, ValueError):
-        raise TrajectoryConfigError(f"{what} must be a number, got {value!r}") from None
+        raise error(f"{what} must be a number, got {value!r}") from None
     if not math.isfinite(x) or x < minimum or (strict and x == minimum):
         bound = ">" if strict else ">="
-        raise TrajectoryConfigError(f"{what} must be finite and {bound} {minimum:g}, got {x}")
+        raise error(f"{what} must be finite and {bound} {minimum:g}, got {x}")
     return x
 
 
@@ -245,7 +247,8 @@ class PickAndPlaceTrajectory:
         self.dwell = _number(dwell, "dwell")
         self.initial_rest = _number(initial_rest, "initial_rest")
         self.final_rest = _number(final_rest, "final_rest")
-        if isinstance(cycles, bool) or not float(cycles).is_integer() or int(cycles) < 1:
+        if isinstance(cycles, bool) or not isinstance(cycles, numbers.Real) or not (
+                float(cycles).is_integer() and cycles >= 1):
             raise TrajectoryConfigError(f"cycles must be an integer >= 1, got {cycles!r}")
         self.cycles = int(cycles)
         if time_law not in TIME_LAWS:
@@ -430,7 +433,7 @@ def path_conditioning(geometry: DeltaGeometry, trajectory: PickAndPlaceTrajector
     """Sample ``trajectory`` every ``step`` s (plus every move's end) and report its worst
     singularity measures and joint ranges. Raises the kinematics errors if any sample is
     unreachable or singular."""
-    step = _number(step, "step", strict=True)
+    step = _number(step, "step", strict=True, error=TrajectoryError)
     times = np.unique(np.concatenate([
         np.arange(0.0, trajectory.duration, step), [trajectory.duration],
         [m.t_end for m in trajectory.moves],
@@ -486,11 +489,12 @@ def sample_reference(geometry: DeltaGeometry, trajectory: PickAndPlaceTrajectory
     ``t_end``. Returns ``t`` (n,), and ``p``, ``v``, ``a`` (task frame), ``q``, ``qd``,
     ``qdd`` (n, 3), bit-identical to :meth:`JointReference.sample` at the same times.
     """
-    period = _number(period, "period", strict=True)
+    period = _number(period, "period", strict=True, error=TrajectoryError)
     period_ns = round(period * NS_PER_S)
     if period_ns < 1:
         raise TrajectoryError(f"period must be at least 1 ns, got {period} s")
-    end = trajectory.duration if t_end is None else _number(t_end, "t_end")
+    end = (trajectory.duration if t_end is None
+           else _number(t_end, "t_end", error=TrajectoryError))
     end_ns = math.ceil(end * NS_PER_S - 1e-3)  # tolerate the rounding of end itself
     count = -(-end_ns // period_ns) + 1
     t = np.array([stamp_to_seconds(k * period_ns) for k in range(count)])
@@ -502,3 +506,41 @@ def sample_reference(geometry: DeltaGeometry, trajectory: PickAndPlaceTrajectory
         out[3, n], out[4, n], out[5, n] = ik.solve(p, v, a)
     return {"t": t, "p": out[0], "v": out[1], "a": out[2], "q": out[3], "qd": out[4],
             "qdd": out[5]}
+
+
+def report(robot_path: str | None = None, scenarios_path: str | None = None) -> str:
+    """Figures of every scenario: durations, peak acceleration (sampled every 10 us),
+    singularity margins along the path, and the cost of one scalar ``JointReference.sample``.
+    Run ``python -m delta_traj.trajectory``; timings are machine- and load-dependent."""
+    import timeit
+
+    from delta_common.config import load_robot, load_scenarios
+
+    geometry = DeltaGeometry.from_config(load_robot(robot_path))
+    cfg = load_scenarios(scenarios_path)
+    lines = []
+    for name in scenario_names(cfg):
+        traj = PickAndPlaceTrajectory.from_config(cfg, name)
+        ref = JointReference(geometry, traj, check_step=2e-4)
+        t = np.arange(0.0, traj.duration, 1e-5)
+        peak = float(np.linalg.norm(traj.cartesian(t)[2], axis=-1).max())
+        worst = ref.conditioning
+        assert worst is not None
+        timer = timeit.Timer("ref.sample(t)", globals={
+            "ref": ref, "t": traj.moves[0].t_start + 0.37 * traj.moves[0].duration})
+        per_call = min(timer.repeat(repeat=5, number=2000)) / 2000 * 1e6
+        lines += [
+            f"{name}: limit {traj.peak_acceleration_limit:g} m/s^2, sampled peak {peak:.6f} "
+            f"m/s^2, duration {traj.duration:.4f} s "
+            f"(moves {', '.join(f'{m.duration:.4f}' for m in traj.moves)} s)",
+            f"  min serial measure {worst.min_serial:.4f}, min parallel measure "
+            f"{worst.min_parallel:.4f}, q in [{worst.q_min.min():.4f}, {worst.q_max.max():.4f}]"
+            f" rad, max |qd| {worst.max_qd.max():.3f} rad/s, max |qdd| "
+            f"{worst.max_qdd.max():.2f} rad/s^2",
+            f"  JointReference.sample(t) scalar: {per_call:.2f} us per call (best of 5)",
+        ]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    print(report())
