@@ -48,3 +48,29 @@ joint_limits:
 
 sampling_period: 0.001        # s [paper section 4, 1 kHz]
 gravity: 9.81                 # m/s^2 [assumption]
+
+# ---- PyBullet plant (delta_sim) ---------------------------------------------------------
+links:                        # shapes that set the link inertias (masses above)
+  upper_arm_tube_radius: 0.008  # m, thin-walled carbon tube, axial inertia m r^2 [assumption]
+  forearm_rod_radius: 0.003     # m, forearm rods, spin inertia m r^2 / 2 [assumption]
+  plate_disc_radius: 0.060      # m, plate as a uniform disc (orientation locked) [assumption]
+
+simulation:                   # PyBullet settings of delta_sim (docs/plant.md says why)
+  solver_iterations: 100      # numSolverIterations cap of the multibody constraint solver [assumption]
+  solver_residual_threshold: 1.0e-12  # PGS stops below this residual (PyBullet default 1e-7 stops early) [assumption]
+  erp: 0.8                    # Baumgarte factor of the loop-closure constraints [assumption]
+  constraint_max_force: 1.0e4 # N, cap of each point-to-point closure impulse / h [assumption]
+  massless_link_mass: 1.0e-5  # kg, U-joint cross and plate sliders [assumption]
+  max_joint_velocity: 1000.0  # rad/s or m/s, PyBullet's internal clamp, kept out of the way [assumption]
+  closure_fault_tolerance: 0.002  # m, |E_i P_i| - L_b beyond this is reported as a fault [assumption]
+
+# Default disturbances: none. A run may pass its own (same keys) to DeltaPlant.
+disturbances:
+  payload_mass: 0.0           # kg carried by the plate [assumption]
+  payload_time: 0.0           # s, time the payload is picked up [assumption]
+  force:                      # external force on the plate, task-frame axes
+    kind: none                # none | step | sine [assumption]
+    start_time: 0.0           # s [assumption]
+    end_time: null            # s, null = until the end [assumption]
+    vector: [0.0, 0.0, 0.0]   # N, force (sine: amplitude) [assumption]
+    frequency: 0.0            # Hz, sine only [assumption]

@@ -1,0 +1,236 @@
+"""Drive, motor, gear, joint friction and encoder models of the plant. No ROS.
+
+The controller does not know any of this (it is what a model-free controller must cope
+with); every number comes from ``config/robot.yaml`` (``motor``, ``gear``, ``friction``,
+``encoder``), all tagged ``[assumption]`` there.
+
+Signal path of one joint (vectorised over the three joints)::
+
+    tau_cmd --drive--> i_cmd = tau_cmd / (N K_t)            (nominal conversion)
+            --current limit--> |i| <= i_peak
+            --voltage limit--> R i + K_e N qd  in [-V_s, V_s]  (available torque falls
+                                                                with speed: back-EMF)
+            --motor--> tau_m = K_t i
+            --gear--> tau_out = eta N tau_m                  (efficiency, both directions)
+    joint:  tau_joint = tau_out - (F_c tanh(qd / v_s) + b qd)  (Coulomb + viscous)
+
+The rotor and gear inertia reflected through the gear, ``N^2 (J_m + J_g)``, is part of
+the upper-arm link inertia in the PyBullet model (``delta_sim.model``). Inductance is
+neglected (electrical time constant L/R ~ 0.1 ms, below the 1 ms step).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+class ActuatorConfigError(ValueError):
+    """A motor, gear, friction or encoder value in robot.yaml is missing or not physical."""
+
+
+def _num(section: dict[str, Any], key: str, where: str, *, positive: bool = True) -> float:
+    if key not in section:
+        raise ActuatorConfigError(f"missing config key '{where}.{key}'")
+    try:
+        value = float(section[key])
+    except (TypeError, ValueError):
+        raise ActuatorConfigError(f"{where}.{key} must be a number, got {section[key]!r}") from None
+    if not math.isfinite(value) or (value <= 0.0 if positive else value < 0.0):
+        raise ActuatorConfigError(f"{where}.{key} must be {'> 0' if positive else '>= 0'}, "
+                                  f"got {value}")
+    return value
+
+
+@dataclass(frozen=True)
+class ActuatorParams:
+    """Drive, motor, gear and friction constants (SI, joint side unless noted)."""
+
+    torque_constant: float     # K_t, N m / A (= back-EMF constant K_e in V s / rad)
+    resistance: float          # R, ohm
+    supply_voltage: float      # V_s, V
+    peak_current: float        # drive current limit, A
+    rotor_inertia: float       # J_m, kg m^2, motor side
+    ratio: float               # N
+    efficiency: float          # eta, 0 < eta <= 1
+    gear_inertia: float        # J_g, kg m^2, motor side
+    coulomb: float             # F_c, N m
+    viscous: float             # b, N m s / rad
+    smoothing_velocity: float  # v_s, rad/s
+
+    @classmethod
+    def from_config(cls, robot: dict[str, Any]) -> ActuatorParams:
+        motor = robot.get("motor", {})
+        gear = robot.get("gear", {})
+        fric = robot.get("friction", {})
+        params = cls(
+            torque_constant=_num(motor, "torque_constant", "motor"),
+            resistance=_num(motor, "resistance", "motor"),
+            supply_voltage=_num(motor, "supply_voltage", "motor"),
+            peak_current=_num(motor, "peak_current", "motor"),
+            rotor_inertia=_num(motor, "rotor_inertia", "motor", positive=False),
+            ratio=_num(gear, "ratio", "gear"),
+            efficiency=_num(gear, "efficiency", "gear"),
+            gear_inertia=_num(gear, "gear_inertia", "gear", positive=False),
+            coulomb=_num(fric, "coulomb", "friction", positive=False),
+            viscous=_num(fric, "viscous", "friction", positive=False),
+            smoothing_velocity=_num(fric, "smoothing_velocity", "friction"),
+        )
+        if params.efficiency > 1.0:
+            raise ActuatorConfigError(f"gear.efficiency must be <= 1, got {params.efficiency}")
+        return params
+
+    @property
+    def reflected_inertia(self) -> float:
+        """``N^2 (J_m + J_g)``: rotor and gear inertia seen at the joint (kg m^2)."""
+        return self.ratio**2 * (self.rotor_inertia + self.gear_inertia)
+
+    @property
+    def torque_per_amp(self) -> float:
+        """Joint torque per ampere of motor current, ``eta N K_t`` (N m / A)."""
+        return self.efficiency * self.ratio * self.torque_constant
+
+
+class ActuatorModel:
+    """Three identical drive + motor + gear + friction channels."""
+
+    def __init__(self, params: ActuatorParams) -> None:
+        self.params = params
+        p = params
+        self._amps_per_cmd = 1.0 / (p.ratio * p.torque_constant)  # what the drive assumes
+        self._emf_per_joint_speed = p.torque_constant * p.ratio   # V per joint rad/s
+        self._out_per_amp = p.torque_per_amp
+
+    @classmethod
+    def from_config(cls, robot: dict[str, Any]) -> ActuatorModel:
+        return cls(ActuatorParams.from_config(robot))
+
+    def current_bounds(self, qd: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """Reachable motor current (A) at joint speed ``qd``: drive limit and ``V_s``.
+
+        The supply allows ``[(-V_s - e)/R, (V_s - e)/R]`` with back-EMF ``e = K_e N qd``;
+        the drive allows ``[-i_peak, i_peak]``. Beyond the no-load speed the two do not
+        overlap and the supply wins (the drive can only pick the voltage that brakes most
+        gently), so the bounds are then the supply's.
+        """
+        p = self.params
+        emf = self._emf_per_joint_speed * np.asarray(qd, dtype=float)
+        supply_hi = (p.supply_voltage - emf) / p.resistance
+        supply_lo = (-p.supply_voltage - emf) / p.resistance
+        upper = np.minimum(p.peak_current, supply_hi)
+        lower = np.maximum(-p.peak_current, supply_lo)
+        disjoint = lower > upper
+        return np.where(disjoint, supply_lo, lower), np.where(disjoint, supply_hi, upper)
+
+    def motor_current(self, tau_cmd: ArrayLike, qd: ArrayLike) -> FloatArray:
+        """Motor current (A) the drive achieves for the commanded joint torque."""
+        lower, upper = self.current_bounds(qd)
+        i_cmd = self._amps_per_cmd * np.asarray(tau_cmd, dtype=float)
+        return np.minimum(np.maximum(i_cmd, lower), upper)
+
+    def output_torque(self, tau_cmd: ArrayLike, qd: ArrayLike) -> FloatArray:
+        """Joint torque at the gear output (N m), before joint friction."""
+        return self._out_per_amp * self.motor_current(tau_cmd, qd)
+
+    def torque_envelope(self, qd: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """Least and greatest gear-output torque (N m) available at joint speed ``qd``."""
+        lower, upper = self.current_bounds(qd)
+        return self._out_per_amp * lower, self._out_per_amp * upper
+
+    def joint_torques(self, tau_cmd: Sequence[float], qd: Sequence[float]
+                      ) -> tuple[list[float], list[float], list[float]]:
+        """``(current, tau_out, tau_friction)`` per joint, the plant's per-step fast path.
+
+        The same arithmetic as :meth:`motor_current`, :meth:`output_torque` and
+        :meth:`friction_torque`, on Python floats (NumPy costs microseconds per call on
+        3-vectors, and the plant steps at 1 kHz).
+        """
+        p = self.params
+        v_s, r, i_pk = p.supply_voltage, p.resistance, p.peak_current
+        amps, emf_k, out_k = self._amps_per_cmd, self._emf_per_joint_speed, self._out_per_amp
+        fc, b, vel = p.coulomb, p.viscous, p.smoothing_velocity
+        current, out, fric = [], [], []
+        for tau_i, qd_i in zip(tau_cmd, qd, strict=True):
+            emf = emf_k * qd_i
+            supply_hi = (v_s - emf) / r
+            supply_lo = (-v_s - emf) / r
+            hi = min(i_pk, supply_hi)
+            lo = max(-i_pk, supply_lo)
+            if lo > hi:
+                lo, hi = supply_lo, supply_hi
+            amp = min(max(amps * tau_i, lo), hi)
+            current.append(amp)
+            out.append(out_k * amp)
+            fric.append(-(fc * math.tanh(qd_i / vel) + b * qd_i))
+        return current, out, fric
+
+    def friction_torque(self, qd: ArrayLike) -> FloatArray:
+        """Joint friction torque (N m), acting against ``qd``: ``-(F_c tanh(qd/v_s) + b qd)``."""
+        p = self.params
+        qd = np.asarray(qd, dtype=float)
+        return -(p.coulomb * np.tanh(qd / p.smoothing_velocity) + p.viscous * qd)
+
+
+class EncoderConfigError(ValueError):
+    """Bad encoder settings."""
+
+
+class IncrementalEncoder:
+    """Incremental encoders on the three motor shafts, counting from the homed pose.
+
+    The count is ``round(N (q - q_home) * cpr / 2 pi + noise)``, the measured joint angle
+    ``q_home + count * 2 pi / (cpr N)``: resolution ``2 pi / (cpr N)`` at the joint.
+    ``noise_std_counts`` adds Gaussian noise (in counts, before rounding) from a seeded
+    generator, so a run is repeatable bit for bit.
+    """
+
+    def __init__(self, counts_per_rev: int, ratio: float, noise_std_counts: float = 0.0,
+                 seed: int = 0) -> None:
+        if int(counts_per_rev) != counts_per_rev or counts_per_rev <= 0:
+            raise EncoderConfigError(f"encoder.counts_per_rev must be a positive integer, "
+                                     f"got {counts_per_rev}")
+        if not (math.isfinite(noise_std_counts) and noise_std_counts >= 0.0):
+            raise EncoderConfigError(f"encoder.noise_std_counts must be >= 0, "
+                                     f"got {noise_std_counts}")
+        self.counts_per_rev = int(counts_per_rev)
+        self.ratio = float(ratio)
+        self.noise_std_counts = float(noise_std_counts)
+        self.resolution = 2.0 * math.pi / (self.counts_per_rev * self.ratio)  # rad, joint
+        self._seed = seed
+        self._rng = np.random.default_rng(seed)
+        self._home = np.zeros(3)
+
+    @classmethod
+    def from_config(cls, robot: dict[str, Any], seed: int = 0) -> IncrementalEncoder:
+        enc = robot.get("encoder", {})
+        gear = robot.get("gear", {})
+        if "counts_per_rev" not in enc:
+            raise EncoderConfigError("missing config key 'encoder.counts_per_rev'")
+        cpr = enc["counts_per_rev"]
+        if not isinstance(cpr, int) or isinstance(cpr, bool):
+            raise EncoderConfigError(f"encoder.counts_per_rev must be an integer, got {cpr!r}")
+        return cls(cpr, _num(gear, "ratio", "gear"),
+                   float(enc.get("noise_std_counts", 0.0)), seed)
+
+    def home(self, q_home: ArrayLike) -> None:
+        """Zero the counters at the (known) joint angles ``q_home``; restart the noise."""
+        self._home = np.array(q_home, dtype=float)
+        self._rng = np.random.default_rng(self._seed)
+
+    def counts(self, q_true: ArrayLike) -> NDArray[np.int64]:
+        """Counter values for the true joint angles."""
+        raw = (np.asarray(q_true, dtype=float) - self._home) / self.resolution
+        if self.noise_std_counts > 0.0:
+            raw = raw + self._rng.normal(0.0, self.noise_std_counts, size=raw.shape)
+        return np.rint(raw).astype(np.int64)
+
+    def measure(self, q_true: ArrayLike) -> FloatArray:
+        """Measured (quantised) joint angles (rad)."""
+        return self._home + self.counts(q_true) * self.resolution

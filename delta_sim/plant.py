@@ -1,0 +1,514 @@
+"""The simulated Delta robot: PyBullet multibody + actuators + encoders + disturbances.
+
+Plain Python, no rclpy; the simulator node and the headless experiment both drive it::
+
+    plant = DeltaPlant(robot_cfg, gui=False, seed=0, disturbances=None)
+    state = plant.reset(q0)           # at rest at q0, t = step_time(0)
+    state = plant.step(tau_cmd)       # one 1 ms step, t = step_time(k)
+    plant.plate_position()            # true plate position, task frame
+
+The controller sees ``state.q`` (quantised encoder angles); everything else in
+:class:`MeasuredState` is ground truth for analysis. ``docs/plant.md`` documents the
+model, the solver settings and the actuator model.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import copy
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pybullet as pb
+from numpy.typing import ArrayLike, NDArray
+
+from delta_common.config import load_robot
+from delta_common.timebase import step_time
+from delta_sim.actuator import ActuatorModel, IncrementalEncoder
+from delta_sim.model import (
+    MassModel,
+    ModelHandles,
+    UrdfFile,
+    closed_pose,
+    joint_space_inertia,
+    load_model,
+)
+from delta_traj.kinematics import DeltaGeometry, KinematicsError
+
+FloatArray = NDArray[np.float64]
+
+#: PyBullet step of 1 ms expressed in integer nanoseconds (delta_common.timebase).
+_NS_PER_S = 1_000_000_000
+
+
+class PlantError(RuntimeError):
+    """Base class of the plant's errors."""
+
+
+class InvalidTorqueError(PlantError, ValueError):
+    """The commanded torque is not three finite numbers."""
+
+
+class InvalidPoseError(PlantError, ValueError):
+    """``reset`` was given joint angles that are malformed, outside limits or unreachable."""
+
+
+class DisturbanceConfigError(PlantError, ValueError):
+    """The disturbance settings are malformed."""
+
+
+class PlantNotResetError(PlantError):
+    """``step`` (or a query) was called before ``reset``."""
+
+
+class PlantDivergedError(PlantError):
+    """The physics state became non-finite; the run cannot go on."""
+
+
+@dataclass(frozen=True, slots=True)
+class MeasuredState:
+    """What the plant reports after a reset or a step.
+
+    ``q`` is what a controller may use (encoder angles); the rest is ground truth.
+    ``tau_applied`` is the joint torque the actuators delivered (gear output, after drive
+    limits and efficiency) during the step that ended at ``t``; ``tau_friction`` the joint
+    friction torque of that step. ``fault`` is empty unless a limit was violated at ``t``.
+    """
+
+    t: float
+    q: FloatArray
+    q_true: FloatArray
+    qd_true: FloatArray
+    tau_applied: FloatArray
+    plate: FloatArray
+    fault: str = ""
+    k: int = 0
+    tau_friction: FloatArray = field(default_factory=lambda: np.zeros(3))
+    current: FloatArray = field(default_factory=lambda: np.zeros(3))
+
+
+# --------------------------------------------------------------------------------------
+# Disturbances
+# --------------------------------------------------------------------------------------
+
+_FORCE_KINDS = ("none", "step", "sine")
+
+
+@dataclass(frozen=True)
+class Disturbances:
+    """Payload on the plate and external force on the plate (task-frame axes).
+
+    ``force(t)`` is ``vector`` (step) or ``vector * sin(2 pi f (t - start))`` (sine) for
+    ``start_time <= t < end_time``, else zero. The payload adds ``payload_mass`` to the
+    plate from ``payload_time`` on.
+    """
+
+    payload_mass: float = 0.0
+    payload_time: float = 0.0
+    force_kind: str = "none"
+    force_start: float = 0.0
+    force_end: float = math.inf
+    force_vector: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    force_frequency: float = 0.0
+
+    @classmethod
+    def from_config(cls, defaults: dict[str, Any] | None,
+                    override: dict[str, Any] | None = None) -> Disturbances:
+        """Merge ``override`` (a run's settings) over ``defaults`` (robot.yaml)."""
+        merged: dict[str, Any] = copy.deepcopy(defaults or {})
+        for key, value in (override or {}).items():
+            if key == "force" and isinstance(value, dict):
+                merged.setdefault("force", {})
+                merged["force"] = {**(merged["force"] or {}), **value}
+            else:
+                merged[key] = value
+        known = {"payload_mass", "payload_time", "force"}
+        unknown = set(merged) - known
+        if unknown:
+            raise DisturbanceConfigError(f"unknown disturbance keys: {sorted(unknown)}")
+        force = merged.get("force") or {}
+        if not isinstance(force, dict):
+            raise DisturbanceConfigError("disturbances.force must be a mapping")
+        unknown = set(force) - {"kind", "start_time", "end_time", "vector", "frequency"}
+        if unknown:
+            raise DisturbanceConfigError(f"unknown disturbances.force keys: {sorted(unknown)}")
+
+        def number(value: Any, name: str, minimum: float | None = 0.0) -> float:
+            try:
+                x = float(value)
+            except (TypeError, ValueError):
+                raise DisturbanceConfigError(f"{name} must be a number, got {value!r}") from None
+            if math.isnan(x) or (minimum is not None and x < minimum):
+                raise DisturbanceConfigError(f"{name} must be >= {minimum}, got {value!r}")
+            return x
+
+        kind = str(force.get("kind", "none"))
+        if kind not in _FORCE_KINDS:
+            raise DisturbanceConfigError(f"disturbances.force.kind must be one of "
+                                         f"{_FORCE_KINDS}, got {kind!r}")
+        vector = force.get("vector", [0.0, 0.0, 0.0])
+        try:
+            vec = np.asarray(vector, dtype=float)
+        except (TypeError, ValueError):
+            raise DisturbanceConfigError(f"disturbances.force.vector must be three numbers, "
+                                         f"got {vector!r}") from None
+        if vec.shape != (3,) or not np.all(np.isfinite(vec)):
+            raise DisturbanceConfigError(f"disturbances.force.vector must be three finite "
+                                         f"numbers, got {vector!r}")
+        end = force.get("end_time")
+        dist = cls(
+            payload_mass=number(merged.get("payload_mass", 0.0), "disturbances.payload_mass"),
+            payload_time=number(merged.get("payload_time", 0.0), "disturbances.payload_time"),
+            force_kind=kind,
+            force_start=number(force.get("start_time", 0.0), "disturbances.force.start_time"),
+            force_end=math.inf if end is None else number(end, "disturbances.force.end_time"),
+            force_vector=(float(vec[0]), float(vec[1]), float(vec[2])),
+            force_frequency=number(force.get("frequency", 0.0), "disturbances.force.frequency"),
+        )
+        if math.isinf(dist.payload_mass) or math.isinf(dist.force_frequency):
+            raise DisturbanceConfigError("disturbance values must be finite")
+        return dist
+
+    def force(self, t: float) -> tuple[float, float, float] | None:
+        """External force (N) on the plate during the step that starts at ``t``."""
+        if self.force_kind == "none" or not (self.force_start <= t < self.force_end):
+            return None
+        if self.force_kind == "step":
+            return self.force_vector
+        s = math.sin(2.0 * math.pi * self.force_frequency * (t - self.force_start))
+        return (self.force_vector[0] * s, self.force_vector[1] * s, self.force_vector[2] * s)
+
+
+# --------------------------------------------------------------------------------------
+# The plant
+# --------------------------------------------------------------------------------------
+
+class DeltaPlant:
+    """The PyBullet Delta robot behind its actuators and encoders (see module docstring).
+
+    ``robot_cfg`` is the parsed ``config/robot.yaml`` (loaded when ``None``); ``seed``
+    seeds the encoder noise; ``disturbances`` overrides the config's ``disturbances``
+    section (same keys). Same seed and inputs give bit-identical results: every
+    :meth:`reset` rebuilds the PyBullet world from scratch.
+    """
+
+    def __init__(self, robot_cfg: dict[str, Any] | None = None, gui: bool = False,
+                 seed: int = 0, disturbances: dict[str, Any] | None = None) -> None:
+        self.cfg = copy.deepcopy(robot_cfg) if robot_cfg is not None else load_robot()
+        self.geometry = DeltaGeometry.from_config(self.cfg)
+        self.masses = MassModel.from_config(self.cfg)
+        self.actuator = ActuatorModel.from_config(self.cfg)
+        self.encoder = IncrementalEncoder.from_config(self.cfg, seed=seed)
+        self.disturbances = Disturbances.from_config(self.cfg.get("disturbances"), disturbances)
+        self.seed = seed
+        period = float(self.cfg["sampling_period"])
+        self.period_ns = round(period * _NS_PER_S)
+        self.period = self.period_ns / _NS_PER_S
+        limits = self.cfg["joint_limits"]
+        self.q_lower = float(limits["lower"])
+        self.q_upper = float(limits["upper"])
+        self.max_velocity = float(limits["max_velocity"])
+        sim = self.cfg.get("simulation", {})
+        self.closure_tolerance = float(sim.get("closure_fault_tolerance", 0.002))
+        self._gui = gui
+        self._client = pb.connect(pb.GUI if gui else pb.DIRECT)
+        if self._client < 0:
+            raise PlantError("cannot connect to a PyBullet physics server")
+        self._urdf = UrdfFile(self.cfg)
+        self._handles: ModelHandles | None = None
+        self._k = 0
+        self._state: MeasuredState | None = None
+        self._fault = ""
+        self._diverged = False
+        self._qd = [0.0, 0.0, 0.0]
+        self._payload_on = False
+        # Geometry as plain floats for the per-step closure check.
+        g = self.geometry
+        self._shoulder_xy = [(g.base_radius * math.cos(a), g.base_radius * math.sin(a))
+                             for a in g.arm_angles]
+        self._radial = [(math.cos(a), math.sin(a)) for a in g.arm_angles]
+
+    # ---- lifecycle -----------------------------------------------------------------
+
+    def close(self) -> None:
+        """Disconnect from PyBullet and remove the generated URDF."""
+        if self._client >= 0:
+            with contextlib.suppress(pb.error):
+                pb.disconnect(physicsClientId=self._client)
+            self._client = -1
+        self._urdf.close()
+
+    def __enter__(self) -> DeltaPlant:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        with contextlib.suppress(Exception):  # interpreter shutdown
+            self.close()
+
+    @property
+    def urdf_text(self) -> str:
+        """The generated URDF (for inspection or export)."""
+        return self._urdf.text
+
+    def _build_world(self) -> ModelHandles:
+        c = self._client
+        sim = self.cfg.get("simulation", {})
+        pb.resetSimulation(physicsClientId=c)
+        pb.setPhysicsEngineParameter(
+            fixedTimeStep=self.period, numSubSteps=0,
+            numSolverIterations=int(sim.get("solver_iterations", 100)),
+            solverResidualThreshold=float(sim.get("solver_residual_threshold", 1e-12)),
+            erp=float(sim.get("erp", 0.8)), physicsClientId=c)
+        pb.setGravity(0.0, 0.0, -float(self.cfg.get("gravity", 9.81)), physicsClientId=c)
+        if self._gui:
+            pb.configureDebugVisualizer(pb.COV_ENABLE_GUI, 0, physicsClientId=c)
+        handles = load_model(pb, c, self._urdf, self.cfg)
+        self._joints6 = list(handles.shoulders) + list(handles.sliders)
+        self._shoulders = list(handles.shoulders)
+        return handles
+
+    def reset(self, q0: ArrayLike) -> MeasuredState:
+        """Rebuild the world with the robot at rest at joint angles ``q0`` (rad).
+
+        The plate and the universal joints are placed by the kinematics so the loops are
+        closed exactly; the encoders are homed at ``q0``. Raises :class:`InvalidPoseError`
+        for malformed, out-of-limit or unreachable ``q0``.
+        """
+        try:
+            q0 = np.array(q0, dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            raise InvalidPoseError(f"q0 must be three numbers, got {q0!r}") from None
+        if q0.shape != (3,) or not np.all(np.isfinite(q0)):
+            raise InvalidPoseError(f"q0 must be three finite numbers, got {q0!r}")
+        if np.any(q0 < self.q_lower) or np.any(q0 > self.q_upper):
+            raise InvalidPoseError(f"q0 {q0} outside the joint limits "
+                                   f"[{self.q_lower}, {self.q_upper}] rad")
+        try:
+            pose = closed_pose(self.geometry, q0)
+        except KinematicsError as exc:
+            raise InvalidPoseError(f"q0 {q0}: {exc}") from None
+        if self._client < 0:
+            raise PlantError("the plant is closed")
+        h = self._handles = self._build_world()
+        c, body = self._client, h.body
+        values = np.concatenate([pose.q, pose.elbow_a, pose.elbow_b, pose.plate])
+        for joint, value in zip(h.all_joints, values, strict=True):
+            pb.resetJointState(body, joint, float(value), 0.0, physicsClientId=c)
+        self._payload_on = False
+        self._update_payload(0.0)
+        self.encoder.home(q0)
+        self._k = 0
+        self._fault = ""
+        self._diverged = False
+        zeros = [0.0, 0.0, 0.0]
+        self._state = self._read_state(zeros, zeros, zeros)
+        return self._state
+
+    # ---- stepping ------------------------------------------------------------------
+
+    def _update_payload(self, t: float) -> None:
+        d = self.disturbances
+        if self._payload_on or d.payload_mass <= 0.0 or t < d.payload_time:
+            return
+        assert self._handles is not None
+        pb.changeDynamics(self._handles.body, self._handles.plate,
+                          mass=self.masses.plate + d.payload_mass, physicsClientId=self._client)
+        self._payload_on = True
+
+    def step(self, tau_cmd: ArrayLike) -> MeasuredState:
+        """Apply the commanded joint torques (N m) for one step; return the new state.
+
+        The command passes the drive/motor/gear model (limits, back-EMF, efficiency);
+        joint friction acts on top. Raises :class:`InvalidTorqueError` unless ``tau_cmd``
+        is three finite numbers.
+        """
+        try:
+            tau = np.asarray(tau_cmd, dtype=float)
+        except (TypeError, ValueError):
+            raise InvalidTorqueError(f"torque command must be three numbers, "
+                                     f"got {tau_cmd!r}") from None
+        if tau.shape != (3,):
+            raise InvalidTorqueError(f"torque command must have 3 elements, got shape "
+                                     f"{tau.shape}")
+        tau_list = tau.tolist()
+        if not all(map(math.isfinite, tau_list)):
+            raise InvalidTorqueError(f"torque command must be finite, got {tau}")
+        if self._handles is None:
+            raise PlantNotResetError("call reset(q0) before step()")
+        if self._diverged:
+            raise PlantDivergedError(f"the plant diverged earlier ({self._fault}); reset it")
+        h, c = self._handles, self._client
+        t_k = step_time(self._k, self.period_ns)
+        current, tau_out, tau_fric = self.actuator.joint_torques(tau_list, self._qd)
+        self._update_payload(t_k)
+        pb.setJointMotorControlArray(
+            h.body, self._shoulders, pb.TORQUE_CONTROL,
+            forces=[tau_out[0] + tau_fric[0], tau_out[1] + tau_fric[1], tau_out[2] + tau_fric[2]],
+            physicsClientId=c)
+        force = self.disturbances.force(t_k)
+        if force is not None:
+            # The plate frame never rotates (prismatic joints), so link frame = task frame.
+            pb.applyExternalForce(h.body, h.plate, force, (0.0, 0.0, 0.0), pb.LINK_FRAME,
+                                  physicsClientId=c)
+        pb.stepSimulation(physicsClientId=c)
+        self._k += 1
+        self._state = self._read_state(tau_out, tau_fric, current)
+        return self._state
+
+    def _read_state(self, tau_out: list[float], tau_fric: list[float],
+                    current: list[float]) -> MeasuredState:
+        assert self._handles is not None
+        js = pb.getJointStates(self._handles.body, self._joints6, physicsClientId=self._client)
+        q = [js[0][0], js[1][0], js[2][0]]
+        self._qd = qd = [js[0][1], js[1][1], js[2][1]]
+        plate = [js[3][0], js[4][0], js[5][0]]
+        fault = self._check(q, qd, plate)
+        t = step_time(self._k, self.period_ns)
+        if fault and not self._fault:
+            self._fault = f"t={t:.3f} s: {fault}"
+        q_true = np.array(q)
+        q_meas = q_true if self._diverged else self.encoder.measure(q_true)
+        return MeasuredState(t=t, q=q_meas, q_true=q_true, qd_true=np.array(qd),
+                             tau_applied=np.array(tau_out), plate=np.array(plate),
+                             fault=fault, k=self._k, tau_friction=np.array(tau_fric),
+                             current=np.array(current))
+
+    def _check(self, q: list[float], qd: list[float], plate: list[float]) -> str:
+        """Empty string, or a one-line description of the first violated limit."""
+        if not all(map(math.isfinite, q + qd + plate)):
+            self._diverged = True
+            return "non-finite physics state"
+        for i in range(3):
+            if q[i] < self.q_lower:
+                return (f"joint {i + 1} angle {q[i]:.4f} rad below its lower limit "
+                        f"{self.q_lower} rad")
+            if q[i] > self.q_upper:
+                return (f"joint {i + 1} angle {q[i]:.4f} rad above its upper limit "
+                        f"{self.q_upper} rad")
+            if abs(qd[i]) > self.max_velocity:
+                return (f"joint {i + 1} speed {qd[i]:.2f} rad/s beyond the limit "
+                        f"{self.max_velocity} rad/s")
+        err = self._closure_errors(q, plate)
+        worst = max(range(3), key=lambda i: abs(err[i]))
+        if abs(err[worst]) > self.closure_tolerance:
+            return (f"loop {worst + 1} closure error {err[worst] * 1e3:.3f} mm beyond "
+                    f"{self.closure_tolerance * 1e3:.3f} mm (constraint solver failing)")
+        return ""
+
+    def _closure_errors(self, q: list[float], plate: list[float]) -> list[float]:
+        """``|P_i - E_i| - L_b`` (m) from joint angles and plate position (pure floats)."""
+        g = self.geometry
+        la, rp, lb = g.upper_arm, g.plate_radius, g.forearm
+        px, py, pz = plate[0], plate[1], plate[2] + g.task_frame_z
+        out = []
+        for i in range(3):
+            (sx, sy), (ux, uy) = self._shoulder_xy[i], self._radial[i]
+            cq = math.cos(q[i])
+            dx = px + rp * ux - (sx + la * cq * ux)
+            dy = py + rp * uy - (sy + la * cq * uy)
+            dz = pz + la * math.sin(q[i])
+            out.append(math.sqrt(dx * dx + dy * dy + dz * dz) - lb)
+        return out
+
+    # ---- queries -------------------------------------------------------------------
+
+    def _require(self) -> tuple[ModelHandles, MeasuredState]:
+        if self._handles is None or self._state is None:
+            raise PlantNotResetError("call reset(q0) first")
+        return self._handles, self._state
+
+    @property
+    def state(self) -> MeasuredState:
+        """The last state returned by :meth:`reset` or :meth:`step`."""
+        return self._require()[1]
+
+    @property
+    def fault(self) -> str:
+        """The first fault since the last reset (with its time), or an empty string."""
+        return self._fault
+
+    @property
+    def time(self) -> float:
+        """Plant time ``step_time(k)`` (s)."""
+        return step_time(self._k, self.period_ns)
+
+    def plate_position(self) -> FloatArray:
+        """True plate position (m), task frame."""
+        return self._require()[1].plate.copy()
+
+    def plate_tilt(self) -> float:
+        """Angle (rad) between the plate's normal and the base z axis, from PyBullet."""
+        h, _ = self._require()
+        orn = pb.getLinkState(h.body, h.plate, computeForwardKinematics=1,
+                              physicsClientId=self._client)[5]
+        rot = pb.getMatrixFromQuaternion(orn)
+        return math.acos(max(-1.0, min(1.0, rot[8])))
+
+    def closure_errors(self) -> FloatArray:
+        """Distance (m) between each forearm tip and its plate attachment, from PyBullet.
+
+        Independent of the kinematics module: it reads both link poses from PyBullet.
+        """
+        h, _ = self._require()
+        c, g = self._client, self.geometry
+        out = np.empty(3)
+        plate = pb.getLinkState(h.body, h.plate, computeForwardKinematics=1,
+                                physicsClientId=c)
+        for i in range(3):
+            rod = pb.getLinkState(h.body, h.forearms[i], computeForwardKinematics=1,
+                                  physicsClientId=c)
+            rot = np.array(pb.getMatrixFromQuaternion(rod[5])).reshape(3, 3)
+            tip = np.array(rod[4]) + rot @ np.array([0.0, 0.0, -g.forearm])
+            attach = np.array(plate[4]) + g.plate_radius * g.radial[i]
+            out[i] = np.linalg.norm(tip - attach)
+        return out
+
+    def joint_inertia(self, q: ArrayLike | None = None) -> FloatArray:
+        """Joint-space inertia ``M(q)`` (kg m^2) of this plant's mass model (with payload)."""
+        q = self._require()[1].q_true if q is None else np.asarray(q, dtype=float)
+        payload = self.disturbances.payload_mass if self._payload_on else 0.0
+        return joint_space_inertia(self.geometry, self.masses, q, payload)
+
+
+# --------------------------------------------------------------------------------------
+# Step-cost benchmark
+# --------------------------------------------------------------------------------------
+
+def benchmark(steps: int = 5000, repeats: int = 3) -> dict[str, float]:
+    """Wall time of ``plant.step`` (microseconds) under a gravity-holding PD law."""
+    plant = DeltaPlant()
+    q0 = np.full(3, 1.2)
+    best = math.inf
+    for _ in range(repeats):
+        state = plant.reset(q0)
+        started = time.perf_counter()
+        for k in range(steps):
+            q_ref = q0 + 0.1 * math.sin(2.0 * math.pi * k / 1000.0)
+            tau = 3.0 * (q_ref - state.q) - 0.05 * state.qd_true + 0.3
+            state = plant.step(tau)
+        best = min(best, (time.perf_counter() - started) / steps)
+    plant.close()
+    return {"step_us": best * 1e6, "real_time_factor": plant.period / best}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m delta_sim.plant``: print the cost of one plant step."""
+    parser = argparse.ArgumentParser(description="Cost of one DeltaPlant.step")
+    parser.add_argument("--steps", type=int, default=5000)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args(argv)
+    result = benchmark(args.steps, args.repeats)
+    print(f"DeltaPlant.step: {result['step_us']:.1f} us per step (best of {args.repeats} x "
+          f"{args.steps}), {result['real_time_factor']:.1f}x real time for the plant alone")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
