@@ -34,10 +34,12 @@ from delta_sim.model import (
     ModelHandles,
     UrdfFile,
     closed_pose,
+    gravity_torque,
+    inertia_report,
     joint_space_inertia,
     load_model,
 )
-from delta_traj.kinematics import DeltaGeometry, KinematicsError
+from delta_traj.kinematics import DeltaGeometry, KinematicsError, forward
 
 FloatArray = NDArray[np.float64]
 
@@ -63,6 +65,10 @@ class DisturbanceConfigError(PlantError, ValueError):
 
 class PlantNotResetError(PlantError):
     """``step`` (or a query) was called before ``reset``."""
+
+
+class FrictionStiffnessError(PlantError, ValueError):
+    """The Coulomb friction smoothing is too sharp for the explicit 1 ms step."""
 
 
 class PlantDivergedError(PlantError):
@@ -296,6 +302,7 @@ class DeltaPlant:
             raise InvalidPoseError(f"q0 {q0}: {exc}") from None
         if self._client < 0:
             raise PlantError("the plant is closed")
+        self._check_friction_stiffness(q0)
         h = self._handles = self._build_world()
         c, body = self._client, h.body
         values = np.concatenate([pose.q, pose.elbow_a, pose.elbow_b, pose.plate])
@@ -310,6 +317,21 @@ class DeltaPlant:
         zeros = [0.0, 0.0, 0.0]
         self._state = self._read_state(zeros, zeros, zeros)
         return self._state
+
+    def _check_friction_stiffness(self, q0: FloatArray) -> None:
+        """Refuse a Coulomb smoothing so sharp that explicit stepping would chatter.
+
+        Friction is applied from the velocity at the start of each step; near rest its
+        slope is ``F_c / v_s``, and semi-implicit Euler stays stable while
+        ``h F_c / (v_s lambda_min(M)) < 2``.
+        """
+        p = self.actuator.params
+        lam = float(np.linalg.eigvalsh(joint_space_inertia(self.geometry, self.masses, q0))[0])
+        ratio = self.period * (p.coulomb / p.smoothing_velocity + p.viscous) / lam
+        if ratio >= 1.9:
+            raise FrictionStiffnessError(
+                f"friction.smoothing_velocity {p.smoothing_velocity} rad/s is too sharp for "
+                f"a {self.period * 1e3:g} ms step (h*slope/M = {ratio:.2f}, must be < 1.9)")
 
     # ---- stepping ------------------------------------------------------------------
 
@@ -478,11 +500,80 @@ class DeltaPlant:
 
 
 # --------------------------------------------------------------------------------------
-# Step-cost benchmark
+# Fidelity and cost reports (python -m delta_sim.plant)
 # --------------------------------------------------------------------------------------
 
+@dataclass
+class FidelityRun:
+    """Closure fidelity of the plant along a joint path (see :func:`track_path`)."""
+
+    error_mm: FloatArray      # |plate(PyBullet) - forward(q(PyBullet))| per step, mm
+    tilt_deg: float           # largest plate tilt, sampled every ``sample_every`` steps
+    closure_max: float        # m, largest forearm-tip-to-plate gap from PyBullet link poses
+    tracking_max: float       # rad, largest |q_true - q_d|
+    faults: list[str]
+    step_us: float            # wall time per step of plant + harness
+
+    @property
+    def rms_mm(self) -> float:
+        return float(np.sqrt(np.mean(self.error_mm**2)))
+
+    @property
+    def max_mm(self) -> float:
+        return float(np.max(self.error_mm))
+
+
+def track_path(robot_cfg: dict[str, Any], q_d: FloatArray, qd_d: FloatArray,
+               qdd_d: FloatArray, sample_every: int = 100) -> FidelityRun:
+    """Drive the plant along ``q_d`` (one row per step) and measure loop-closure fidelity.
+
+    The harness is a PD law on the encoder angles plus the model's feed-forward
+    ``M(q_d) qdd_d + g(q_d)`` (``delta_sim.model``): a test driver for the plant, not one
+    of the paper's controllers. The plant's plate is compared with ``forward(q)`` of the
+    kinematics at PyBullet's own joint angles.
+    """
+    geometry = DeltaGeometry.from_config(robot_cfg)
+    masses = MassModel.from_config(robot_cfg)
+    n = len(q_d)
+    feed = (np.einsum("nij,nj->ni", joint_space_inertia(geometry, masses, q_d), qdd_d)
+            + gravity_torque(geometry, masses, q_d, float(robot_cfg.get("gravity", 9.81))))
+    q, plate = np.empty((n, 3)), np.empty((n, 3))
+    faults: list[str] = []
+    tilts, closures = [], []
+    with DeltaPlant(robot_cfg) as plant:
+        state = plant.reset(q_d[0])
+        started = time.perf_counter()
+        for k in range(n):
+            q[k], plate[k] = state.q_true, state.plate
+            if k % sample_every == 0:
+                tilts.append(plant.plate_tilt())
+                closures.append(float(np.max(plant.closure_errors())))
+            tau = feed[k] + 60.0 * (q_d[k] - state.q) + 1.0 * (qd_d[k] - state.qd_true)
+            state = plant.step(tau)
+            if state.fault:
+                faults.append(state.fault)
+        wall = time.perf_counter() - started
+    err = np.linalg.norm(forward(geometry, q) - plate, axis=1) * 1e3
+    return FidelityRun(err, math.degrees(max(tilts)), max(closures),
+                       float(np.max(np.abs(q - q_d))), faults, wall / n * 1e6)
+
+
+def scenario_reference(robot_cfg: dict[str, Any], scenario: str,
+                       extra_s: float = 0.1) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """``(q_d, qd_d, qdd_d)`` of a scenario of ``scenarios.yaml``, one row per step."""
+    from delta_common.config import load_scenarios
+    from delta_traj.trajectory import JointReference, PickAndPlaceTrajectory
+
+    geometry = DeltaGeometry.from_config(robot_cfg)
+    trajectory = PickAndPlaceTrajectory.from_config(load_scenarios(), scenario)
+    period_ns = round(float(robot_cfg["sampling_period"]) * _NS_PER_S)
+    n = round((trajectory.duration + extra_s) * _NS_PER_S / period_ns) + 1
+    t = np.array([step_time(k, period_ns) for k in range(n)])
+    return JointReference(geometry, trajectory).sample(t)
+
+
 def benchmark(steps: int = 5000, repeats: int = 3) -> dict[str, float]:
-    """Wall time of ``plant.step`` (microseconds) under a gravity-holding PD law."""
+    """Wall time of ``plant.step`` (microseconds) under a light PD law."""
     plant = DeltaPlant()
     q0 = np.full(3, 1.2)
     best = math.inf
@@ -491,7 +582,7 @@ def benchmark(steps: int = 5000, repeats: int = 3) -> dict[str, float]:
         started = time.perf_counter()
         for k in range(steps):
             q_ref = q0 + 0.1 * math.sin(2.0 * math.pi * k / 1000.0)
-            tau = 3.0 * (q_ref - state.q) - 0.05 * state.qd_true + 0.3
+            tau = 3.0 * (q_ref - state.q) - 0.05 * state.qd_true - 0.4
             state = plant.step(tau)
         best = min(best, (time.perf_counter() - started) / steps)
     plant.close()
@@ -499,14 +590,42 @@ def benchmark(steps: int = 5000, repeats: int = 3) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m delta_sim.plant``: print the cost of one plant step."""
-    parser = argparse.ArgumentParser(description="Cost of one DeltaPlant.step")
+    """``python -m delta_sim.plant [--report]``: step cost; with --report also fidelity
+    along scenarios 1 and 2 and the joint-side inertia against Table 2's M_bar."""
+    parser = argparse.ArgumentParser(description="DeltaPlant step cost, fidelity, inertia")
     parser.add_argument("--steps", type=int, default=5000)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--report", action="store_true",
+                        help="also fidelity along scenarios 1, 2 and the inertia report")
+    parser.add_argument("--m-bar", type=float, default=0.001, help="[paper Table 2]")
     args = parser.parse_args(argv)
     result = benchmark(args.steps, args.repeats)
     print(f"DeltaPlant.step: {result['step_us']:.1f} us per step (best of {args.repeats} x "
           f"{args.steps}), {result['real_time_factor']:.1f}x real time for the plant alone")
+    if not args.report:
+        return 0
+    robot = load_robot()
+    geometry = DeltaGeometry.from_config(robot)
+    masses = MassModel.from_config(robot)
+    samples = []
+    for scenario in ("scenario1", "scenario2"):
+        q_d, qd_d, qdd_d = scenario_reference(robot, scenario)
+        samples.append(q_d)
+        run = track_path(robot, q_d, qd_d, qdd_d)
+        print(f"{scenario}: plate vs forward(q): RMS {run.rms_mm:.4f} mm, max "
+              f"{run.max_mm:.4f} mm; tilt max {run.tilt_deg:.2e} deg; closure gap max "
+              f"{run.closure_max * 1e3:.4f} mm; tracking max {run.tracking_max:.4f} rad; "
+              f"faults {len(run.faults)}; {run.step_us:.0f} us/step with the harness")
+        peak = (np.einsum("nij,nj->ni", joint_space_inertia(geometry, masses, q_d), qdd_d)
+                + gravity_torque(geometry, masses, q_d, float(robot["gravity"])))
+        envelope = ActuatorModel.from_config(robot).torque_envelope(np.zeros(3))[1][0]
+        print(f"  peak rigid-body torque |M qdd + g| per joint: "
+              f"{np.array2string(np.abs(peak).max(axis=0), precision=3)} N m "
+              f"(actuator limit {envelope:.4f} N m at rest)")
+    report = inertia_report(geometry, masses, np.concatenate(samples), args.m_bar)
+    print("joint-side inertia over both paths:")
+    for line in report.lines():
+        print("  " + line)
     return 0
 
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -16,15 +15,18 @@ from delta_sim.model import (
     build_urdf,
     gravity_torque,
     inertia_report,
-    joint_space_inertia,
 )
 from delta_sim.plant import (
     DeltaPlant,
     DisturbanceConfigError,
     Disturbances,
+    FidelityRun,
+    FrictionStiffnessError,
     InvalidPoseError,
     InvalidTorqueError,
     PlantNotResetError,
+    scenario_reference,
+    track_path,
 )
 from delta_traj.kinematics import DeltaGeometry, forward, inverse
 from delta_traj.trajectory import JointReference, PickAndPlaceTrajectory
@@ -93,55 +95,21 @@ def test_bad_torque_raises_a_clear_error(plant: DeltaPlant, tau: object) -> None
 
 # ---- fidelity along the paper's paths ---------------------------------------------------
 
-@dataclass
-class PathRun:
-    error_mm: np.ndarray      # |plate(PyBullet) - forward(q(PyBullet))| per step, mm
-    tilt_deg: float
-    closure_max: float        # m, forearm tip to plate attachment, from link poses
-    tracking_max: float       # rad, |q - q_d|
-    faults: list[str]
-
-
-def _run_path(scenario: str) -> PathRun:
-    """Follow the scenario's joint path with a PD + model feed-forward test harness."""
-    trajectory = PickAndPlaceTrajectory.from_config(load_scenarios(), scenario)
-    n = round(trajectory.duration / ROBOT["sampling_period"]) + 100
-    t = np.array([step_time(k) for k in range(n)])
-    q_d, qd_d, qdd_d = JointReference(GEO, trajectory).sample(t)
-    feed = (np.einsum("nij,nj->ni", joint_space_inertia(GEO, MASSES, q_d), qdd_d)
-            + gravity_torque(GEO, MASSES, q_d, ROBOT["gravity"]))
-    q, plate, faults, tilts, closures = np.empty((n, 3)), np.empty((n, 3)), [], [], []
-    with DeltaPlant(ROBOT) as p:
-        state = p.reset(q_d[0])
-        for k in range(n):
-            q[k], plate[k] = state.q_true, state.plate
-            if k % 100 == 0:
-                tilts.append(p.plate_tilt())
-                closures.append(np.max(p.closure_errors()))
-            tau = feed[k] + 60.0 * (q_d[k] - state.q) + 1.0 * (qd_d[k] - state.qd_true)
-            state = p.step(tau)
-            if state.fault:
-                faults.append(state.fault)
-    err = np.linalg.norm(forward(GEO, q) - plate, axis=1) * 1e3
-    return PathRun(err, math.degrees(max(tilts)), max(closures),
-                   float(np.max(np.abs(q - q_d))), faults)
-
-
 @pytest.fixture(scope="module", params=["scenario1", "scenario2"])
-def path_run(request: pytest.FixtureRequest) -> PathRun:
-    return _run_path(request.param)
+def path_run(request: pytest.FixtureRequest) -> FidelityRun:
+    return track_path(ROBOT, *scenario_reference(ROBOT, request.param))
 
 
-def test_plate_matches_forward_kinematics_along_the_path(path_run: PathRun) -> None:
+def test_plate_matches_forward_kinematics_along_the_path(path_run: FidelityRun) -> None:
     assert path_run.faults == []
     assert path_run.tracking_max < 0.05      # the harness really follows the path
-    rms = math.sqrt(np.mean(path_run.error_mm**2))
-    assert rms < 0.5, rms
-    assert np.max(path_run.error_mm) < 1.0
+    assert path_run.rms_mm < 0.5, path_run.rms_mm
+    assert path_run.max_mm < 1.0, path_run.max_mm
+    assert len(path_run.error_mm) > 2000      # the whole scenario, not a few steps
     assert path_run.closure_max < 1e-4
 
 
-def test_plate_does_not_tilt_along_the_path(path_run: PathRun) -> None:
+def test_plate_does_not_tilt_along_the_path(path_run: FidelityRun) -> None:
     assert path_run.tilt_deg < 0.5
 
 
@@ -207,6 +175,13 @@ def test_leaving_the_joint_range_is_reported(plant: DeltaPlant) -> None:
             break
     assert "upper limit" in fault
     assert "upper limit" in plant.fault and plant.fault.startswith("t=")
+
+
+def test_too_sharp_friction_smoothing_is_refused() -> None:
+    cfg = copy.deepcopy(ROBOT)
+    cfg["friction"]["smoothing_velocity"] = 0.001
+    with DeltaPlant(cfg) as p, pytest.raises(FrictionStiffnessError, match="smoothing"):
+        p.reset(Q_A)
 
 
 def test_excessive_speed_is_reported() -> None:
