@@ -18,6 +18,7 @@ import argparse
 import contextlib
 import copy
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -221,6 +222,9 @@ class DeltaPlant:
         sim = self.cfg.get("simulation", {})
         self.closure_tolerance = float(sim.get("closure_fault_tolerance", 0.002))
         self._gui = gui
+        if gui and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            # PyBullet's GUI client calls exit() when it finds no X server: refuse first.
+            raise PlantError("gui=True needs a display (DISPLAY is not set); use gui=False")
         self._client = pb.connect(pb.GUI if gui else pb.DIRECT)
         if self._client < 0:
             raise PlantError("cannot connect to a PyBullet physics server")

@@ -24,6 +24,7 @@ from delta_sim.plant import (
     FrictionStiffnessError,
     InvalidPoseError,
     InvalidTorqueError,
+    PlantError,
     PlantNotResetError,
     scenario_reference,
     track_path,
@@ -72,6 +73,13 @@ def test_model_is_generated_from_the_config() -> None:
         other.reset(q0)
         assert np.max(other.closure_errors()) < 1e-7
         np.testing.assert_allclose(other.plate_position(), forward(geo, q0), atol=1e-12)
+
+
+def test_gui_without_a_display_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    with pytest.raises(PlantError, match="display"):
+        DeltaPlant(ROBOT, gui=True)
 
 
 def test_bad_reset_pose_is_rejected(plant: DeltaPlant) -> None:
