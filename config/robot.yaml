@@ -25,7 +25,7 @@ motor:                        # small brushed DC motor (Maxon RE 25 class) [assu
   rotor_inertia: 1.08e-6      # kg*m^2 [assumption]
   supply_voltage: 24.0        # V, drive bus voltage [assumption]
   rated_torque: 0.0288        # N*m continuous, motor side [assumption]
-  peak_current: 4.0           # A, drive current limit [assumption]
+  peak_current: 8.0           # A, drive peak current limit (about 1.9 N*m at the joint) [assumption]
 
 gear:
   ratio: 12.0                 # joint turns 1 per 12 motor turns [paper section 4]

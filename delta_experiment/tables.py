@@ -46,14 +46,14 @@ def format_tables(results: Mapping[str, Mapping[str, Any]], baseline: str = "tdc
         out.append("|---|---|" + "---|" * len(head))
         for metric in ("rmse", "mae"):
             for j in range(3):
-                cells = [f"{float(np.asarray(getattr(by_law[law], metric))[j]):.4f}"
+                cells = [f"{float(np.asarray(getattr(by_law[law], metric))[j]):.4g}"
                          for law in laws]
-                cells += [f"{PAPER[scenario][law][metric][j]:.4f}" for law in paper_laws]
+                cells += [f"{PAPER[scenario][law][metric][j]:.4g}" for law in paper_laws]
                 out.append(f"| {metric.upper()} (rad) | {j + 1} | " + " | ".join(cells) + " |")
         agg_rows = (("RMSE norm", "rmse_norm", 0), ("MAE max", "mae_max", 1))
         for title, attr, index in agg_rows:
-            cells = [f"{float(getattr(by_law[law], attr)):.4f}" for law in laws]
-            cells += [f"{paper_aggregates(scenario, law)[index]:.4f}" for law in paper_laws]
+            cells = [f"{float(getattr(by_law[law], attr)):.4g}" for law in laws]
+            cells += [f"{paper_aggregates(scenario, law)[index]:.4g}" for law in paper_laws]
             out.append(f"| {title} (rad) | all | " + " | ".join(cells) + " |")
         if baseline in by_law and candidate in by_law:
             b, c = by_law[baseline], by_law[candidate]
