@@ -18,13 +18,20 @@ Start-up (:meth:`DriveBridge.connect`, :meth:`DriveBridge.configure`):
    ======  =========  ===================================================
    PDO     COB-ID     content
    ======  =========  ===================================================
-   RPDO1   0x200+id   controlword 0x6040 (16), target torque 0x6071 (16)
+   RPDO1   0x200+id   controlword 0x6040 (16), target torque 0x6071 (16);
+                      transmission type ``rpdo_transmission_type`` (below)
    TPDO1   0x180+id   statusword 0x6041 (16), position actual 0x6064 (32),
                       mode display 0x6061 (8)
    TPDO2   0x280+id   velocity actual 0x606C (32), torque actual 0x6077 (16)
    ======  =========  ===================================================
 
    every other PDO disabled; then NMT OPERATIONAL.
+
+   ``rpdo_transmission_type`` 255 (default, asynchronous): the bridge sends RPDO1 as soon
+   as a command arrives and the drive applies it on arrival, so the command answering the
+   sample of SYNC k acts within cycle k (the least dead time; the simulator's lockstep has
+   none). 1 (synchronous): the drive applies it at the next SYNC, a full cycle of dead time
+   more, the classic CiA 402 CST timing; paper-gain TDC laws saturate with it (docs).
 
 Cycle (:meth:`DriveBridge.step`, every ``sync_period``; the realtime thread of
 :meth:`DriveBridge.start_realtime` calls it on the wall clock, tests call it directly):
@@ -180,6 +187,7 @@ class BridgeConfig:
     command_watchdog_ns: int = 5_000_000
     enable_timeout_ns: int = 2_000_000_000
     fault_reaction: FaultReaction = FaultReaction.QUICK_STOP
+    rpdo_transmission_type: int = 255  # 255/254 asynchronous, 1..240 synchronous
     sdo_timeout_s: float = 0.3
     verify_drive_settings: str = "error"  # error | warn | off
     heartbeat_ms: int = 0  # 0x1017 written when > 0
@@ -209,6 +217,14 @@ class BridgeConfig:
                 ) from None
         if not self.interface:
             raise ConfigError("interface must not be empty")
+        if not (1 <= int(self.rpdo_transmission_type) <= 240
+                or int(self.rpdo_transmission_type) in (254, 255)):
+            raise ConfigError("rpdo_transmission_type must be 1..240, 254 or 255, got "
+                              f"{self.rpdo_transmission_type}")
+
+    @property
+    def rpdo_asynchronous(self) -> bool:
+        return int(self.rpdo_transmission_type) >= 254
 
     @property
     def eds(self) -> Path:
@@ -361,6 +377,7 @@ class DriveBridge:
         self.links: list[_DriveLink] = []
         self.state = BridgeState.DISCONNECTED
         self._lock = threading.RLock()
+        self._tx_lock = threading.Lock()  # RPDO data + send, from the cycle and commands
         self._state_changed = threading.Condition(self._lock)
         self._feedback_ready = threading.Condition(self._lock)
         self._feedback_callbacks: list[Callable[[JointFeedback], None]] = []
@@ -523,7 +540,9 @@ class DriveBridge:
         try:
             node.rpdo.read()
             node.tpdo.read()
-            for maps, layout in ((node.rpdo, RPDO_LAYOUT), (node.tpdo, TPDO_LAYOUT)):
+            rpdo_type = self.config.rpdo_transmission_type
+            for maps, layout, trans in ((node.rpdo, RPDO_LAYOUT, rpdo_type),
+                                        (node.tpdo, TPDO_LAYOUT, SYNC_EVERY_CYCLE)):
                 wanted = {number: (base, entries) for number, base, entries in layout}
                 for number, pdo_map in maps.map.items():
                     pdo_map.clear()
@@ -532,7 +551,7 @@ class DriveBridge:
                         for index, bits in entries:
                             pdo_map.add_variable(index, 0, bits)
                         pdo_map.cob_id = base + node.id
-                        pdo_map.trans_type = SYNC_EVERY_CYCLE
+                        pdo_map.trans_type = int(trans)
                         pdo_map.enabled = True
                     else:
                         pdo_map.enabled = False
@@ -665,6 +684,10 @@ class DriveBridge:
             self.counters["commands_accepted"] += 1
             if clamped.any():
                 self.counters["commands_clamped"] += 1
+            outputs = [(link, State402.CW_OPERATION_ENABLED, int(permille[j]))
+                       for j, link in enumerate(self.links)]
+        if self.config.rpdo_asynchronous:
+            self._send_rpdos(outputs)  # applied by the drives on arrival
         return True
 
     def request_reset(self) -> bool:
@@ -802,17 +825,7 @@ class DriveBridge:
                   stamp_ns: int) -> None:
         network = self.network
         assert network is not None
-        failed = False
-        for link, cw, torque in outputs:
-            try:
-                link.node.controlword = cw  # BaseNode402: into RPDO1, sent below
-                link.node.rpdo_pointers[OD_TARGET_TORQUE].raw = torque
-                if link.rpdo_map is not None:
-                    link.rpdo_map.transmit()
-            except (can.CanError, OSError) as exc:
-                failed = True
-                self.counters["send_errors"] += 1
-                logger.warning("RPDO to node %d failed: %s", link.node_id, exc)
+        failed = not self._send_rpdos(outputs)
         with self._lock:
             self._cycle += 1
             self._cycle_stamp_ns = stamp_ns
@@ -837,6 +850,24 @@ class DriveBridge:
             if reason is not None:
                 for callback in self._trip_callbacks:
                     callback(reason)
+
+    def _send_rpdos(self, outputs: list[tuple[_DriveLink, int, int]]) -> bool:
+        """Controlword + target torque into each RPDO1 and send it; False on a CAN error."""
+        ok = True
+        with self._tx_lock:
+            for link, cw, torque in outputs:
+                try:
+                    # BaseNode402's rpdo_pointers (its controlword setter would also send
+                    # a non-periodic RPDO by itself: one frame per cycle is enough).
+                    link.node.rpdo_pointers[OD_CONTROLWORD].raw = cw
+                    link.node.rpdo_pointers[OD_TARGET_TORQUE].raw = torque
+                    if link.rpdo_map is not None:
+                        link.rpdo_map.transmit()
+                except (can.CanError, OSError) as exc:
+                    ok = False
+                    self.counters["send_errors"] += 1
+                    logger.warning("RPDO to node %d failed: %s", link.node_id, exc)
+        return ok
 
     # ------------------------------------------------------------------ waiting
     def _set_state(self, state: BridgeState) -> None:
@@ -1007,6 +1038,7 @@ def config_from_mapping(params: dict[str, Any]) -> BridgeConfig:
         command_watchdog_ns=ns("command_watchdog", 0.005),
         enable_timeout_ns=ns("enable_timeout", 2.0),
         fault_reaction=FaultReaction(str(params.get("fault_reaction", "quick_stop"))),
+        rpdo_transmission_type=int(params.get("rpdo_transmission_type", 255)),
         sdo_timeout_s=float(params.get("sdo_timeout", 0.3)),
         verify_drive_settings=str(params.get("verify_drive_settings", "error")),
         heartbeat_ms=int(params.get("heartbeat_ms", 0)),

@@ -47,7 +47,8 @@ class CanLoop:
         self.feedback_timeout_s = float(feedback_timeout_s)
         node_ids = self.config.node_ids
         self.drives = VirtualDriveSet(self.robot, node_ids=node_ids, plant=plant, q0=q0,
-                                      period_s=self.config.sync_period_ns / 1e9)
+                                      period_s=self.config.sync_period_ns / 1e9,
+                                      ideal_latency=True)
         self.bridge = DriveBridge(self.config, self.units)
         self.k = 0
         try:

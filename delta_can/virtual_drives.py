@@ -8,10 +8,17 @@ producer reports faults. What a real drive's firmware does on top, this module d
 * reads its own PDO communication and mapping objects (0x1400.., 0x1600.., 0x1800..,
   0x1A00..) as the bridge has written them through SDO, and packs / unpacks its PDOs with
   that mapping;
-* on each SYNC (COB-ID 0x80), when NMT OPERATIONAL: applies the synchronous RPDO data
-  received since the last SYNC (controlword -> :class:`Cia402StateMachine`, target torque),
-  transmits its synchronous TPDOs with the state *at* this SYNC, then steps the physics by
-  one communication cycle (0x1006, 1 ms by default) with the torque latched at this SYNC;
+* on each SYNC (COB-ID 0x80): steps the physics over the cycle that just ended (one
+  communication cycle 0x1006, 1 ms by default) under the torque each drive applied during
+  it, then, when NMT OPERATIONAL, applies the synchronous RPDO data received since the last
+  SYNC (controlword -> :class:`Cia402StateMachine`, target torque) and transmits its
+  synchronous TPDOs with the state *at* this SYNC;
+* applies asynchronous RPDOs (transmission type 254/255) on arrival. The torque of a cycle
+  is then the time-weighted mean of the values applied during it (arrival times measured on
+  the wall clock), or, with ``ideal_latency`` (stepped tests), the last value received: a
+  command answering the sample of SYNC k acts over [t_k, t_k+1], the lockstep simulator's
+  zero-delay semantics. Synchronous RPDOs (1..240) act from the next SYNC: one cycle of
+  dead time more;
 * reports position actual 0x6064 (motor counts), velocity actual 0x606C (counts/s),
   torque actual 0x6077 (per mille), statusword 0x6041, mode display 0x6061, also by SDO.
 
@@ -134,7 +141,8 @@ class VirtualDrive:
     """One simulated drive: a LocalNode, its CiA 402 state machine and its PDO handling."""
 
     def __init__(self, node_id: int, eds_path: str | Path, units: DriveUnits,
-                 period_s: float = DEFAULT_PERIOD_S) -> None:
+                 period_s: float = DEFAULT_PERIOD_S, *, ideal_latency: bool = False,
+                 lock: threading.RLock | None = None) -> None:
         if not 1 <= int(node_id) <= 127:
             raise VirtualDriveError(f"CANopen node ID must be 1..127, got {node_id}")
         self.node_id = int(node_id)
@@ -143,7 +151,11 @@ class VirtualDrive:
         self.machine = Cia402StateMachine()
         self.mode = 0
         self.target_torque = 0  # per mille, last received
-        self.applied_torque = 0  # per mille, applied since the last SYNC
+        self.applied_torque = 0  # per mille, applied now
+        self.ideal_latency = bool(ideal_latency)
+        self.lock = lock or threading.RLock()
+        self._interval_start = time.perf_counter()
+        self._segments: list[tuple[float, int]] = [(0.0, 0)]  # (s since SYNC, per mille)
         self.max_torque = int(self.node.object_dictionary[OD_MAX_TORQUE].default)
         self.muted = False
         self.pdo_dirty = True
@@ -202,7 +214,9 @@ class VirtualDrive:
             self.cycle_period_s = period_us / 1e6 if period_us > 0 else self.default_period_s
             return
         if index in (OD_CONTROLWORD, OD_MODE, OD_TARGET_TORQUE, OD_MAX_TORQUE):
-            self._apply(index, od.decode_raw(data))
+            with self.lock:
+                self._apply(index, od.decode_raw(data))
+                self._update_applied()
 
     def _apply(self, index: int, value: int) -> None:
         if index == OD_CONTROLWORD:
@@ -248,11 +262,45 @@ class VirtualDrive:
         if self.node.nmt.state != "OPERATIONAL":
             return
         values = {var.index: int(var.raw) for var in pdo_map if var.length}
-        if self.rpdo_sync.get(pdo_map.cob_id, True):
-            self.pending.update(values)
+        with self.lock:
+            if self.rpdo_sync.get(pdo_map.cob_id, True):
+                self.pending.update(values)  # synchronous: applied at the next SYNC
+            else:
+                for index in (OD_MODE, OD_CONTROLWORD, OD_TARGET_TORQUE):
+                    if index in values:
+                        self._apply(index, values[index])
+                self._update_applied()  # asynchronous (254/255): applied on arrival
+
+    def _update_applied(self) -> None:
+        """The torque the current loop applies now: the clamped target, in OE and mode 10."""
+        if self.machine.torque_enabled and self.mode == MODE_CYCLIC_SYNCHRONOUS_TORQUE:
+            limit = min(self.max_torque, INT16_MAX)
+            applied = max(-limit, min(limit, self.target_torque))
         else:
-            for index, value in values.items():
-                self._apply(index, value)
+            applied = 0
+        if applied != self.applied_torque:
+            self.applied_torque = applied
+            since = 0.0 if self.ideal_latency else time.perf_counter() - self._interval_start
+            self._segments.append((since, applied))
+
+    def interval_torque(self, elapsed_s: float) -> float:
+        """Mean applied torque (per mille) since the last SYNC, ``elapsed_s`` long.
+
+        With ``ideal_latency`` (stepped tests) a command that arrived during the interval
+        counts for all of it: the zero-delay semantics of the lockstep simulator.
+        """
+        if self.ideal_latency or elapsed_s <= 0.0 or len(self._segments) == 1:
+            return float(self.applied_torque)
+        total = 0.0
+        for (t0, value), (t1, _) in zip(self._segments, [*self._segments[1:], (elapsed_s, 0)],
+                                        strict=True):
+            lo, hi = min(max(t0, 0.0), elapsed_s), min(max(t1, 0.0), elapsed_s)
+            total += value * (hi - lo)
+        return total / elapsed_s
+
+    def start_interval(self, now: float) -> None:
+        self._interval_start = now
+        self._segments = [(0.0, self.applied_torque)]
 
     def on_sync(self) -> None:
         """Latch the synchronous RPDO data received since the last SYNC."""
@@ -262,11 +310,7 @@ class VirtualDrive:
         for index in (OD_MODE, OD_CONTROLWORD, OD_TARGET_TORQUE):
             if index in pending:
                 self._apply(index, pending[index])
-        if self.machine.torque_enabled and self.mode == MODE_CYCLIC_SYNCHRONOUS_TORQUE:
-            limit = min(self.max_torque, INT16_MAX)
-            self.applied_torque = max(-limit, min(limit, self.target_torque))
-        else:
-            self.applied_torque = 0
+        self._update_applied()
 
     def transmit_tpdos(self) -> int:
         """Send the synchronous TPDOs due at this SYNC; return how many were sent."""
@@ -296,7 +340,7 @@ class VirtualDrive:
 
     def fault(self, code: int, send_emcy: bool) -> None:
         self.machine.raise_fault(code)
-        self.applied_torque = 0
+        self._update_applied()
         self.node.data_store.setdefault(OD_ERROR_REGISTER, {})[0] = bytes([0x01])
         if send_emcy:
             self.node.emcy.send(code, 0x01)
@@ -321,6 +365,7 @@ class VirtualDriveSet:
         q0: ArrayLike | None = None,
         units: DriveUnits | None = None,
         period_s: float = DEFAULT_PERIOD_S,
+        ideal_latency: bool = False,
     ) -> None:
         self.robot = robot if robot is not None else load_robot()
         node_ids = [int(n) for n in node_ids]
@@ -332,7 +377,12 @@ class VirtualDriveSet:
             raise VirtualDriveError(f"EDS file not found: {self.eds_path}")
         if not (math.isfinite(period_s) and period_s > 0):
             raise VirtualDriveError(f"period_s must be > 0, got {period_s}")
-        self.drives = [VirtualDrive(n, self.eds_path, self.units, period_s) for n in node_ids]
+        self._lock = threading.RLock()
+        self.drives = [
+            VirtualDrive(n, self.eds_path, self.units, period_s, ideal_latency=ideal_latency,
+                         lock=self._lock)
+            for n in node_ids
+        ]
         for drive in self.drives:
             self._set_identity_objects(drive)
         self.plant = plant if plant is not None else IndependentJointPlant.from_robot_config(
@@ -342,7 +392,7 @@ class VirtualDriveSet:
         self.q0 = np.asarray(q0 if q0 is not None else default_q0(self.robot), dtype=float)
         self._share(self.plant.reset(self.q0))
         self.network: canopen.Network | None = None
-        self._lock = threading.Lock()
+        self._last_sync: float | None = None
         self.sync_count = 0
         self.sync_times: list[float] = []  # perf_counter of each SYNC handled (last 60 s)
         self._max_sync_times = 60_000
@@ -436,32 +486,41 @@ class VirtualDriveSet:
         return self.drives[0].cycle_period_s
 
     def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        """One SYNC: physics over the elapsed cycle, latch sync RPDOs, send TPDOs."""
+        now = time.perf_counter()
         with self._lock:
             self.sync_count += 1
-            self.sync_times.append(time.perf_counter())
+            self.sync_times.append(now)
             if len(self.sync_times) > self._max_sync_times:
                 del self.sync_times[: self._max_sync_times // 2]
-            torque_permille = np.zeros(3)
-            for j, drive in enumerate(self.drives):
-                if drive.node.nmt.state != "OPERATIONAL":
+            if self._last_sync is not None:
+                self._advance_plant(now - self._last_sync)
+            self._last_sync = now
+            operational = [d.node.nmt.state == "OPERATIONAL" for d in self.drives]
+            for drive, is_op in zip(self.drives, operational, strict=True):
+                if is_op:
+                    drive.on_sync()
+                else:
                     drive.applied_torque = 0
-                    continue
-                drive.on_sync()
-                torque_permille[j] = drive.applied_torque
-            if getattr(self.plant, "takes_command_torque", False):
-                tau_joint = self.units.motor_to_plant_command(torque_permille)
-            else:
-                tau_joint = self.units.permille_to_output_torque(torque_permille)
-            for drive in self.drives:
-                if drive.node.nmt.state == "OPERATIONAL":
+                drive.start_interval(now)
+            for drive, is_op in zip(self.drives, operational, strict=True):
+                if is_op:
                     drive.transmit_tpdos()
-            sample = self.plant.step(tau_joint, self._period())
-            self._share(sample)
-            fast = np.abs(sample.qd) > self.max_velocity
-            for j in np.flatnonzero(fast):
-                drive = self.drives[int(j)]
-                if drive.machine.state != FAULT:
-                    drive.fault(EMCY_SPEED, send_emcy=True)
+
+    def _advance_plant(self, elapsed_s: float) -> None:
+        """Step the plant by one cycle under the torque each drive applied during it."""
+        torque_permille = np.array([d.interval_torque(elapsed_s) for d in self.drives])
+        if getattr(self.plant, "takes_command_torque", False):
+            tau_joint = self.units.motor_to_plant_command(torque_permille)
+        else:
+            tau_joint = self.units.permille_to_output_torque(torque_permille)
+        sample = self.plant.step(tau_joint, self._period())
+        self._share(sample)
+        fast = np.abs(sample.qd) > self.max_velocity
+        for j in np.flatnonzero(fast):
+            drive = self.drives[int(j)]
+            if drive.machine.state != FAULT:
+                drive.fault(EMCY_SPEED, send_emcy=True)
 
     # ------------------------------------------------------------ test hooks
     def inject_fault(self, node_id: int, code: int = EMCY_OVERCURRENT,

@@ -55,8 +55,10 @@ def running(loop: CanLoop) -> CanLoop:
     return loop
 
 
-def test_pdo_mapping_as_configured_read_back_by_sdo(loop: CanLoop) -> None:
+@pytest.mark.parametrize("rpdo_type", [255, 1])
+def test_pdo_mapping_as_configured_read_back_by_sdo(rpdo_type: int) -> None:
     """An independent CANopen master reads the drives' PDO objects back over SDO."""
+    loop = CanLoop(ROBOT, rpdo_transmission_type=rpdo_type)
     bus = can.Bus(interface="virtual", channel=loop.channel)
     network = canopen.Network(bus)
     network.NOTIFIER_CYCLE = 0.05
@@ -68,7 +70,7 @@ def test_pdo_mapping_as_configured_read_back_by_sdo(loop: CanLoop) -> None:
             node.rpdo.read()
             rpdo1 = node.rpdo[1]
             assert rpdo1.enabled and rpdo1.cob_id == 0x200 + node_id
-            assert rpdo1.trans_type == 1
+            assert rpdo1.trans_type == rpdo_type
             assert [(v.index, v.length) for v in rpdo1] == [(OD_CONTROLWORD, 16),
                                                            (OD_TARGET_TORQUE, 16)]
             tpdo1, tpdo2 = node.tpdo[1], node.tpdo[2]
@@ -85,9 +87,11 @@ def test_pdo_mapping_as_configured_read_back_by_sdo(loop: CanLoop) -> None:
             assert node.sdo[0x6061].raw == 10  # cyclic synchronous torque
             assert node.sdo[0x6072].raw == loop.units.max_torque_permille
             assert node.sdo[0x1006].raw == 1000  # us
+        assert {d.node.nmt.state for d in loop.drives.drives} == {"OPERATIONAL"}
+        loop.run_until_running()
     finally:
         network.disconnect()
-    assert {d.node.nmt.state for d in loop.drives.drives} == {"OPERATIONAL"}
+        loop.close()
     # The EDS factory mapping was different: the bridge really wrote it.
     od = canopen.import_od(str(default_eds_path()), 1)
     assert od[0x1A00][0].default == 1 and od[0x1801][1].default & (1 << 31)
@@ -299,3 +303,25 @@ def test_sync_rate_in_realtime_mode(loop: CanLoop) -> None:
     expected = elapsed * 1000.0
     # Never faster than 1 kHz; the lower bound is loose for a busy 2-core machine.
     assert 0.3 * expected < count < 1.05 * expected + 5
+
+
+@pytest.mark.parametrize(("rpdo_type", "delay"), [(255, 0), (1, 1)])
+def test_command_acts_within_the_cycle_or_one_cycle_later(rpdo_type: int, delay: int) -> None:
+    """Asynchronous RPDO: the command answering SYNC k acts over cycle k; synchronous: k+1."""
+    with CanLoop(ROBOT, rpdo_transmission_type=rpdo_type) as chain:
+        chain.run_until_running()
+        chain.step(np.zeros(3))
+        before = chain.drives.joint_sample().qd.copy()
+        chain.step(np.zeros(3))
+        free = chain.drives.joint_sample().qd - before  # one cycle under gravity only
+        push = np.full(3, -1.0)
+        start = chain.drives.joint_sample().qd.copy()
+        chain.step(push)  # sent after the sample of this cycle's SYNC
+        first = chain.drives.joint_sample().qd - start
+        if delay == 0:
+            assert np.all(first < free - 1e-3)  # the push already acted
+        else:
+            np.testing.assert_allclose(first, free, atol=2e-4)  # not yet
+            start = chain.drives.joint_sample().qd.copy()
+            chain.step(push)
+            assert np.all(chain.drives.joint_sample().qd - start < free - 1e-3)
