@@ -1,0 +1,101 @@
+"""QoS profiles and topic names of the node graph (ARCHITECTURE.md, "Interfaces"). Uses rclpy.
+
+* data topics (``/joint_states``, ``/reference``, ``/effort_command``, ``/controller/state``,
+  ``/platform_pose``, ``/reference_pose``): reliable, keep last ``depth`` (10 by default,
+  the ``qos_depth`` parameter of every node), volatile. Reliable is what makes lockstep
+  lossless; keep-last bounds memory when a reader stalls.
+* ``/diagnostics`` and ``/clock``: the ROS 2 default profile (reliable, keep last 10).
+  rclpy's own ``/clock`` reader (``use_sim_time``) is best effort, keep last 1, which is
+  compatible with a reliable writer.
+
+Usage::
+
+    from delta_common import qos
+    pub = node.create_publisher(JointState, qos.JOINT_STATES, qos.data_qos(depth))
+"""
+
+from __future__ import annotations
+
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+)
+
+from delta_common.ros_params import ParamSpec
+
+DEFAULT_DATA_DEPTH = 10
+
+JOINT_STATES = "/joint_states"
+REFERENCE = "/reference"
+EFFORT_COMMAND = "/effort_command"
+CONTROLLER_STATE = "/controller/state"
+PLATFORM_POSE = "/platform_pose"
+REFERENCE_POSE = "/reference_pose"
+DIAGNOSTICS = "/diagnostics"
+CLOCK = "/clock"
+
+#: The data topics (reliable, keep last ``depth``), as in ARCHITECTURE.md.
+DATA_TOPICS = (
+    JOINT_STATES,
+    REFERENCE,
+    EFFORT_COMMAND,
+    CONTROLLER_STATE,
+    PLATFORM_POSE,
+    REFERENCE_POSE,
+)
+
+#: The ``qos_depth`` parameter every node declares (one row of its parameter table).
+QOS_DEPTH_PARAM = ParamSpec(
+    "qos_depth",
+    DEFAULT_DATA_DEPTH,
+    "history depth (keep last N) of the reliable data topics",
+    range=(1, 1000),
+    read_only=True,
+)
+
+
+class QoSError(ValueError):
+    """A QoS setting outside what the graph supports."""
+
+
+def data_qos(depth: int = DEFAULT_DATA_DEPTH) -> QoSProfile:
+    """Reliable, keep last ``depth``, volatile: the profile of every data topic."""
+    if not isinstance(depth, int) or isinstance(depth, bool) or depth < 1:
+        raise QoSError(f"QoS depth must be a positive integer: {depth!r}")
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=depth,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.VOLATILE,
+    )
+
+
+def default_qos() -> QoSProfile:
+    """The ROS 2 default profile (reliable, keep last 10, volatile)."""
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=10,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.VOLATILE,
+    )
+
+
+def diagnostics_qos() -> QoSProfile:
+    """``/diagnostics``: the default profile."""
+    return default_qos()
+
+
+def clock_qos() -> QoSProfile:
+    """``/clock`` (lockstep): the default profile."""
+    return default_qos()
+
+
+def topic_qos(topic: str, depth: int = DEFAULT_DATA_DEPTH) -> QoSProfile:
+    """The profile of ``topic`` (one of the names above); :class:`QoSError` otherwise."""
+    if topic in DATA_TOPICS:
+        return data_qos(depth)
+    if topic in (DIAGNOSTICS, CLOCK):
+        return default_qos()
+    raise QoSError(f"no QoS profile defined for topic '{topic}'")
