@@ -88,12 +88,25 @@ class RingBuffer:
         self.since_mark = 0
 
 
+def _quantile_sorted(ordered: np.ndarray, q: float) -> float:
+    """Linear-interpolated quantile of an ascending array (numpy's default method)."""
+    position = q * (ordered.size - 1)
+    lo = int(position)
+    hi = min(lo + 1, ordered.size - 1)
+    frac = position - lo
+    return float(ordered[lo]) + (float(ordered[hi]) - float(ordered[lo])) * frac
+
+
 def percentiles_us(samples_ns: np.ndarray) -> tuple[float, float, float]:
-    """``(p50, p99, max)`` in microseconds (NaN for no samples)."""
+    """``(p50, p99, max)`` in microseconds (NaN for no samples); one sort, no quantile calls."""
     if samples_ns.size == 0:
         return (float("nan"),) * 3
-    p50, p99 = np.percentile(samples_ns, (50.0, 99.0))
-    return float(p50) / 1e3, float(p99) / 1e3, float(samples_ns.max()) / 1e3
+    ordered = np.sort(samples_ns)
+    return (
+        _quantile_sorted(ordered, 0.50) / 1e3,
+        _quantile_sorted(ordered, 0.99) / 1e3,
+        float(ordered[-1]) / 1e3,
+    )
 
 
 def _level_bytes(level: int | bytes) -> bytes:
@@ -153,6 +166,13 @@ class LoopDiagnostics:
             DiagnosticArray, DIAGNOSTICS, diagnostics_qos()
         )
         self.published = 0
+        # One preallocated report, refilled each time (published synchronously).
+        status = DiagnosticStatus()
+        status.name = self.status_name
+        status.hardware_id = self.hardware_id
+        self._report = DiagnosticArray()
+        self._report.status = [status]
+        self._report_keys: list[str] = []
 
     # -- hot path -------------------------------------------------------------------------
     def tick(self, now_ns: int | None = None) -> None:
@@ -192,7 +212,10 @@ class LoopDiagnostics:
         self._status_override = None
 
     def build(self, now_ns: int | None = None) -> DiagnosticArray:
-        """The report of the current window (and start a new window)."""
+        """The report of the current window (and start a new window).
+
+        The same message object is refilled by every call: copy what you keep.
+        """
         now = self._clock_ns() if now_ns is None else now_ns
         elapsed_s = max(now - self._window_start_ns, 1) / 1e9
         rate = self._window_ticks / elapsed_s
@@ -202,7 +225,7 @@ class LoopDiagnostics:
             nominal = (
                 self.nominal_period_ns
                 if self.nominal_period_ns is not None
-                else int(np.median(periods))
+                else int(_quantile_sorted(np.sort(periods), 0.5))
             )
             jitter = np.abs(periods - nominal)
         else:
@@ -243,22 +266,23 @@ class LoopDiagnostics:
         pairs += [(name, str(value)) for name, value in self.counters.items()]
         pairs += list(self.values.items())
 
-        status = DiagnosticStatus()
+        report = self._report
+        status = report.status[0]
+        keys = [k for k, _ in pairs]
+        if keys != self._report_keys:  # first report, or set_value added a key
+            status.values = [KeyValue(key=k, value="") for k in keys]
+            self._report_keys = keys
+        for key_value, (_, value) in zip(status.values, pairs, strict=True):
+            key_value.value = value
         status.level = level
-        status.name = self.status_name
         status.message = message
-        status.hardware_id = self.hardware_id
-        status.values = [KeyValue(key=k, value=v) for k, v in pairs]
-        array = DiagnosticArray()
-        array.header.stamp = self.node.get_clock().now().to_msg()
-        array.status = [status]
-
+        report.header.stamp = self.node.get_clock().now().to_msg()
         self.periods.mark()
         self.latencies.mark()
         self._window_start_ns = now
         self._window_ticks = 0
         self._reported_counters = dict(self.counters)
-        return array
+        return report
 
     def publish(self, now_ns: int | None = None) -> DiagnosticArray:
         """Build and publish the report now; schedules the next one a period later."""

@@ -311,6 +311,77 @@ def stamp_problem(got_ns: int, expected_ns: int) -> str | None:
     return None
 
 
+# -- lockstep pairing ------------------------------------------------------------------------
+class StampPairer:
+    """Pairs two streams by stamp: the controller's state k with its reference k.
+
+    ``add_state``/``add_reference`` store an item under its stamp; :meth:`pop` returns
+    ``(stamp, state, reference)`` for the oldest stamp present on both sides, and drops the
+    unmatched items older than it (``dropped``). A stamp already answered, or a second item
+    of a stamp already waiting on that side, is refused (``stale``/``duplicates``): no step
+    is answered twice. At most ``capacity`` items wait on each side (oldest dropped).
+    """
+
+    def __init__(self, capacity: int = 64) -> None:
+        if capacity < 1:
+            raise MessageError(f"pairer capacity must be positive: {capacity}")
+        self.capacity = capacity
+        self._states: dict[int, Any] = {}
+        self._references: dict[int, Any] = {}
+        self.last_paired_ns: int | None = None
+        self.dropped = 0
+        self.stale = 0
+        self.duplicates = 0
+
+    def _add(self, side: dict[int, Any], stamp: int, item: Any) -> bool:
+        if self.last_paired_ns is not None and stamp <= self.last_paired_ns:
+            self.stale += 1
+            return False
+        if stamp in side:
+            self.duplicates += 1
+            return False
+        side[stamp] = item
+        if len(side) > self.capacity:
+            del side[min(side)]
+            self.dropped += 1
+        return True
+
+    def add_state(self, stamp: int, item: Any) -> bool:
+        """Store a state; False (and counted) if stale or a duplicate."""
+        return self._add(self._states, stamp, item)
+
+    def add_reference(self, stamp: int, item: Any) -> bool:
+        """Store a reference; False (and counted) if stale or a duplicate."""
+        return self._add(self._references, stamp, item)
+
+    def pop(self) -> tuple[int, Any, Any] | None:
+        """The oldest complete pair, or None if no stamp is on both sides yet."""
+        states, references = self._states, self._references
+        if not states or not references:
+            return None
+        if len(states) <= len(references):
+            common = [s for s in states if s in references]
+        else:
+            common = [s for s in references if s in states]
+        if not common:
+            return None
+        stamp = min(common)
+        state = states.pop(stamp)
+        reference = references.pop(stamp)
+        for side in (states, references):
+            older = [s for s in side if s < stamp]
+            for s in older:
+                del side[s]
+            self.dropped += len(older)
+        self.last_paired_ns = stamp
+        return stamp, state, reference
+
+    @property
+    def waiting(self) -> tuple[int, int]:
+        """How many states and references wait for their partner."""
+        return len(self._states), len(self._references)
+
+
 # -- CDR in place ---------------------------------------------------------------------------
 _ENCAPSULATION_CDR_LE = b"\x00\x01\x00\x00"
 _STAMP = struct.Struct("<iI")

@@ -56,6 +56,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.signals import SignalHandlerGuardCondition, SignalHandlerOptions
 
+from delta_common.messages import header_stamp_ns
 from delta_common.ros_params import ParameterValidationError, check_params_files
 
 #: Exit codes of :func:`run_node`.
@@ -63,7 +64,7 @@ EXIT_OK = 0
 EXIT_ERROR = 1
 EXIT_BAD_CONFIGURATION = 2
 
-DEFAULT_HOUSEKEEPING_PERIOD_S = 0.1
+DEFAULT_HOUSEKEEPING_PERIOD_S = 0.25
 
 
 class StopRequested(Exception):  # noqa: N818 - a request, not an error
@@ -294,7 +295,6 @@ class FastLoop:
         self._group = DirectTakeGroup()
         self._guard = SignalHandlerGuardCondition(self.context)
         self._wait_set: Any = None
-        self._add_subscription = None
         self._ready: list[bool] = []
         self._housekeeping_period_s = housekeeping_period_s
         self._next_housekeeping = time.monotonic() + (housekeeping_period_s or 0.0)
@@ -303,6 +303,7 @@ class FastLoop:
             self._executor = SingleThreadedExecutor(context=self.context)
             self._executor.add_node(node)
         self._closed = False
+        self._rebuild_wait_set()
         for sub in subscriptions:
             self.add_subscription(sub)
 
@@ -329,7 +330,28 @@ class FastLoop:
         self._subs.append(sub)
         self._sub_handles.append(handle)
         self._takers[id(sub)] = (handle.take_message, sub.msg_type, bool(sub.raw))
-        self._wait_set = _rclpy.WaitSet(len(self._subs), 1, 0, 0, 0, 0, self.context.handle)
+        self._rebuild_wait_set()
+
+    def remove_subscription(self, sub: Any) -> None:
+        """Stop taking ``sub`` (it keeps its direct-take group: no callbacks either).
+
+        The caller may then destroy it with ``node.destroy_subscription``.
+        """
+        index = self._subs.index(sub)  # ValueError if it is not in this loop
+        del self._subs[index]
+        del self._sub_handles[index]
+        del self._takers[id(sub)]
+        self._rebuild_wait_set()
+        # The handle context entered in add_subscription is released at close(); rclpy
+        # destroys the subscription once no one uses it.
+
+    def _rebuild_wait_set(self) -> None:
+        if self._subs:
+            self._wait_set = _rclpy.WaitSet(
+                len(self._subs), 1, 0, 0, 0, 0, self.context.handle
+            )
+        else:
+            self._wait_set = _rclpy.WaitSet(0, 1, 0, 0, 0, 0, self.context.handle)
         self._ready = [False] * len(self._subs)
 
     @property
@@ -348,10 +370,6 @@ class FastLoop:
         if self._executor is not None and time.monotonic() >= self._next_housekeeping:
             self.housekeeping()
         ws = self._wait_set
-        if ws is None:
-            time.sleep(timeout_s)
-            self._check_stop()
-            return False
         ws.clear_entities()
         for handle in self._sub_handles:
             ws.add_subscription(handle)
@@ -391,6 +409,41 @@ class FastLoop:
             if remaining <= 0:
                 raise TimeoutError(
                     f"no message on {sub.topic_name} within {timeout_s:.3f} s"
+                )
+            self.wait(min(remaining, 0.1))
+
+    def wait_for_stamp(
+        self,
+        sub: Any,
+        stamp_ns_value: int,
+        timeout_s: float,
+        *,
+        stamp_of: Callable[[Any], int] = header_stamp_ns,
+        on_other: Callable[[Any, int], None] | None = None,
+    ) -> Any:
+        """The message of ``sub`` stamped ``stamp_ns_value`` (lockstep: the answer to step k).
+
+        Messages with other stamps are handed to ``on_other(msg, stamp)`` (count them as
+        rejected there) and skipped. ``stamp_of`` reads the stamp (for a raw subscription:
+        ``CdrTemplate.stamp_ns``). :class:`TimeoutError` after ``timeout_s``.
+        """
+        deadline = time.monotonic() + timeout_s
+        take, msg_type, raw = self._takers[id(sub)]
+        while True:
+            got = take(msg_type, raw)
+            if got is not None:
+                msg = got[0]
+                stamp = stamp_of(msg)
+                if stamp == stamp_ns_value:
+                    return msg
+                if on_other is not None:
+                    on_other(msg, stamp)
+                continue
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise TimeoutError(
+                    f"no message stamped {stamp_ns_value} ns on {sub.topic_name}"
+                    f" within {timeout_s:.3f} s"
                 )
             self.wait(min(remaining, 0.1))
 

@@ -654,3 +654,81 @@ def test_lockstep_pair_over_dds_answers_every_step_once(tmp_path, domain_id):
         assert "lockstep ok 300" in sim.read_log()
     result = ctl.stop_result
     assert result is not None and result.clean, (result, ctl.read_log())
+
+
+# ======================================================================================
+# the loop in-process: pairing, stamps, housekeeping
+# ======================================================================================
+def test_stamp_pairer_pairs_once_in_order():
+    from delta_common.messages import StampPairer
+
+    pairer = StampPairer(capacity=4)
+    assert pairer.add_state(1, "s1") and pairer.add_state(2, "s2")
+    assert pairer.pop() is None
+    assert pairer.add_reference(2, "r2")
+    assert pairer.pop() == (2, "s2", "r2")
+    assert pairer.dropped == 1  # state 1 never got its reference
+    assert not pairer.add_state(2, "again") and pairer.stale == 1  # answered already
+    assert pairer.add_reference(3, "r3") and not pairer.add_reference(3, "r3b")
+    assert pairer.duplicates == 1
+    assert pairer.add_state(3, "s3") and pairer.pop() == (3, "s3", "r3")
+    for k in range(10, 16):
+        pairer.add_state(k, k)
+    assert pairer.waiting == (4, 0) and pairer.dropped == 3
+
+
+def test_wait_for_stamp_skips_other_stamps_and_times_out(make_node):
+    from sensor_msgs.msg import JointState
+
+    from delta_common import qos
+    from delta_common.messages import CdrTemplate, JointStateBuffer
+    from delta_common.spin import FastLoop, wait_for_matched
+    from delta_common.timebase import step_stamp_ns
+
+    node = make_node()
+    loop = FastLoop(node, housekeeping_period_s=None)
+    topic = f"/infra_test/stamps_{os.getpid()}"
+    pub = node.create_publisher(JointState, topic, qos.data_qos())
+    sub = loop.create_subscription(JointState, topic, qos.data_qos())
+    raw_sub = loop.create_subscription(JointState, topic, qos.data_qos(), raw=True)
+    wait_for_matched([pub], [sub, raw_sub], timeout_s=10.0, settle_s=0.1)
+    buf = JointStateBuffer()
+    for k in (3, 4, 5):
+        buf.set_stamp_ns(step_stamp_ns(k))
+        pub.publish(buf.msg)
+    others = []
+    msg = loop.wait_for_stamp(sub, step_stamp_ns(4), 5.0, on_other=lambda m, s: others.append(s))
+    assert msg.header.stamp.nanosec == 4_000_000 and others == [3_000_000]
+    template = CdrTemplate.for_joint_state()
+    raw = loop.wait_for_stamp(raw_sub, step_stamp_ns(5), 5.0, stamp_of=template.stamp_ns)
+    assert isinstance(raw, bytes) and template.matches(raw)
+    with pytest.raises(TimeoutError, match="stamped 9000000 ns"):
+        loop.wait_for_stamp(sub, step_stamp_ns(9), 0.2)
+    loop.remove_subscription(raw_sub)
+    assert loop.subscriptions == [sub]
+    loop.close()
+
+
+def test_housekeeping_serves_other_entities_but_not_the_fast_subscriptions(make_node):
+    from std_msgs.msg import String
+
+    from delta_common import qos
+    from delta_common.spin import FastLoop, wait_for_matched
+
+    node = make_node()
+    topic = f"/infra_test/house_{os.getpid()}"
+    ticks, callbacks = [], []
+    node.create_timer(0.01, lambda: ticks.append(1))
+    slow = node.create_subscription(String, topic, lambda m: callbacks.append(m.data), 10)
+    loop = FastLoop(node, housekeeping_period_s=0.02)
+    fast = loop.create_subscription(String, topic, qos.data_qos())
+    pub = node.create_publisher(String, topic, qos.data_qos())
+    wait_for_matched([pub], [fast, slow], timeout_s=10.0, settle_s=0.1)
+    for i in range(3):
+        pub.publish(String(data=str(i)))
+    deadline = time.monotonic() + 5.0
+    while (len(callbacks) < 3 or not ticks) and time.monotonic() < deadline:
+        loop.wait(0.02)
+    assert callbacks == ["0", "1", "2"] and ticks
+    assert [loop.take(fast).data for _ in range(3)] == ["0", "1", "2"]  # not stolen
+    loop.close()
