@@ -3,14 +3,20 @@
 The choice (measured by scripts/bench_transport.py, docs/executor.md): the hot loop of a
 1 kHz lockstep node uses no executor. :class:`FastLoop` keeps one rclpy wait set holding
 the node's hot subscriptions and a signal guard condition, blocks in ``rcl_wait`` (GIL
-released) and takes messages directly with ``take_message``. That cuts the Python work per
-message several-fold against ``SingleThreadedExecutor`` (which rebuilds its wait set and
-walks every entity of the node each time), and it stops cleanly: SIGINT and SIGTERM wake
-the wait and :meth:`FastLoop.wait` raises :class:`StopRequested`. Everything else the node
+released) and takes messages directly with ``take_message``. In the two-process lockstep
+ping-pong that halves the CPU per step against ``SingleThreadedExecutor`` (about 165
+against 330-400 µs per process per step, roughly 3000 against 2200 steps/s), it lets a
+node wait for *the* message it needs (:meth:`FastLoop.wait_for_stamp`), and it stops
+cleanly: SIGINT and SIGTERM wake the wait and :meth:`FastLoop.wait` raises
+:class:`StopRequested`. ``raw=True`` subscriptions with :class:`~delta_common.messages.CdrTemplate`
+cut the CPU per step by another third. ``rclpy.experimental.EventsExecutor`` is as cheap as
+FastLoop when spun with a finite timeout, but its ``spin()`` (no timeout) runs no callback
+and ignores SIGINT/SIGTERM in rclpy 7.1.6, so it is not used. Everything else the node
 owns (parameter services, timers, rclpy's ``/clock`` reader under ``use_sim_time``,
-ordinary callback subscriptions) is served by a plain executor, ``spin_once(0)``, every
-``housekeeping_period_s`` of loop time. Nodes that are not on the hot path may simply
-call :func:`spin_callbacks`.
+ordinary callback subscriptions) is served by a plain executor, ``spin_once(0)`` (about
+150 µs), every ``housekeeping_period_s`` of loop time (None: never, for realtime loops
+that cannot afford the hiccup). Nodes that are not on the hot path may simply call
+:func:`spin_callbacks`.
 
 Start-up and stop (:func:`run_node`): stop-signal handlers are installed *before*
 ``rclpy.init`` (rclpy's own handlers then chain to them and also wake every wait set),
@@ -510,8 +516,8 @@ def wait_for_matched(
 def spin_callbacks(node: Any, *, period_s: float = 0.5) -> None:
     """Run ``node``'s callbacks until a stop signal (returns then; callback style nodes).
 
-    SingleThreadedExecutor: measured to work and stop cleanly (the EventsExecutor of rclpy
-    7.1 did not, see docs/executor.md).
+    SingleThreadedExecutor with a finite timeout: measured to work and stop cleanly (the
+    EventsExecutor's ``spin()`` does neither in rclpy 7.1.6, see docs/executor.md).
     """
     executor = SingleThreadedExecutor(context=node.context)
     executor.add_node(node)

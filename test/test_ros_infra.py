@@ -601,7 +601,7 @@ LOCKSTEP_PAIR = """
     from delta_common.spin import FastLoop, run_node, wait_for_matched
     from delta_common.timebase import step_stamp_ns
 
-    ROLE, STEPS = sys.argv[1], 300
+    ROLE, STEPS = sys.argv[1], int(sys.argv[2])
 
     def simulator(session):
         node = session.create_node("infra_sim")
@@ -647,8 +647,8 @@ LOCKSTEP_PAIR = """
 
 def test_lockstep_pair_over_dds_answers_every_step_once(tmp_path, domain_id):
     with ProcessSet(domain_id, tmp_path, extra_env=_child_env()) as procs:
-        ctl = procs.start("ctl", [*_python_child(LOCKSTEP_PAIR), "ctl"])
-        sim = procs.start("sim", [*_python_child(LOCKSTEP_PAIR), "sim"])
+        ctl = procs.start("ctl", [*_python_child(LOCKSTEP_PAIR), "ctl", "0"])
+        sim = procs.start("sim", [*_python_child(LOCKSTEP_PAIR), "sim", "300"])
         rc = sim.wait(60.0)
         assert rc == 0, sim.read_log() + ctl.read_log()
         assert "lockstep ok 300" in sim.read_log()
@@ -732,3 +732,18 @@ def test_housekeeping_serves_other_entities_but_not_the_fast_subscriptions(make_
     assert callbacks == ["0", "1", "2"] and ticks
     assert [loop.take(fast).data for _ in range(3)] == ["0", "1", "2"]  # not stolen
     loop.close()
+
+
+def test_lockstep_pair_stops_cleanly_mid_run(tmp_path, domain_id):
+    with ProcessSet(domain_id, tmp_path, extra_env=_child_env()) as procs:
+        ctl = procs.start("ctl", [*_python_child(LOCKSTEP_PAIR), "ctl", "0"])
+        sim = procs.start("sim", [*_python_child(LOCKSTEP_PAIR), "sim", "10000000"])
+        _wait_for_output(ctl, "controller up")
+        time.sleep(2.5)  # discovery done, stepping
+        assert sim.running(), sim.read_log()
+        sim.send_signal(signal.SIGTERM)
+        ctl.send_signal(signal.SIGINT)
+        codes = (sim.wait(10.0), ctl.wait(10.0))
+        logs = sim.read_log() + ctl.read_log()
+    assert codes == (0, 0), logs
+    assert "Traceback" not in logs
