@@ -9,7 +9,7 @@ Builders are *preallocated buffers*: one message object per publisher, created o
 its arrays at their final length, then filled in place each step and published. rclpy
 converts a message to its C form inside ``publish``, so reusing the object right after is
 safe. Measured (scripts/bench_transport.py, docs/executor.md): a new JointState with list
-fields costs about 7 µs, filling a preallocated one in place about 1-2 µs.
+fields costs about 5 µs, filling a preallocated one in place about 1 µs.
 
 Readers turn a received message into plain numbers (``stamp_ns``, numpy vectors) and the
 validators return a one-line *reason for rejection* (or None) that a node counts in its

@@ -5,11 +5,11 @@ The choice (measured by scripts/bench_transport.py, docs/executor.md): the hot l
 the node's hot subscriptions and a signal guard condition, blocks in ``rcl_wait`` (GIL
 released) and takes messages directly with ``take_message``. In the two-process lockstep
 ping-pong that halves the CPU per step against ``SingleThreadedExecutor`` (about 165
-against 330-400 µs per process per step, roughly 3000 against 2200 steps/s), it lets a
+against 330-400 µs per process per step, 1.4-2x the steps/s), it lets a
 node wait for *the* message it needs (:meth:`FastLoop.wait_for_stamp`), and it stops
 cleanly: SIGINT and SIGTERM wake the wait and :meth:`FastLoop.wait` raises
 :class:`StopRequested`. ``raw=True`` subscriptions with :class:`~delta_common.messages.CdrTemplate`
-cut the CPU per step by another third. ``rclpy.experimental.EventsExecutor`` is as cheap as
+cut the CPU per step by about another quarter. ``rclpy.experimental.EventsExecutor`` is as cheap as
 FastLoop when spun with a finite timeout, but its ``spin()`` (no timeout) runs no callback
 and ignores SIGINT/SIGTERM in rclpy 7.1.6, so it is not used. Everything else the node
 owns (parameter services, timers, rclpy's ``/clock`` reader under ``use_sim_time``,
