@@ -77,6 +77,8 @@ import enum
 import logging
 import math
 import os
+import struct
+import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -130,6 +132,8 @@ CW_FAULT_RESET = 0x0080
 OPERATION_ENABLED = "OPERATION ENABLED"
 QUICK_STOP_ACTIVE = "QUICK STOP ACTIVE"
 FAULT = "FAULT"
+#: GIL switch interval the realtime mode sets for the process (s); CPython's default is 5 ms.
+GIL_SWITCH_INTERVAL_S = 0.0002
 #: Consecutive cycles with a failed CAN send before the bridge trips.
 MAX_CONSECUTIVE_SEND_ERRORS = 3
 
@@ -140,6 +144,10 @@ class BridgeError(RuntimeError):
 
 class DriveSetupError(BridgeError):
     """A drive could not be configured (SDO failure, unsupported mode, wrong settings)."""
+
+
+class DriveNotRespondingError(DriveSetupError):
+    """A drive did not answer an SDO request (absent, not powered, wrong node ID/bitrate)."""
 
 
 class BridgeStateError(BridgeError):
@@ -297,6 +305,38 @@ class BridgeStatus:
     sync_max_deviation_us: float
 
 
+_STRUCT_CODES = {
+    (8, True): "b", (8, False): "B", (16, True): "h", (16, False): "H",
+    (32, True): "i", (32, False): "I",
+}
+
+
+def pdo_struct(pdo_map: canopen.pdo.PdoMap) -> tuple[tuple[int, ...], struct.Struct] | None:
+    """(mapped indices, little-endian ``struct``) of a PDO of whole 8/16/32-bit integers.
+
+    The cyclic path packs and unpacks PDOs in one ``struct`` call (canopen's per-variable
+    ``raw`` costs several microseconds each); None when the mapping has anything else.
+    """
+    codes = []
+    indices = []
+    for var in pdo_map:
+        if not var.length:
+            continue
+        signed = var.od.data_type in canopen.objectdictionary.SIGNED_TYPES
+        code = _STRUCT_CODES.get((var.length, signed))
+        if code is None or var.offset % 8:
+            return None
+        codes.append(code)
+        indices.append(var.index)
+    return tuple(indices), struct.Struct("<" + "".join(codes))
+
+
+def _no_response(exc: BaseException) -> bool:
+    return isinstance(exc, canopen.SdoCommunicationError) and not isinstance(
+        exc, canopen.SdoAbortedError
+    )
+
+
 def cia402_state(statusword: int) -> str:
     """The CiA 402 state name of a statusword (canopen's ``State402.SW_MASK``)."""
     for state, (mask, value) in State402.SW_MASK.items():
@@ -344,6 +384,9 @@ class _DriveLink:
         self.controlword = 0
         self.target_torque = 0
         self.rpdo_map: canopen.pdo.PdoMap | None = None
+        self.rpdo_struct: struct.Struct | None = None  # (controlword, target torque)
+        self.tpdo_structs: dict[int, tuple[tuple[int, ...], struct.Struct]] = {}
+        self.last_sent: tuple[int, int, int] | None = None  # (cw, torque, cycle)
         self.callbacks_installed = False
 
     @property
@@ -384,7 +427,10 @@ class DriveBridge:
         self._trip_callbacks: list[Callable[[TripReason], None]] = []
         # cycle bookkeeping
         self._cycle = 0
-        self._cycle_stamp_ns = 0
+        # (cycle, wall time.time() just before its SYNC, stamp) of the last SYNCs: a TPDO
+        # belongs to the last SYNC sent before its CAN timestamp, however late the receive
+        # thread gets to it.
+        self._sync_log: collections.deque[tuple[int, float, int]] = collections.deque(maxlen=64)
         self._feedback_cycle = -1
         self._latest_feedback: JointFeedback | None = None
         self._enabling_since_ns = 0
@@ -457,7 +503,8 @@ class DriveBridge:
             entry = link.node.sdo[index] if subindex is None else link.node.sdo[index][subindex]
             entry.raw = value
         except (canopen.SdoAbortedError, canopen.SdoCommunicationError, KeyError) as exc:
-            raise DriveSetupError(
+            error = DriveNotRespondingError if _no_response(exc) else DriveSetupError
+            raise error(
                 f"node {link.node_id}: cannot write {what} (0x{index:04X}): {exc}"
             ) from None
 
@@ -467,7 +514,8 @@ class DriveBridge:
             entry = link.node.sdo[index] if subindex is None else link.node.sdo[index][subindex]
             return int(entry.raw)
         except (canopen.SdoAbortedError, canopen.SdoCommunicationError, KeyError) as exc:
-            raise DriveSetupError(
+            error = DriveNotRespondingError if _no_response(exc) else DriveSetupError
+            raise error(
                 f"node {link.node_id}: cannot read {what} (0x{index:04X}): {exc}"
             ) from None
 
@@ -562,6 +610,15 @@ class DriveBridge:
         network = self.network
         assert network is not None
         link.rpdo_map = node.rpdo.map[1]
+        layout = pdo_struct(link.rpdo_map)
+        wanted = tuple(index for index, _ in RPDO_LAYOUT[0][2])
+        link.rpdo_struct = layout[1] if layout is not None and layout[0] == wanted else None
+        link.tpdo_structs = {}
+        for number, _, _ in TPDO_LAYOUT:
+            tpdo_layout = pdo_struct(node.tpdo.map[number])
+            if tpdo_layout is not None:
+                link.tpdo_structs[node.tpdo.map[number].cob_id] = tpdo_layout
+        link.last_sent = None
         for pdo_map in node.rpdo.map.values():
             # The bridge only sends RPDOs; udp_multicast would echo them back.
             subs = network.subscribers.get(pdo_map.cob_id, [])
@@ -597,7 +654,11 @@ class DriveBridge:
         self._trip_callbacks.append(callback)
 
     def _on_tpdo(self, link: _DriveLink, pdo_map: canopen.pdo.PdoMap) -> None:
-        values = {var.index: var.raw for var in pdo_map if var.length}
+        layout = link.tpdo_structs.get(pdo_map.cob_id)
+        if layout is not None and len(pdo_map.data) == layout[1].size:
+            values = dict(zip(layout[0], layout[1].unpack(pdo_map.data), strict=True))
+        else:
+            values = {var.index: var.raw for var in pdo_map if var.length}
         feedback: JointFeedback | None = None
         with self._lock:
             if OD_STATUSWORD in values:
@@ -610,15 +671,17 @@ class DriveBridge:
                 link.velocity_units = int(values[OD_VELOCITY_ACTUAL])
             if OD_TORQUE_ACTUAL in values:
                 link.torque_actual = int(values[OD_TORQUE_ACTUAL])
+            cycle, stamp = self._cycle_of(pdo_map.timestamp)
             link.tpdo_count += 1
-            link.last_tpdo_cycle = self._cycle
-            link.tpdo_cycle[pdo_map.cob_id] = self._cycle
-            cycle = self._cycle
-            if cycle != self._feedback_cycle and cycle > 0 and all(
+            link.last_tpdo_cycle = max(link.last_tpdo_cycle, cycle)
+            link.tpdo_cycle[pdo_map.cob_id] = cycle
+            if cycle > self._feedback_cycle and cycle > 0 and all(
                 c == cycle for other in self.links for c in other.tpdo_cycle.values()
             ):
+                if self._feedback_cycle > 0:
+                    self.counters["incomplete_cycles"] += cycle - self._feedback_cycle - 1
                 self._feedback_cycle = cycle
-                feedback = self._make_feedback(cycle)
+                feedback = self._make_feedback(cycle, stamp)
                 self._latest_feedback = feedback
                 self.counters["feedback"] += 1
                 self._feedback_ready.notify_all()
@@ -629,13 +692,30 @@ class DriveBridge:
                 except Exception:  # a subscriber must not stop the bus
                     logger.exception("feedback callback failed")
 
-    def _make_feedback(self, cycle: int) -> JointFeedback:
+    def _cycle_of(self, timestamp: float | None) -> tuple[int, int]:
+        """(cycle, stamp) of the last SYNC sent before a CAN message timestamp.
+
+        python-can timestamps are ``time.time()`` based for socketcan, udp_multicast and
+        virtual; a timestamp far from it (a hardware clock) falls back to the current cycle.
+        """
+        log = self._sync_log
+        if not log:
+            return 0, 0
+        latest = log[-1]
+        if timestamp is None or abs(timestamp - latest[1]) > 1.0:
+            return latest[0], latest[2]
+        for cycle, sent, stamp in reversed(log):
+            if sent <= timestamp:
+                return cycle, stamp
+        return log[0][0], log[0][2]
+
+    def _make_feedback(self, cycle: int, stamp_ns: int) -> JointFeedback:
         counts = [link.position_counts for link in self.links]
         velocity = [link.velocity_units for link in self.links]
         torque = [link.torque_actual for link in self.links]
         return JointFeedback(
             cycle=cycle,
-            stamp_ns=self._cycle_stamp_ns,
+            stamp_ns=stamp_ns,
             position=self.units.counts_to_joint(counts),
             velocity=self.units.velocity_to_joint(velocity),
             effort=self.units.permille_to_output_torque(torque),
@@ -825,13 +905,11 @@ class DriveBridge:
                   stamp_ns: int) -> None:
         network = self.network
         assert network is not None
-        failed = not self._send_rpdos(outputs)
+        failed = not self._send_rpdos(outputs, skip_repeats=self.config.rpdo_asynchronous)
         with self._lock:
             self._cycle += 1
-            self._cycle_stamp_ns = stamp_ns
+            self._sync_log.append((self._cycle, time.time(), stamp_ns))
             self.counters["cycles"] += 1
-            if self._feedback_cycle != self._cycle - 1 and self._cycle > 1:
-                self.counters["incomplete_cycles"] += 1
         try:
             network.sync.transmit()
             self._sync_sent_ns.append(time.monotonic_ns())
@@ -851,18 +929,31 @@ class DriveBridge:
                 for callback in self._trip_callbacks:
                     callback(reason)
 
-    def _send_rpdos(self, outputs: list[tuple[_DriveLink, int, int]]) -> bool:
-        """Controlword + target torque into each RPDO1 and send it; False on a CAN error."""
+    def _send_rpdos(self, outputs: list[tuple[_DriveLink, int, int]],
+                    skip_repeats: bool = False) -> bool:
+        """Controlword + target torque into each RPDO1 and send it; False on a CAN error.
+
+        ``skip_repeats``: do not send a drive the same values it got since the last SYNC
+        (asynchronous RPDOs, already sent by :meth:`set_command`).
+        """
         ok = True
+        network = self.network
         with self._tx_lock:
             for link, cw, torque in outputs:
+                if skip_repeats and link.last_sent == (cw, torque, self._cycle):
+                    continue
                 try:
-                    # BaseNode402's rpdo_pointers (its controlword setter would also send
-                    # a non-periodic RPDO by itself: one frame per cycle is enough).
-                    link.node.rpdo_pointers[OD_CONTROLWORD].raw = cw
-                    link.node.rpdo_pointers[OD_TARGET_TORQUE].raw = torque
-                    if link.rpdo_map is not None:
-                        link.rpdo_map.transmit()
+                    if link.rpdo_struct is not None and network is not None:
+                        network.send_message(link.rpdo_map.cob_id,
+                                             link.rpdo_struct.pack(cw, torque))
+                    else:
+                        # BaseNode402's rpdo_pointers (its controlword setter would also
+                        # send a non-periodic RPDO by itself: one frame is enough).
+                        link.node.rpdo_pointers[OD_CONTROLWORD].raw = cw
+                        link.node.rpdo_pointers[OD_TARGET_TORQUE].raw = torque
+                        if link.rpdo_map is not None:
+                            link.rpdo_map.transmit()
+                    link.last_sent = (cw, torque, self._cycle)
                 except (can.CanError, OSError) as exc:
                     ok = False
                     self.counters["send_errors"] += 1
@@ -899,12 +990,22 @@ class DriveBridge:
 
     # ------------------------------------------------------------------ realtime
     def start_realtime(self) -> None:
-        """Run :meth:`step` every ``sync_period`` on the monotonic clock in a thread."""
+        """Run :meth:`step` every ``sync_period`` on the monotonic clock in a thread.
+
+        Sets the process's GIL switch interval to :data:`GIL_SWITCH_INTERVAL_S` (a global
+        side effect, the price of a 1 kHz Python thread next to the CAN receive thread).
+        A cycle that starts a period or more late is an *overrun*: the missed slots are
+        skipped (no burst of SYNCs), counted and logged.
+        """
         if self.state not in (BridgeState.CONFIGURED, BridgeState.ENABLING,
                               BridgeState.RUNNING, BridgeState.TRIPPED):
             raise BridgeStateError(f"start_realtime() in state {self.state.value}")
         if self._thread is not None:
             return
+        if sys.getswitchinterval() > GIL_SWITCH_INTERVAL_S:
+            # A waking SYNC thread waits up to this long for the GIL held by the CAN receive
+            # thread (CPython's default is 5 ms, five whole cycles).
+            sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="delta_can_sync", daemon=True)
         self._thread.start()

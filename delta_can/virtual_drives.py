@@ -53,7 +53,7 @@ import canopen
 import numpy as np
 from numpy.typing import ArrayLike
 
-from delta_can.bridge import default_eds_path, parse_bus_options
+from delta_can.bridge import default_eds_path, parse_bus_options, pdo_struct
 from delta_can.drive_model import (
     FAULT,
     MODE_CYCLIC_SYNCHRONOUS_TORQUE,
@@ -100,12 +100,6 @@ class VirtualDriveError(RuntimeError):
     """The simulated drives cannot run as asked (bad node ID, no bus, ...)."""
 
 
-_STRUCT_CODES = {
-    (8, True): "b", (8, False): "B", (16, True): "h", (16, False): "H",
-    (32, True): "i", (32, False): "I",
-}
-
-
 @dataclass
 class _PdoLayout:
     """One PDO map of a drive, as last read from its own object dictionary.
@@ -123,18 +117,10 @@ class _PdoLayout:
 
     @classmethod
     def of(cls, pdo_map: canopen.pdo.PdoMap, sync_every: int) -> _PdoLayout:
-        codes = []
-        indices = []
-        for var in pdo_map:
-            if not var.length:
-                continue
-            signed = var.od.data_type in canopen.objectdictionary.SIGNED_TYPES
-            code = _STRUCT_CODES.get((var.length, signed))
-            if code is None or var.offset % 8:
-                return cls(pdo_map, sync_every)
-            codes.append(code)
-            indices.append(var.index)
-        return cls(pdo_map, sync_every, tuple(indices), struct.Struct("<" + "".join(codes)))
+        layout = pdo_struct(pdo_map)
+        if layout is None:
+            return cls(pdo_map, sync_every)
+        return cls(pdo_map, sync_every, layout[0], layout[1])
 
 
 class VirtualDrive:
@@ -627,6 +613,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ConfigError, VirtualDriveError) as exc:
         print(f"delta_virtual_drives: {exc}", file=sys.stderr)
         return 2
+    sys.setswitchinterval(0.0002)  # the receive thread must not wait 5 ms for the GIL
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
