@@ -3,7 +3,7 @@
 The loop order below is the contract that the lockstep graph reproduces message by
 message (``test_lockstep_equals_headless``):
 
-    state_0 = plant.reset(q0)                       # q0 = IK of the path's start point
+    state_0 = plant.reset(q0)                       # q0 = path_start_joints(...)
     for k in 0 .. n-1:
         t_k = step_time(k)                          # delta_common.timebase
         q_d, qd_d, qdd_d = reference.sample(t_k)    # trajectory node: /reference
@@ -25,8 +25,8 @@ from delta_common.timebase import step_time
 from delta_control.laws import ControllerParams, make_law
 from delta_control.metrics import TrackingMetrics, tracking_metrics
 from delta_sim.plant import DeltaPlant
-from delta_traj.kinematics import DeltaGeometry, inverse
-from delta_traj.trajectory import JointReference, PickAndPlaceTrajectory
+from delta_traj.kinematics import DeltaGeometry
+from delta_traj.trajectory import JointReference, PickAndPlaceTrajectory, path_start_joints
 
 #: Rest after the end of the path, so that settling errors are part of the record.
 DEFAULT_SETTLE_S = 0.2
@@ -60,13 +60,6 @@ class EpisodeRecord:
         return len(self.t) / self.wall_time_s if self.wall_time_s > 0 else float("nan")
 
 
-def start_position(geometry: DeltaGeometry, scenarios_cfg: dict[str, Any]) -> NDArray[np.float64]:
-    """Joint angles at the path's first waypoint: where every run (headless or graph) starts."""
-    path = scenarios_cfg["path"]
-    first = path["sequence"][0]
-    return inverse(geometry, np.asarray(path[f"point_{first}"], dtype=float))
-
-
 def run_episode(law_name: str, scenario: str, *, robot_cfg: dict[str, Any] | None = None,
                 scenarios_cfg: dict[str, Any] | None = None,
                 params: ControllerParams | None = None, seed: int = 0,
@@ -86,7 +79,7 @@ def run_episode(law_name: str, scenario: str, *, robot_cfg: dict[str, Any] | Non
         n = min(n, max_steps)
 
     plant = DeltaPlant(robot_cfg, seed=seed, disturbances=disturbances)
-    state = plant.reset(start_position(geometry, scenarios_cfg))
+    state = plant.reset(path_start_joints(geometry, scenarios_cfg))
     law.reset(state.q)
 
     t = np.empty(n)

@@ -51,6 +51,7 @@ from delta_traj.kinematics import (
     DeltaGeometry,
     PointInverseKinematics,
     conditioning,
+    inverse,
     inverse_with_derivatives,
 )
 
@@ -544,3 +545,19 @@ def report(robot_path: str | None = None, scenarios_path: str | None = None) -> 
 
 if __name__ == "__main__":
     print(report())
+
+
+def path_start_joints(geometry: DeltaGeometry, scenarios_cfg: dict[str, Any]) -> FloatArray:
+    """Joint angles at the path's first waypoint: where every run (headless or graph) starts.
+
+    Every scenario of ``scenarios.yaml`` starts there, so the simulator can place the robot
+    without knowing which scenario the trajectory node will play.
+    """
+    path = scenarios_cfg.get("path")
+    if not isinstance(path, dict) or not path.get("sequence"):
+        raise TrajectoryConfigError("scenarios config: path.sequence is missing")
+    table = _waypoint_table(path)
+    first = str(path["sequence"][0])
+    if first not in table:
+        raise TrajectoryConfigError(f"path.sequence starts at unknown waypoint '{first}'")
+    return inverse(geometry, np.asarray(table[first], dtype=float))
