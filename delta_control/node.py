@@ -1,0 +1,224 @@
+"""``delta_controller``: TDCFOS / TDCIOS / TDC on the graph's topics (a thin shell).
+
+Takes ``/joint_states`` (measured positions) and ``/reference`` (one point q_d, q̇_d, q̈_d),
+pairs them BY STAMP (never by arrival order), runs one step of the law of
+:mod:`delta_control.laws` (eqs. 26-28, 29 corrected, 8 corrected) and publishes
+``/effort_command`` stamped with the state it answers, plus ``/controller/state``.
+
+``/controller/state`` is ``std_msgs/Float64MultiArray`` (no custom messages) with layout
+``[stamp_s, s_1, s_2, s_3, n_hat_1, n_hat_2, n_hat_3, u_1, u_2, u_3]``: ``stamp_s`` the
+answered state's stamp in seconds, then :data:`delta_control.laws.DIAGNOSTIC_NAMES`
+(sliding surface s, TDE estimate N̂ of eq. 5, auxiliary input u). The layout's dimension
+labels say the same.
+
+Parameters default to ``config/controller.yaml`` (the one source of truth) and are declared
+with types, ranges and descriptions; ``--params-file config/controller.yaml`` works.
+In both timing modes a state waits for the reference of its stamp; in ``realtime`` a
+state older than the newest answered one is dropped as stale (counted).
+"""
+
+from __future__ import annotations
+
+import array
+import sys
+import time
+
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+from trajectory_msgs.msg import JointTrajectory
+
+from delta_common import qos
+from delta_common.diagnostics import REJECTED, LoopDiagnostics
+from delta_common.messages import (
+    JointStateBuffer,
+    header_stamp_ns,
+    joint_state_problem,
+    read_trajectory_point,
+    trajectory_problem,
+)
+from delta_common.ros_params import ParameterValidationError, ParamSpec, declare_parameters
+from delta_common.spin import FastLoop, RosSession, StopRequested, run_node
+from delta_common.timebase import stamp_to_seconds
+from delta_control.laws import (
+    DIAGNOSTIC_NAMES,
+    LAW_NAMES,
+    ControllerInputError,
+    ControllerParameterError,
+    ControllerParams,
+    make_law,
+)
+
+NODE_NAME = "delta_controller"
+STALE = "stale messages"
+LAW_ERRORS = "law errors"
+STATE_LAYOUT = ("stamp_s", *DIAGNOSTIC_NAMES)
+
+
+def _open_unit_interval(value: float) -> str | None:
+    return None if 0.0 < value < 1.0 else f"must lie in (0, 1), got {value}"
+
+
+def controller_param_specs(defaults: ControllerParams | None = None) -> tuple[ParamSpec, ...]:
+    """The node's parameter table, defaults from config/controller.yaml."""
+    d = (defaults or ControllerParams()).to_ros_parameters()
+    positive = (1e-12, 1e9)
+    return (
+        ParamSpec("law", d["law"], "control law", choices=tuple(LAW_NAMES), read_only=True),
+        ParamSpec("k_d", d["k_d"], "surface gain k_d per joint [paper Table 2]", length=3,
+                  range=positive, unit="1/s", read_only=True),
+        ParamSpec("k_p", d["k_p"], "switching gain k_p per joint [paper Table 2]", length=3,
+                  range=positive, unit="rad/s^2", read_only=True),
+        ParamSpec("m_bar", d["m_bar"], "constant inertia estimate M̄ per joint [paper Table 2]",
+                  length=3, range=positive, unit="kg*m^2", read_only=True),
+        ParamSpec("lambda_order", d["lambda_order"], "fractional order λ of TDCFOS (eq. 26)",
+                  range=(0.0, 1.0), check=_open_unit_interval, read_only=True),
+        ParamSpec("gl_memory", d["gl_memory"], "Grünwald-Letnikov short memory N (eq. 24)",
+                  range=(1, 1_000_000), unit="samples", read_only=True),
+        ParamSpec("sampling_period", d["sampling_period"], "sampling period h = L",
+                  range=(1e-5, 1.0), unit="s", read_only=True),
+        ParamSpec("tdc_k_d", d["tdc_k_d"], "TDC baseline derivative gain (eq. 8)", length=3,
+                  range=positive, unit="1/s", read_only=True),
+        ParamSpec("tdc_k_p", d["tdc_k_p"], "TDC baseline proportional gain (eq. 8)",
+                  length=3, range=positive, unit="1/s^2", read_only=True),
+        ParamSpec("mode", "lockstep", "timing mode", choices=("lockstep", "realtime"),
+                  read_only=True),
+        qos.QOS_DEPTH_PARAM,
+    )
+
+
+class ControllerNode:
+    """Pairs states and references by stamp and answers each state once."""
+
+    def __init__(self, session: RosSession) -> None:
+        node = session.create_node(NODE_NAME)
+        self.node = node
+        self.log = node.get_logger()
+        self.p = declare_parameters(node, controller_param_specs())
+        try:
+            params = ControllerParams(**{k: self.p[k] for k in ControllerParams.FIELD_NAMES})
+            self.law = make_law(self.p.law, params)
+        except ControllerParameterError as exc:
+            raise ParameterValidationError(str(exc)) from None
+        depth = self.p.qos_depth
+        self.cmd_pub = node.create_publisher(JointState, qos.EFFORT_COMMAND, qos.data_qos(depth))
+        self.state_pub = node.create_publisher(Float64MultiArray, qos.CONTROLLER_STATE,
+                                               qos.data_qos(depth))
+        self.loop = FastLoop(node, housekeeping_period_s=0.25 if self.p.mode == "lockstep"
+                             else None)
+        session.on_close(self.loop.close)
+        self.joint_sub = self.loop.create_subscription(JointState, qos.JOINT_STATES,
+                                                       qos.data_qos(depth))
+        # References arrive ahead of the states: room for the trajectory's lookahead burst.
+        self.ref_sub = self.loop.create_subscription(JointTrajectory, qos.REFERENCE,
+                                                     qos.data_qos(max(depth, 100)))
+        self.cmd_msg = JointStateBuffer(position=False, velocity=False, effort=True)
+        self.ctl_msg = Float64MultiArray()
+        dim = MultiArrayDimension(label=",".join(STATE_LAYOUT), size=len(STATE_LAYOUT),
+                                  stride=len(STATE_LAYOUT))
+        self.ctl_msg.layout.dim = [dim]
+        self.ctl_data = array.array("d", bytes(8 * len(STATE_LAYOUT)))
+        self.diag = LoopDiagnostics(node, counters=(REJECTED, STALE, LAW_ERRORS),
+                                    warn_counters=(REJECTED, LAW_ERRORS))
+        self.diag.set_value("law", self.p.law)
+        self.diag.set_value("mode", self.p.mode)
+        self.references: dict[int, tuple] = {}
+        self.states: dict[int, tuple[JointState, int]] = {}
+        self.last_answered_ns = -1
+        self.armed = False
+
+    # -- intake -----------------------------------------------------------------------------
+    def take_references(self) -> None:
+        while (msg := self.loop.take(self.ref_sub)) is not None:
+            reason = trajectory_problem(msg)
+            if reason:
+                self._reject("/reference", reason)
+                continue
+            stamp, q_d, qd_d, qdd_d = read_trajectory_point(msg)
+            if stamp <= self.last_answered_ns:
+                self.diag.count(STALE)
+                continue
+            self.references[stamp] = (q_d, qd_d, qdd_d)
+            if len(self.references) > 1000:  # a reference nobody asks for: drop the oldest
+                del self.references[min(self.references)]
+
+    def take_states(self) -> None:
+        while (msg := self.loop.take(self.joint_sub)) is not None:
+            reason = joint_state_problem(msg, fields=("position",))
+            if reason:
+                self._reject("/joint_states", reason)
+                continue
+            stamp = header_stamp_ns(msg)
+            if stamp <= self.last_answered_ns or stamp in self.states:
+                self.diag.count(STALE)
+                self.log.warning(f"stale /joint_states stamp {stamp} ns (answered up to "
+                                 f"{self.last_answered_ns} ns)", throttle_duration_sec=1.0)
+                continue
+            self.states[stamp] = (msg, time.perf_counter_ns())
+            if self.p.mode == "realtime":  # answer only the newest state
+                for old in [s for s in self.states if s < stamp]:
+                    del self.states[old]
+                    self.diag.count(STALE)
+
+    def _reject(self, topic: str, reason: str) -> None:
+        self.diag.count(REJECTED)
+        self.log.warning(f"rejected {topic}: {reason}", throttle_duration_sec=1.0)
+
+    # -- answer -----------------------------------------------------------------------------
+    def answer_ready(self) -> None:
+        for stamp in sorted(self.states):
+            ref = self.references.pop(stamp, None)
+            if ref is None:
+                return  # wait for the reference of this stamp (it is published ahead)
+            msg, taken_ns = self.states.pop(stamp)
+            self.answer(stamp, msg, ref, taken_ns)
+
+    def answer(self, stamp: int, msg: JointState, ref: tuple, taken_ns: int) -> None:
+        """One law step for the state stamped ``stamp``; latency = take to publish."""
+        q = msg.position
+        if not self.armed:
+            self.law.reset(q)
+            self.armed = True
+        try:
+            tau = self.law.step(q, *ref)
+        except ControllerInputError as exc:
+            self.diag.count(LAW_ERRORS)
+            self.log.error(f"law step failed at {stamp} ns: {exc}", throttle_duration_sec=1.0)
+            return
+        self.last_answered_ns = stamp
+        for old in [s for s in self.references if s <= stamp]:
+            del self.references[old]
+        self.cmd_msg.copy_stamp_from(msg)
+        self.cmd_msg.set_effort_from(tau)
+        self.cmd_pub.publish(self.cmd_msg.msg)
+        data = self.ctl_data
+        data[0] = stamp_to_seconds(stamp)
+        data[1:] = array.array("d", self.law.diagnostics)
+        self.ctl_msg.data = data
+        self.state_pub.publish(self.ctl_msg)
+        self.diag.latency_ns(time.perf_counter_ns() - taken_ns)
+        self.diag.tick()
+
+    def run(self) -> int:
+        try:
+            while True:
+                if not self.loop.wait(1.0):
+                    continue
+                self.take_references()
+                self.take_states()
+                if self.states:
+                    self.answer_ready()
+        except StopRequested:
+            return 0
+
+
+def _body(session: RosSession) -> int:
+    return ControllerNode(session).run()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Console script ``delta_controller``."""
+    return run_node(NODE_NAME, _body, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

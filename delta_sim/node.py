@@ -1,0 +1,306 @@
+"""``delta_simulator``: the PyBullet Delta plant behind the graph's topics (a thin shell).
+
+Publishes ``/joint_states`` (measured, quantised positions; encoder-difference velocities;
+effort = joint torque applied during the previous step), ``/platform_pose`` (true plate
+position, task frame) and, in lockstep, ``/clock``. Takes ``/effort_command``.
+
+Timing modes (ARCHITECTURE.md):
+
+* ``lockstep`` (default): the simulator owns time. At step k it publishes ``/clock`` and
+  the state stamped t_k, waits for the ``/effort_command`` stamped t_k, applies it and steps
+  the physics by h. Commands with other stamps or bad content are rejected and counted. No
+  answer within ``lockstep_timeout`` ends the node with a clear error (exit code 3).
+* ``realtime``: the plant steps on the wall clock at 1 kHz. Each step applies the newest
+  valid command; once the newest command is older than ``watchdog_timeout`` the plant
+  applies zero torque and counts a watchdog trip (once per outage).
+
+Sample stamps are plant time ``k * h`` in both modes (delta_common.timebase). A plant fault
+(joint range, speed, loop closure, non-finite state) puts the plant in its safe state: zero
+torque from then on, an ERROR on ``/diagnostics`` and in the log.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import Any
+
+import numpy as np
+from geometry_msgs.msg import PointStamped
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+
+from delta_common import qos
+from delta_common.config import load_robot, load_scenarios
+from delta_common.diagnostics import LEVEL_ERROR, REJECTED, WATCHDOG_TRIPS, LoopDiagnostics
+from delta_common.messages import (
+    ClockBuffer,
+    JointStateBuffer,
+    PointStampedBuffer,
+    effort_command_problem,
+    header_stamp_ns,
+)
+from delta_common.ros_params import ParamSpec, declare_parameters
+from delta_common.spin import FastLoop, RosSession, StopRequested, run_node, wait_for_matched
+from delta_common.timebase import step_stamp_ns
+from delta_sim.plant import DeltaPlant
+from delta_traj.kinematics import DeltaGeometry
+from delta_traj.trajectory import path_start_joints
+
+NODE_NAME = "delta_simulator"
+EXIT_LOCKSTEP_TIMEOUT = 3
+MISSED_CYCLES = "missed cycles"
+PLANT_FAULTS = "plant faults"
+PROGRESS_EVERY_STEPS = 1000
+
+SIMULATOR_PARAMS = (
+    ParamSpec("mode", "lockstep", "timing mode", choices=("lockstep", "realtime"),
+              read_only=True),
+    ParamSpec("steps", 0, "1 ms steps to run, then exit (0: until stopped)",
+              range=(0, 1_000_000_000), read_only=True),
+    ParamSpec("robot_config", "", "robot YAML (empty: config/robot.yaml)", read_only=True),
+    ParamSpec("scenarios_config", "", "scenarios YAML giving the start pose (empty: default)",
+              read_only=True),
+    ParamSpec("seed", 0, "seed of the encoder noise", range=(0, 2**31 - 1), read_only=True),
+    ParamSpec("lockstep_timeout", 10.0, "lockstep: seconds to wait for the command of a step",
+              range=(0.01, 3600.0), unit="s"),
+    ParamSpec("watchdog_timeout", 0.005, "realtime: command age beyond which zero torque "
+              "is applied", range=(0.001, 1.0), unit="s"),
+    ParamSpec("expected_subscribers", 1, "readers of /joint_states to wait for before step 0",
+              range=(0, 100), read_only=True),
+    ParamSpec("startup_timeout", 60.0, "seconds to wait for the peers at start",
+              range=(0.1, 3600.0), unit="s", read_only=True),
+    ParamSpec("startup_settle", 1.0, "seconds to wait after discovery, for peers to match "
+              "each other", range=(0.0, 60.0), unit="s", read_only=True),
+    ParamSpec("publish_clock", True, "lockstep: publish /clock at every step", read_only=True),
+    qos.QOS_DEPTH_PARAM,
+)
+
+
+class CommandGate:
+    """Validation and watchdog of effort commands (ROS-free logic of both modes)."""
+
+    def __init__(self, watchdog_ns: int) -> None:
+        self.watchdog_ns = watchdog_ns
+        self.torque = np.zeros(3)
+        self.stamp_ns: int | None = None
+        self.tripped = False
+        self.last_reason = ""
+
+    def offer(self, msg: JointState, *, expected_ns: int | None = None,
+              newest_allowed_ns: int | None = None) -> str | None:
+        """Accept ``msg`` as the command to apply, or return why it is rejected."""
+        reason = effort_command_problem(msg)
+        stamp = header_stamp_ns(msg)
+        if reason is None and expected_ns is not None and stamp != expected_ns:
+            reason = f"stamp {stamp} ns does not answer step {expected_ns} ns"
+        if reason is None and newest_allowed_ns is not None and stamp > newest_allowed_ns:
+            reason = f"stamp {stamp} ns is in the future (plant at {newest_allowed_ns} ns)"
+        if reason is None and self.stamp_ns is not None and stamp <= self.stamp_ns \
+                and expected_ns is None:
+            reason = f"stamp {stamp} ns is not newer than the last command"
+        if reason is not None:
+            self.last_reason = reason
+            return reason
+        self.torque[:] = msg.effort
+        self.stamp_ns = stamp
+        return None
+
+    def torque_at(self, now_ns: int) -> tuple[np.ndarray, bool]:
+        """Realtime: the torque to apply at plant time ``now_ns``, and whether it tripped now."""
+        fresh = self.stamp_ns is not None and now_ns - self.stamp_ns <= self.watchdog_ns
+        if fresh:
+            self.tripped = False
+            return self.torque, False
+        newly = not self.tripped and self.stamp_ns is not None
+        self.tripped = True
+        return np.zeros(3), newly
+
+
+class SimulatorNode:
+    """The node: parameters, publishers, the plant, and one loop per timing mode."""
+
+    def __init__(self, session: RosSession) -> None:
+        node = session.create_node(NODE_NAME)
+        self.node = node
+        self.log = node.get_logger()
+        self.p = declare_parameters(node, SIMULATOR_PARAMS)
+        robot_cfg = load_robot(self.p.robot_config or None)
+        scenarios_cfg = load_scenarios(self.p.scenarios_config or None)
+        self.period_ns = round(float(robot_cfg["sampling_period"]) * 1e9)
+        self.geometry = DeltaGeometry.from_config(robot_cfg)
+        self.q0 = path_start_joints(self.geometry, scenarios_cfg)
+        self.plant = DeltaPlant(robot_cfg, seed=self.p.seed)
+        session.on_close(self.plant.close)
+        depth = self.p.qos_depth
+        self.state_pub = node.create_publisher(JointState, qos.JOINT_STATES, qos.data_qos(depth))
+        self.pose_pub = node.create_publisher(PointStamped, qos.PLATFORM_POSE,
+                                              qos.data_qos(depth))
+        self.clock_pub = None
+        if self.p.mode == "lockstep" and self.p.publish_clock:
+            self.clock_pub = node.create_publisher(Clock, qos.CLOCK, qos.clock_qos())
+        housekeeping = 0.25 if self.p.mode == "lockstep" else None
+        self.loop = FastLoop(node, housekeeping_period_s=housekeeping)
+        session.on_close(self.loop.close)
+        self.cmd_sub = self.loop.create_subscription(JointState, qos.EFFORT_COMMAND,
+                                                     qos.data_qos(depth))
+        self.state_msg = JointStateBuffer()
+        self.pose_msg = PointStampedBuffer(frame_id="task")
+        self.clock_msg = ClockBuffer()
+        self.gate = CommandGate(round(self.p.watchdog_timeout * 1e9))
+        nominal = self.period_ns / 1e9 if self.p.mode == "realtime" else None
+        self.diag = LoopDiagnostics(node, nominal_period_s=nominal,
+                                    counters=(REJECTED, WATCHDOG_TRIPS, MISSED_CYCLES,
+                                              PLANT_FAULTS),
+                                    warn_counters=(WATCHDOG_TRIPS, REJECTED, MISSED_CYCLES))
+        self.diag.set_value("mode", self.p.mode)
+        self.fault = ""
+        self.prev_q: np.ndarray | None = None
+
+    # -- publishing -------------------------------------------------------------------------
+    def publish_state(self, k: int, state: Any) -> int:
+        stamp = step_stamp_ns(k, self.period_ns)
+        if self.clock_pub is not None:
+            self.clock_msg.set_stamp_ns(stamp)
+            self.clock_pub.publish(self.clock_msg.msg)
+        q = state.q
+        qd = (q - self.prev_q) * (1e9 / self.period_ns) if self.prev_q is not None else q * 0.0
+        self.prev_q = q
+        msg = self.state_msg
+        msg.set_stamp_ns(stamp)
+        msg.set_position_from(q)
+        msg.set_velocity_from(qd)
+        msg.set_effort_from(state.tau_applied)
+        self.state_pub.publish(msg.msg)
+        plate = state.plate
+        self.pose_msg.set(stamp, float(plate[0]), float(plate[1]), float(plate[2]))
+        self.pose_pub.publish(self.pose_msg.msg)
+        return stamp
+
+    def apply(self, k: int, torque: np.ndarray) -> Any:
+        if self.fault:
+            torque = np.zeros(3)
+        state = self.plant.step(torque)
+        if state.fault and not self.fault:
+            self.fault = f"step {k + 1}: {state.fault}"
+            self.diag.count(PLANT_FAULTS)
+            self.diag.set_status(LEVEL_ERROR, f"safe state (zero torque): {self.fault}")
+            self.log.error(f"plant fault, safe state (zero torque) from now on: {self.fault}")
+        return state
+
+    def _reject(self, msg: Any, stamp: int) -> None:
+        self.diag.count(REJECTED)
+        reason = effort_command_problem(msg) or f"stamp {stamp} ns is not the step awaited"
+        self.log.warning(f"rejected /effort_command: {reason}", throttle_duration_sec=1.0)
+
+    def progress(self, k: int, started: float) -> None:
+        steps = self.p.steps
+        wall = time.monotonic() - started
+        rtf = (k * self.period_ns / 1e9) / wall if wall > 0 else float("nan")
+        total = f"/{steps}" if steps else ""
+        self.log.info(f"progress: step {k}{total}, {rtf:.2f}x real time")
+
+    # -- the loops --------------------------------------------------------------------------
+    def wait_for_peers(self) -> None:
+        wait_for_matched([self.state_pub], [self.cmd_sub], timeout_s=self.p.startup_timeout,
+                         settle_s=0.0)
+        deadline = time.monotonic() + self.p.startup_timeout
+        while self.state_pub.get_subscription_count() < self.p.expected_subscribers:
+            if time.monotonic() > deadline:
+                raise TimeoutError(
+                    f"only {self.state_pub.get_subscription_count()} of "
+                    f"{self.p.expected_subscribers} /joint_states readers appeared")
+            self.loop.wait(0.05)
+        end = time.monotonic() + self.p.startup_settle
+        while time.monotonic() < end:
+            self.loop.wait(0.05)
+
+    def run_lockstep(self) -> int:
+        state = self.plant.reset(self.q0)
+        self.wait_for_peers()
+        self.log.info(f"lockstep: starting ({self.p.steps or 'unlimited'} steps)")
+        steps = self.p.steps or sys.maxsize
+        timeout = self.p.lockstep_timeout
+        started = time.monotonic()
+        for k in range(steps):
+            stamp = self.publish_state(k, state)
+            while True:
+                try:
+                    msg = self.loop.wait_for_stamp(self.cmd_sub, stamp, timeout,
+                                                   on_other=self._reject)
+                except TimeoutError:
+                    self.log.error(f"lockstep: no /effort_command for step {k} (stamp "
+                                   f"{stamp} ns) within {timeout:.1f} s: controller dead or "
+                                   "not connected; stopping")
+                    print(f"{NODE_NAME}: no /effort_command for step {k} within {timeout} s",
+                          file=sys.stderr, flush=True)
+                    return EXIT_LOCKSTEP_TIMEOUT
+                reason = self.gate.offer(msg, expected_ns=stamp)
+                if reason is None:
+                    break
+                self._reject(msg, stamp)
+            state = self.apply(k, self.gate.torque)
+            self.diag.tick()
+            if (k + 1) % PROGRESS_EVERY_STEPS == 0:
+                self.progress(k + 1, started)
+        self.publish_state(steps, state)
+        self.progress(steps, started)
+        self.log.info(f"lockstep: done after {steps} steps"
+                      + (f" (fault: {self.fault})" if self.fault else ""))
+        return 0
+
+    def run_realtime(self) -> int:
+        state = self.plant.reset(self.q0)
+        self.wait_for_peers()
+        self.log.info("realtime: starting at 1 kHz on the wall clock")
+        steps = self.p.steps or sys.maxsize
+        period = self.period_ns
+        next_tick = time.perf_counter_ns()
+        started = time.monotonic()
+        stamp = self.publish_state(0, state)
+        for k in range(steps):
+            next_tick += period
+            answered = False
+            while True:  # take commands until this step's deadline
+                while (msg := self.loop.take(self.cmd_sub)) is not None:
+                    if self.gate.offer(msg, newest_allowed_ns=stamp) is None:
+                        answered = answered or self.gate.stamp_ns == stamp
+                    else:
+                        self._reject(msg, header_stamp_ns(msg))
+                remaining = next_tick - time.perf_counter_ns()
+                if remaining <= 0:
+                    break
+                self.loop.wait(remaining / 1e9)
+            if not answered:
+                self.diag.count(MISSED_CYCLES)
+            torque, tripped = self.gate.torque_at(stamp)
+            if tripped:
+                self.diag.count(WATCHDOG_TRIPS)
+                self.log.warning(f"watchdog: no command for {self.p.watchdog_timeout * 1e3:.1f}"
+                                 f" ms at step {k}: zero torque")
+            state = self.apply(k, torque)
+            stamp = self.publish_state(k + 1, state)
+            self.diag.tick()
+            if (k + 1) % PROGRESS_EVERY_STEPS == 0:
+                self.progress(k + 1, started)
+        return 0
+
+    def run(self) -> int:
+        try:
+            return self.run_lockstep() if self.p.mode == "lockstep" else self.run_realtime()
+        except StopRequested:
+            self.log.info("stopped")
+            return 0
+
+
+def _body(session: RosSession) -> int:
+    return SimulatorNode(session).run()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Console script ``delta_simulator``."""
+    return run_node(NODE_NAME, _body, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

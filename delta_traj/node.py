@@ -1,0 +1,141 @@
+"""``delta_trajectory``: the paper's pick-and-place references on ``/reference`` (thin shell).
+
+Follows the plant's time: each ``/joint_states`` sample stamped t_k makes it publish the
+reference point for t_k + ``lookahead`` steps (and, at the first sample, every point from
+t_k on), as ``trajectory_msgs/JointTrajectory`` with one point (positions, velocities,
+accelerations; header.stamp = the time the point is for), plus the desired plate position
+on ``/reference_pose``. Publishing ahead keeps the trajectory off the lockstep critical path
+(simulator -> controller -> simulator): the controller pairs state and reference by stamp.
+
+Trajectory time is ``stamp - origin`` with ``origin`` the first stamp seen (0 in lockstep),
+converted only through delta_common.timebase, so every point equals the headless run's.
+Only the stamp of ``/joint_states`` is read (raw subscription, no deserialisation).
+"""
+
+from __future__ import annotations
+
+import struct
+import sys
+
+from geometry_msgs.msg import PointStamped
+from sensor_msgs.msg import JointState
+from trajectory_msgs.msg import JointTrajectory
+
+from delta_common import qos
+from delta_common.config import load_robot, load_scenarios
+from delta_common.diagnostics import REJECTED, LoopDiagnostics
+from delta_common.messages import PointStampedBuffer, TrajectoryPointBuffer
+from delta_common.ros_params import ParamSpec, declare_parameters
+from delta_common.spin import FastLoop, RosSession, StopRequested, run_node
+from delta_common.timebase import join_stamp, stamp_to_seconds
+from delta_traj.kinematics import DeltaGeometry
+from delta_traj.trajectory import JointReference, PickAndPlaceTrajectory, scenario_names
+
+NODE_NAME = "delta_trajectory"
+_STAMP = struct.Struct("<iI")  # header.stamp right after the 4-byte CDR encapsulation
+
+TRAJECTORY_PARAMS = (
+    ParamSpec("scenario", "scenario1", "scenario of scenarios.yaml to play",
+              choices=("scenario1", "scenario2"), read_only=True),
+    ParamSpec("robot_config", "", "robot YAML (empty: config/robot.yaml)", read_only=True),
+    ParamSpec("scenarios_config", "", "scenarios YAML (empty: config/scenarios.yaml)",
+              read_only=True),
+    ParamSpec("lookahead", 2, "publish the point this many steps ahead of the plant",
+              range=(0, 100), read_only=True),
+    qos.QOS_DEPTH_PARAM,
+)
+
+
+def stamp_of_raw_joint_state(raw: bytes) -> int:
+    """Header stamp (ns) of a serialized JointState, read in place."""
+    sec, nanosec = _STAMP.unpack_from(raw, 4)
+    return join_stamp(sec, nanosec)
+
+
+class TrajectoryNode:
+    """Publishes reference points ahead of the plant's time."""
+
+    def __init__(self, session: RosSession) -> None:
+        node = session.create_node(NODE_NAME)
+        self.node = node
+        self.log = node.get_logger()
+        self.p = declare_parameters(node, TRAJECTORY_PARAMS)
+        robot_cfg = load_robot(self.p.robot_config or None)
+        scenarios_cfg = load_scenarios(self.p.scenarios_config or None)
+        if self.p.scenario not in scenario_names(scenarios_cfg):
+            raise ValueError(f"unknown scenario '{self.p.scenario}'")
+        self.period_ns = round(float(robot_cfg["sampling_period"]) * 1e9)
+        geometry = DeltaGeometry.from_config(robot_cfg)
+        self.trajectory = PickAndPlaceTrajectory.from_config(scenarios_cfg, self.p.scenario)
+        self.reference = JointReference(geometry, self.trajectory)
+        depth = self.p.qos_depth
+        # Room for the first burst (lookahead + 1 points) without dropping any.
+        ref_depth = max(depth, self.p.lookahead + 2)
+        self.ref_pub = node.create_publisher(JointTrajectory, qos.REFERENCE,
+                                             qos.data_qos(ref_depth))
+        self.pose_pub = node.create_publisher(PointStamped, qos.REFERENCE_POSE,
+                                              qos.data_qos(ref_depth))
+        self.loop = FastLoop(node)
+        session.on_close(self.loop.close)
+        self.state_sub = self.loop.create_subscription(JointState, qos.JOINT_STATES,
+                                                       qos.data_qos(depth), raw=True)
+        self.ref_msg = TrajectoryPointBuffer()
+        self.pose_msg = PointStampedBuffer(frame_id="task")
+        self.diag = LoopDiagnostics(node)
+        self.diag.set_value("scenario", self.p.scenario)
+        self.diag.set_value("duration [s]", f"{self.trajectory.duration:.4f}")
+        self.origin_ns: int | None = None
+        self.next_ns: int | None = None  # next reference stamp to publish
+
+    def publish_point(self, stamp_ns: int) -> None:
+        t = stamp_to_seconds(stamp_ns - self.origin_ns)
+        q, qd, qdd = self.reference.sample_tuple(t)
+        self.ref_msg.set_stamp_ns(stamp_ns)
+        self.ref_msg.set_point(q, qd, qdd)
+        self.ref_pub.publish(self.ref_msg.msg)
+        p = self.trajectory.state_tuple(t)[0]
+        self.pose_msg.set(stamp_ns, p[0], p[1], p[2])
+        self.pose_pub.publish(self.pose_msg.msg)
+
+    def on_state(self, stamp_ns: int) -> None:
+        if self.origin_ns is None:
+            self.origin_ns = stamp_ns
+            self.next_ns = stamp_ns
+            self.log.info(f"{self.p.scenario}: trajectory of {self.trajectory.duration:.3f} s "
+                          f"starts at plant time {stamp_ns} ns")
+        elif stamp_ns < self.origin_ns:
+            self.diag.count(REJECTED)
+            self.log.warning(f"rejected /joint_states stamp {stamp_ns} ns before the origin",
+                             throttle_duration_sec=1.0)
+            return
+        horizon = stamp_ns + self.p.lookahead * self.period_ns
+        while self.next_ns <= horizon:
+            self.publish_point(self.next_ns)
+            self.next_ns += self.period_ns
+        self.diag.tick()
+
+    def run(self) -> int:
+        try:
+            while True:
+                if not self.loop.wait(1.0):
+                    continue
+                while (raw := self.loop.take(self.state_sub)) is not None:
+                    if len(raw) < 12:
+                        self.diag.count(REJECTED)
+                        continue
+                    self.on_state(stamp_of_raw_joint_state(raw))
+        except StopRequested:
+            return 0
+
+
+def _body(session: RosSession) -> int:
+    return TrajectoryNode(session).run()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Console script ``delta_trajectory``."""
+    return run_node(NODE_NAME, _body, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
