@@ -347,8 +347,8 @@ class StudySettings:
     gl_long_rest_s: float = 2.0   # second run per N with this rest after the path (0: off)
     gl_hold_memory: int = 10      # memory of the k_p hold check (long rest, all scenarios)
     gl_hold_k_p: tuple[float, ...] = (1.0, 20.0)  # switching gains tried there (may be empty)
-    benchmark_steps: int = 5000
-    benchmark_repeats: int = 3
+    benchmark_steps: int = 2000   # short windows, best of many: robust to other jobs' load
+    benchmark_repeats: int = 7    # interleaved rounds over all N (step_costs)
     m_bars: tuple[float, ...] = (0.0005, 0.001, 0.002, 0.003, 0.005, 0.01, 0.02, 0.03)
     m_bar_laws: tuple[str, ...] = ("tdcfos", "tdcios")
     m_bar_scenario: str = "scenario2"
@@ -391,7 +391,7 @@ class StudySettings:
     @classmethod
     def quick(cls) -> StudySettings:
         return cls(gl_memories=(10, 1000, 10000), gl_hold_k_p=(), benchmark_steps=1000,
-                   benchmark_repeats=2,
+                   benchmark_repeats=3,
                    m_bars=(0.0005, 0.001, 0.005, 0.03), m_bar_bisections=0,
                    robustness_cases=("none", "payload_0.2kg", "force_step"),
                    encoder_counts=(1024, 4096, 16384))
@@ -458,6 +458,23 @@ def truncated_static_gain(order: float, memory: int, period: float) -> float:
     return float(np.sum(gl_coefficients(order, int(memory) + 1)) * period ** (-order))
 
 
+def step_costs(memories: Sequence[int], steps: int, rounds: int,
+               params: ControllerParams) -> dict[Any, float]:
+    """µs per TDCFOS step for each memory, plus ``"tdcios"`` (N = 1000) for reference.
+
+    ``benchmark_step`` once per memory and round, the memories interleaved, and the best
+    round kept: load from other processes then spreads over all memories instead of
+    spoiling one of them.
+    """
+    best: dict[Any, float] = {}
+    for _ in range(rounds):
+        for key in (*(int(m) for m in memories), "tdcios"):
+            law, memory = ("tdcios", 1000) if key == "tdcios" else ("tdcfos", key)
+            us = benchmark_step(law, memory, steps=steps, repeats=1, params=params)
+            best[key] = min(best.get(key, math.inf), us)
+    return best
+
+
 def gl_memory_study(runner: EpisodeRunner, settings: StudySettings) -> StudyResult:
     """TDCFOS with GL memory N (eq. 24): tracking, chattering and cost per controller step.
 
@@ -472,9 +489,11 @@ def gl_memory_study(runner: EpisodeRunner, settings: StudySettings) -> StudyResu
     per_n = 2 if settings.gl_long_rest_s > 0 else 1
     total = per_n * len(settings.gl_memories) * len(settings.gl_scenarios)
     index = 0
+    costs = step_costs(settings.gl_memories, settings.benchmark_steps,
+                       settings.benchmark_repeats, runner.params)
+    reference_us = costs.pop("tdcios")
     for memory in settings.gl_memories:
-        cost = benchmark_step("tdcfos", int(memory), steps=settings.benchmark_steps,
-                              repeats=settings.benchmark_repeats, params=runner.params)
+        cost = costs[int(memory)]
         dc_gain = k_d * truncated_static_gain(1.0 + lam, memory, runner.period)
         for scenario in settings.gl_scenarios:
             index += 1
@@ -511,12 +530,11 @@ def gl_memory_study(runner: EpisodeRunner, settings: StudySettings) -> StudyResu
                 row[f"{scenario}_verdict"] = sl.verdict
                 row[f"{scenario}_error"] = sl.error_true_max
             hold_rows.append(row)
-    reference_us = benchmark_step("tdcios", 1000, steps=settings.benchmark_steps,
-                                  repeats=settings.benchmark_repeats, params=runner.params)
     notes = [f"TDCFOS, Table 2 gains, λ = {lam}; `tv_per_s` is the mean over the joints of "
              "the commanded torque's total variation per second; `us_per_step` from "
-             f"`benchmark_step('tdcfos', N)` (best of {settings.benchmark_repeats} × "
-             f"{settings.benchmark_steps} steps; TDCIOS for reference: {reference_us:.1f} µs).",
+             f"`benchmark_step('tdcfos', N)` (best of {settings.benchmark_repeats} interleaved "
+             f"rounds of {settings.benchmark_steps} steps; TDCIOS for reference: "
+             f"{reference_us:.1f} µs).",
              "`dc_gain` = k_d·h^(−1−λ)·Σ_{j≤N} c_j(1+λ) (1/s²): static gain of the truncated "
              "k_d·D^(1+λ) in u (eq. 28); negative = positive feedback on e. The switching "
              "term k_p·sign(s) can hold it only while |e| < `hold_bound` = k_p/|dc_gain| "
@@ -836,7 +854,7 @@ _HEADERS = {
     "rmse_norm_vs_tdc": "RMSE norm vs TDC (%)", "mae_max_vs_tdc": "MAE max vs TDC (%)",
     "k_p": "k_p (rad/s²)", "scenario1_verdict": "scenario 1", "scenario2_verdict": "scenario 2",
     "scenario1_error": "sc. 1 max error (rad)", "scenario2_error": "sc. 2 max error (rad)",
-    "dc_gain": "k_d·DC(D^1+λ) (1/s²)", "hold_bound": "k_p/|DC| (rad)",
+    "dc_gain": "k_d·DC(D^1+λ) (1/s²)", "hold_bound": "hold bound k_p/DC (rad)",
     "verdict_long_rest": "verdict, long rest", "error_long_rest": "max error, long rest (rad)",
     "largest_stable": "largest stable M̄", "smallest_diverged": "smallest unstable M̄",
     "largest_stable_over_lambda_min": "largest stable M̄/λmin", "runs": "bisection runs",
@@ -868,9 +886,13 @@ def _cell(key: str, value: Any) -> str:
 
 def markdown_table(columns: Sequence[str], rows: Sequence[Mapping[str, Any]]) -> str:
     """A Markdown table of ``rows`` (dicts) in the order of ``columns``."""
-    lines = ["| " + " | ".join(_HEADERS.get(c, c) for c in columns) + " |",
+    def escape(text: str) -> str:
+        return text.replace("|", "\\|")
+
+    lines = ["| " + " | ".join(escape(_HEADERS.get(c, c)) for c in columns) + " |",
              "|" + "---|" * len(columns)]
-    lines += ["| " + " | ".join(_cell(c, row.get(c)) for c in columns) + " |" for row in rows]
+    lines += ["| " + " | ".join(escape(_cell(c, row.get(c))) for c in columns) + " |"
+              for row in rows]
     return "\n".join(lines)
 
 
@@ -925,8 +947,9 @@ def plot_study(result: StudyResult, run_dir: Path) -> list[str]:
             ax.set_xlabel("GL memory N")
             ax.set_ylabel(label)
             ax.grid(True, which="both", alpha=0.3)
+        axes[0].set_yscale("log")
         axes[0].legend()
-        fig.suptitle("TDCFOS: GL memory")
+        fig.suptitle("TDCFOS: GL memory (0.2 s rest after the path)")
         return [_save(fig, run_dir, "gl_memory.png")]
     if result.name == "m_bar":
         fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))

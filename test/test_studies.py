@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+import re
 
 import numpy as np
 import pytest
@@ -47,6 +48,9 @@ def test_gl_memory_study_short_run_has_finite_documented_columns(short_runner):
         assert row["mae_max"] >= row["rmse_norm"] / math.sqrt(3)
     text = format_study(result)
     assert "| scenario | N |" in text and "RMSE norm (rad)" in text and "µs/step" in text
+    table = [line for line in text.splitlines() if line.startswith("|")]
+    cells = {len(re.split(r"(?<!\\)\|", line)) for line in table}
+    assert len(table) == 2 + len(result.rows) and cells == {len(GL_MEMORY_COLUMNS) + 2}
 
 
 def test_clearly_diverging_m_bar_is_flagged(short_runner):
