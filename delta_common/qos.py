@@ -1,7 +1,7 @@
 """QoS profiles and topic names of the node graph (ARCHITECTURE.md, "Interfaces"). Uses rclpy.
 
 * data topics (``/joint_states``, ``/reference``, ``/effort_command``, ``/controller/state``,
-  ``/platform_pose``, ``/reference_pose``): reliable, keep last ``depth`` (10 by default,
+  ``/platform_pose``, ``/reference_pose``): reliable, keep last ``depth`` (100 by default,
   the ``qos_depth`` parameter of every node), volatile. Reliable is what makes lockstep
   lossless; keep-last bounds memory when a reader stalls.
 * ``/diagnostics`` and ``/clock``: the ROS 2 default profile (reliable, keep last 10).
@@ -25,7 +25,10 @@ from rclpy.qos import (
 
 from delta_common.ros_params import ParamSpec
 
-DEFAULT_DATA_DEPTH = 10
+#: Keep last 100 (100 ms at 1 kHz): ARCHITECTURE.md's "keep last 10 (configurable)" raised so
+#: that a reader that lags by a few milliseconds (the recorder writing a chunk, a test
+#: listener) loses nothing: a reliable keep-last writer drops what its history overwrites.
+DEFAULT_DATA_DEPTH = 100
 
 JOINT_STATES = "/joint_states"
 REFERENCE = "/reference"
