@@ -21,6 +21,7 @@ delta_can_bridge:
     startup_timeout: 10.0              # s, keep trying the SDO configuration while the drives boot [assumption]
     fault_reaction: quick_stop         # quick_stop (controlword 0x0002) | zero_torque (stay enabled, 0 torque)
     rpdo_transmission_type: 255        # 255 = torque applied on arrival (least delay); 1 = at the next SYNC (+1 cycle) [assumption]
+    pdo_layout: full                   # full (2 TPDOs/drive, 106 % of 1 Mbit/s at 1 kHz) | compact (1 TPDO, 75 %): compact on a real bus
     sdo_timeout: 0.3                   # s, per SDO request [assumption]
     verify_drive_settings: error       # error | warn | off: check 0x6076 / 0x608F / 0x6091 against robot.yaml
     heartbeat_ms: 0                    # 0x1017 producer heartbeat to write, 0 = leave the drive's setting [assumption]

@@ -25,7 +25,12 @@ Start-up (:meth:`DriveBridge.connect`, :meth:`DriveBridge.configure`):
    TPDO2   0x280+id   velocity actual 0x606C (32), torque actual 0x6077 (16)
    ======  =========  ===================================================
 
-   every other PDO disabled; then NMT OPERATIONAL.
+   (``pdo_layout="full"``, the default), or with ``pdo_layout="compact"`` one 8-byte
+   TPDO1 = statusword, position actual, torque actual per drive, the velocity then being
+   the bridge's difference of consecutive positions. Every other PDO disabled; then NMT
+   OPERATIONAL. Bus load (worst-case bit stuffing, :func:`bus_load`): full 1060 bit per
+   cycle, 106 % of 1 Mbit/s at 1 kHz, so a real 1 Mbit/s bus needs ``compact`` (745 bit,
+   75 %); the in-process and udp_multicast buses have no such limit.
 
    ``rpdo_transmission_type`` 255 (default, asynchronous): the bridge sends RPDO1 as soon
    as a command arrives and the drive applies it on arrival, so the command answering the
@@ -117,14 +122,35 @@ OD_ENCODER_RESOLUTION = 0x608F
 OD_GEAR_RATIO = 0x6091
 OD_SUPPORTED_MODES = 0x6502
 
+PdoLayout = tuple[tuple[int, int, tuple[tuple[int, int], ...]], ...]
 #: The PDO mapping the bridge writes: (PDO number, COB-ID base, [(index, bits)]).
-RPDO_LAYOUT: tuple[tuple[int, int, tuple[tuple[int, int], ...]], ...] = (
+RPDO_LAYOUT: PdoLayout = (
     (1, 0x200, ((OD_CONTROLWORD, 16), (OD_TARGET_TORQUE, 16))),
 )
-TPDO_LAYOUT: tuple[tuple[int, int, tuple[tuple[int, int], ...]], ...] = (
-    (1, 0x180, ((OD_STATUSWORD, 16), (OD_POSITION_ACTUAL, 32), (OD_MODE_DISPLAY, 8))),
-    (2, 0x280, ((OD_VELOCITY_ACTUAL, 32), (OD_TORQUE_ACTUAL, 16))),
-)
+TPDO_LAYOUTS: dict[str, PdoLayout] = {
+    "full": (
+        (1, 0x180, ((OD_STATUSWORD, 16), (OD_POSITION_ACTUAL, 32), (OD_MODE_DISPLAY, 8))),
+        (2, 0x280, ((OD_VELOCITY_ACTUAL, 32), (OD_TORQUE_ACTUAL, 16))),
+    ),
+    "compact": (
+        (1, 0x180, ((OD_STATUSWORD, 16), (OD_POSITION_ACTUAL, 32), (OD_TORQUE_ACTUAL, 16))),
+    ),
+}
+TPDO_LAYOUT = TPDO_LAYOUTS["full"]
+
+
+def frame_bits(data_bytes: int) -> int:
+    """Bits on the wire of a CAN 2.0A data frame, worst-case bit stuffing, with the IFS."""
+    stuffed = 34 + 8 * data_bytes  # SOF .. CRC, where stuffing applies
+    return 47 + 8 * data_bytes + (stuffed - 1) // 4
+
+
+def bus_load(layout: PdoLayout, drives: int = 3, period_s: float = 1e-3,
+             bitrate: int = 1_000_000) -> float:
+    """Fraction of the bus one cycle takes: SYNC + RPDO1 + the TPDOs of every drive."""
+    per_drive = sum(frame_bits(sum(b for _, b in e) // 8) for _, _, e in RPDO_LAYOUT)
+    per_drive += sum(frame_bits(sum(b for _, b in e) // 8) for _, _, e in layout)
+    return (frame_bits(0) + drives * per_drive) / (period_s * bitrate)
 #: Transmission type 1: synchronous, every SYNC (CiA 301).
 SYNC_EVERY_CYCLE = 1
 STATUSWORD_FAULT_BIT = 0x0008
@@ -200,6 +226,7 @@ class BridgeConfig:
     verify_drive_settings: str = "error"  # error | warn | off
     heartbeat_ms: int = 0  # 0x1017 written when > 0
     realtime_priority: int = 0  # SCHED_FIFO priority of the SYNC thread, 0 = normal
+    pdo_layout: str = "full"  # full | compact (TPDO_LAYOUTS)
 
     def __post_init__(self) -> None:
         ids = tuple(int(n) for n in self.node_ids)
@@ -225,10 +252,17 @@ class BridgeConfig:
                 ) from None
         if not self.interface:
             raise ConfigError("interface must not be empty")
+        if self.pdo_layout not in TPDO_LAYOUTS:
+            raise ConfigError(f"pdo_layout must be one of {sorted(TPDO_LAYOUTS)}, "
+                              f"got {self.pdo_layout}")
         if not (1 <= int(self.rpdo_transmission_type) <= 240
                 or int(self.rpdo_transmission_type) in (254, 255)):
             raise ConfigError("rpdo_transmission_type must be 1..240, 254 or 255, got "
                               f"{self.rpdo_transmission_type}")
+
+    @property
+    def tpdo_layout(self) -> PdoLayout:
+        return TPDO_LAYOUTS[self.pdo_layout]
 
     @property
     def rpdo_asynchronous(self) -> bool:
@@ -303,6 +337,9 @@ class BridgeStatus:
     sync_rate_hz: float
     sync_period_std_us: float
     sync_max_deviation_us: float
+    feedback_latency_p50_us: float = math.nan
+    feedback_latency_p99_us: float = math.nan
+    bus_load: float = math.nan
 
 
 _STRUCT_CODES = {
@@ -387,6 +424,8 @@ class _DriveLink:
         self.rpdo_struct: struct.Struct | None = None  # (controlword, target torque)
         self.tpdo_structs: dict[int, tuple[tuple[int, ...], struct.Struct]] = {}
         self.last_sent: tuple[int, int, int] | None = None  # (cw, torque, cycle)
+        self.velocity_from_positions = False
+        self.previous_position: tuple[int, int] | None = None  # (cycle, counts)
         self.callbacks_installed = False
 
     @property
@@ -446,6 +485,8 @@ class DriveBridge:
         self.counters = collections.Counter()
         self._send_error_streak = 0
         self._sync_sent_ns: collections.deque[int] = collections.deque(maxlen=5000)
+        # SYNC sent -> last TPDO of that cycle received, seconds (CAN timestamps)
+        self._feedback_latency_s: collections.deque[float] = collections.deque(maxlen=5000)
         # realtime thread
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -496,6 +537,11 @@ class DriveBridge:
             link.node.nmt.state = "OPERATIONAL"
         self._set_state(BridgeState.CONFIGURED)
         logger.info("drives configured: cyclic synchronous torque, PDOs mapped, NMT started")
+        load = self.estimated_bus_load()
+        if self.config.interface not in ("virtual", "udp_multicast") and load > 0.8:
+            logger.warning("estimated CAN bus load %.0f %% at %d bit/s (pdo_layout %s): "
+                           "use pdo_layout compact or a higher bit rate", 100 * load,
+                           self.config.bitrate, self.config.pdo_layout)
 
     def _sdo_write(self, link: _DriveLink, index: int, value: int, what: str,
                    subindex: int | None = None) -> None:
@@ -538,6 +584,8 @@ class DriveBridge:
         for name, read, expected, tolerance in checks:
             try:
                 actual = read()
+            except DriveNotRespondingError:
+                raise  # the drive is not there (yet): not a reason to skip the check
             except DriveSetupError as exc:
                 logger.warning("node %d: %s not checked (%s)", link.node_id, name, exc)
                 continue
@@ -590,7 +638,8 @@ class DriveBridge:
             node.tpdo.read()
             rpdo_type = self.config.rpdo_transmission_type
             for maps, layout, trans in ((node.rpdo, RPDO_LAYOUT, rpdo_type),
-                                        (node.tpdo, TPDO_LAYOUT, SYNC_EVERY_CYCLE)):
+                                        (node.tpdo, self.config.tpdo_layout,
+                                         SYNC_EVERY_CYCLE)):
                 wanted = {number: (base, entries) for number, base, entries in layout}
                 for number, pdo_map in maps.map.items():
                     pdo_map.clear()
@@ -614,7 +663,7 @@ class DriveBridge:
         wanted = tuple(index for index, _ in RPDO_LAYOUT[0][2])
         link.rpdo_struct = layout[1] if layout is not None and layout[0] == wanted else None
         link.tpdo_structs = {}
-        for number, _, _ in TPDO_LAYOUT:
+        for number, _, _ in self.config.tpdo_layout:
             tpdo_layout = pdo_struct(node.tpdo.map[number])
             if tpdo_layout is not None:
                 link.tpdo_structs[node.tpdo.map[number].cob_id] = tpdo_layout
@@ -625,12 +674,18 @@ class DriveBridge:
             if pdo_map.on_message in subs:
                 network.unsubscribe(pdo_map.cob_id, pdo_map.on_message)
         if not link.callbacks_installed:
-            for number, _, _ in TPDO_LAYOUT:
-                node.tpdo.map[number].add_callback(
-                    lambda pdo_map, link=link: self._on_tpdo(link, pdo_map)
-                )
+            for pdo_map in node.tpdo.map.values():
+                pdo_map.add_callback(lambda pdo_map, link=link: self._on_tpdo(link, pdo_map))
             link.callbacks_installed = True
-        link.tpdo_cycle = {node.tpdo.map[n].cob_id: -1 for n, _, _ in TPDO_LAYOUT}
+        link.tpdo_cycle = {node.tpdo.map[n].cob_id: -1 for n, _, _ in self.config.tpdo_layout}
+        link.velocity_from_positions = not any(
+            index == OD_VELOCITY_ACTUAL for _, _, e in self.config.tpdo_layout for index, _ in e
+        )
+
+    def estimated_bus_load(self) -> float:
+        """Worst-case fraction of the bus the cyclic traffic takes (:func:`bus_load`)."""
+        return bus_load(self.config.tpdo_layout, len(self.config.node_ids),
+                        self.config.sync_period_ns / 1e9, self.config.bitrate or 1_000_000)
 
     def pdo_mapping(self) -> dict[int, dict[str, list[tuple[int, int]]]]:
         """The mapping as the bridge configured it: node -> {'RPDO1': [(index, bits)], ...}."""
@@ -663,15 +718,18 @@ class DriveBridge:
         with self._lock:
             if OD_STATUSWORD in values:
                 link.statusword = int(values[OD_STATUSWORD])
+            cycle, stamp = self._cycle_of(pdo_map.timestamp)
             if OD_POSITION_ACTUAL in values:
-                link.position_counts = int(values[OD_POSITION_ACTUAL])
+                counts = int(values[OD_POSITION_ACTUAL])
+                if link.velocity_from_positions:
+                    link.velocity_units = self._differentiate(link, counts, cycle)
+                link.position_counts = counts
             if OD_MODE_DISPLAY in values:
                 link.mode_display = int(values[OD_MODE_DISPLAY])
             if OD_VELOCITY_ACTUAL in values:
                 link.velocity_units = int(values[OD_VELOCITY_ACTUAL])
             if OD_TORQUE_ACTUAL in values:
                 link.torque_actual = int(values[OD_TORQUE_ACTUAL])
-            cycle, stamp = self._cycle_of(pdo_map.timestamp)
             link.tpdo_count += 1
             link.last_tpdo_cycle = max(link.last_tpdo_cycle, cycle)
             link.tpdo_cycle[pdo_map.cob_id] = cycle
@@ -681,6 +739,9 @@ class DriveBridge:
                 if self._feedback_cycle > 0:
                     self.counters["incomplete_cycles"] += cycle - self._feedback_cycle - 1
                 self._feedback_cycle = cycle
+                sent = self._sync_sent_wall(cycle)
+                if sent is not None and pdo_map.timestamp is not None:
+                    self._feedback_latency_s.append(pdo_map.timestamp - sent)
                 feedback = self._make_feedback(cycle, stamp)
                 self._latest_feedback = feedback
                 self.counters["feedback"] += 1
@@ -691,6 +752,16 @@ class DriveBridge:
                     callback(feedback)
                 except Exception:  # a subscriber must not stop the bus
                     logger.exception("feedback callback failed")
+
+    def _differentiate(self, link: _DriveLink, counts: int, cycle: int) -> int:
+        """Velocity units from consecutive positions (compact layout: no 0x606C)."""
+        previous = link.previous_position
+        link.previous_position = (cycle, counts)
+        if previous is None or cycle <= previous[0]:
+            return link.velocity_units if previous is not None else 0
+        dt = (cycle - previous[0]) * self.config.sync_period_ns / 1e9
+        counts_per_s = (counts - previous[1]) / dt
+        return round(counts_per_s * self.units.velocity_units_per_count_s)
 
     def _cycle_of(self, timestamp: float | None) -> tuple[int, int]:
         """(cycle, stamp) of the last SYNC sent before a CAN message timestamp.
@@ -708,6 +779,12 @@ class DriveBridge:
             if sent <= timestamp:
                 return cycle, stamp
         return log[0][0], log[0][2]
+
+    def _sync_sent_wall(self, cycle: int) -> float | None:
+        for logged, sent, _ in reversed(self._sync_log):
+            if logged == cycle:
+                return sent
+        return None
 
     def _make_feedback(self, cycle: int, stamp_ns: int) -> JointFeedback:
         counts = [link.position_counts for link in self.links]
@@ -1066,8 +1143,17 @@ class DriveBridge:
         return (1e9 / float(np.mean(periods)), float(np.std(periods)) / 1e3,
                 float(np.max(np.abs(periods - nominal))) / 1e3)
 
+    def feedback_latency_us(self) -> tuple[float, float, float]:
+        """(p50, p99, max) of SYNC sent -> the cycle's last TPDO received, microseconds."""
+        samples = np.asarray(list(self._feedback_latency_s), dtype=float)
+        if samples.size == 0:
+            return math.nan, math.nan, math.nan
+        p50, p99 = np.percentile(samples, [50, 99])
+        return float(p50) * 1e6, float(p99) * 1e6, float(samples.max()) * 1e6
+
     def status(self) -> BridgeStatus:
         rate, std_us, max_dev_us = self.sync_statistics()
+        latency = self.feedback_latency_us()
         with self._lock:
             drives = tuple(
                 DriveStatus(
@@ -1092,7 +1178,8 @@ class DriveBridge:
                 commands_ignored_tripped=c["commands_ignored"], trips=c["trips"],
                 watchdog_trips=c["watchdog_trips"], overruns=c["overruns"],
                 send_errors=c["send_errors"], sync_rate_hz=rate, sync_period_std_us=std_us,
-                sync_max_deviation_us=max_dev_us,
+                sync_max_deviation_us=max_dev_us, feedback_latency_p50_us=latency[0],
+                feedback_latency_p99_us=latency[1], bus_load=self.estimated_bus_load(),
             )
 
     # ------------------------------------------------------------------ shutdown
@@ -1141,6 +1228,7 @@ def config_from_mapping(params: dict[str, Any]) -> BridgeConfig:
         fault_reaction=FaultReaction(str(params.get("fault_reaction", "quick_stop"))),
         rpdo_transmission_type=int(params.get("rpdo_transmission_type", 255)),
         sdo_timeout_s=float(params.get("sdo_timeout", 0.3)),
+        pdo_layout=str(params.get("pdo_layout", "full")),
         verify_drive_settings=str(params.get("verify_drive_settings", "error")),
         heartbeat_ms=int(params.get("heartbeat_ms", 0)),
         realtime_priority=int(params.get("realtime_priority", 0)),

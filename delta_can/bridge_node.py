@@ -113,6 +113,9 @@ BRIDGE_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("rpdo_transmission_type", 255, "RPDO1 transmission type: 255/254 = applied "
               "on arrival (sent at once per command), 1 = applied at the next SYNC",
               range=(1, 255), check=_rpdo_type_problem, read_only=True),
+    ParamSpec("pdo_layout", "full", "TPDOs: full = TPDO1 statusword+position+mode, TPDO2 "
+              "velocity+torque (106 % of 1 Mbit/s at 1 kHz); compact = one 8-byte TPDO, "
+              "velocity from positions (75 %)", choices=("full", "compact"), read_only=True),
     ParamSpec("sdo_timeout", 0.3, "SDO response timeout", range=(0.01, 10.0), unit="s",
               read_only=True),
     ParamSpec("verify_drive_settings", "error", "compare 0x6076/0x608F/0x6091 with "
@@ -328,6 +331,9 @@ def _loop_values(diag: LoopDiagnostics, status: BridgeStatus) -> None:
         "SYNC rate [Hz]": f"{status.sync_rate_hz:.1f}",
         "SYNC period std [us]": f"{status.sync_period_std_us:.1f}",
         "SYNC max deviation [us]": f"{status.sync_max_deviation_us:.1f}",
+        "SYNC to sample p50 [us]": f"{status.feedback_latency_p50_us:.0f}",
+        "SYNC to sample p99 [us]": f"{status.feedback_latency_p99_us:.0f}",
+        "estimated bus load [%]": f"{100 * status.bus_load:.0f}",
         "overruns (late cycles)": status.overruns,
         "cycles": status.cycles,
         "samples published": status.feedback_count,

@@ -59,6 +59,7 @@ def running(loop: CanLoop) -> CanLoop:
 def test_pdo_mapping_as_configured_read_back_by_sdo(rpdo_type: int) -> None:
     """An independent CANopen master reads the drives' PDO objects back over SDO."""
     loop = CanLoop(ROBOT, rpdo_transmission_type=rpdo_type)
+    assert loop.bridge.estimated_bus_load() == pytest.approx(1.06)
     bus = can.Bus(interface="virtual", channel=loop.channel)
     network = canopen.Network(bus)
     network.NOTIFIER_CYCLE = 0.05
@@ -325,3 +326,20 @@ def test_command_acts_within_the_cycle_or_one_cycle_later(rpdo_type: int, delay:
             start = chain.drives.joint_sample().qd.copy()
             chain.step(push)
             assert np.all(chain.drives.joint_sample().qd - start < free - 1e-3)
+
+
+def test_compact_layout_one_tpdo_and_velocity_from_positions() -> None:
+    with CanLoop(ROBOT, pdo_layout="compact") as chain:
+        mapping = chain.bridge.pdo_mapping()[2]
+        assert mapping["TPDO1"] == [(OD_STATUSWORD, 16), (OD_POSITION_ACTUAL, 32),
+                                    (OD_TORQUE_ACTUAL, 16)]
+        assert "TPDO2" not in mapping
+        assert chain.bridge.estimated_bus_load() < 0.8
+        chain.run_until_running()
+        for _ in range(30):  # push: about 1 rad/s after 30 ms
+            feedback = chain.step(np.full(3, 0.5))
+        assert feedback is not None
+        true_qd = chain.drives.joint_sample().qd  # one step after the sample
+        resolution = chain.units.rad_per_count / 1e-3  # one count per period
+        assert np.all(np.abs(feedback.velocity - true_qd) < 3 * resolution)
+        assert np.all(np.abs(feedback.velocity) > 5 * resolution)

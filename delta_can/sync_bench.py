@@ -1,0 +1,157 @@
+"""Measure the realtime CAN chain between two processes: ``python -m delta_can.sync_bench``.
+
+Starts ``delta_virtual_drives`` as its own process (own process group, always ended), runs
+the bridge core here in realtime mode on the same python-can bus (``udp_multicast`` by
+default, on a private port), answers every sample with a PD torque (the controller's
+place), and prints what the bridge saw: SYNC rate and period jitter on the sending side,
+late cycles (overruns), SYNC -> complete sample latency, incomplete cycles, trips; then
+the drives' own SYNC statistics (receiving side) from their log. No ROS.
+
+Example::
+
+    .venv/bin/python -m delta_can.sync_bench --duration 10
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from can.interfaces.udp_multicast import UdpMulticastBus
+
+from delta_can.bridge import (
+    BridgeConfig,
+    BridgeState,
+    DriveBridge,
+    DriveNotRespondingError,
+    JointFeedback,
+)
+from delta_can.units import DriveUnits
+from delta_common.config import load_robot
+
+
+def _stop(proc: subprocess.Popen[bytes], grace_s: float = 3.0) -> int | None:
+    """SIGINT, then SIGKILL of the whole process group."""
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGINT)
+        try:
+            proc.wait(timeout=grace_s)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=grace_s)
+    return proc.returncode
+
+
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of a process (Linux /proc)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return float("nan")
+
+
+def run(duration_s: float, interface: str, channel: str, port: int,
+        rpdo_type: int) -> dict[str, object]:
+    robot = load_robot()
+    units = DriveUnits.from_robot_config(robot)
+    log = Path(tempfile.mkdtemp(prefix="delta_can_bench_")) / "drives.log"
+    options = {"port": port} if interface == "udp_multicast" else {}
+    drive_argv = [sys.executable, "-m", "delta_can.virtual_drives", "--interface", interface,
+                  "--channel", channel, "--duration", str(duration_s + 30.0)]
+    drive_argv += [f"--bus-option=port={port}"] if options else []
+    with log.open("wb") as out:
+        drives = subprocess.Popen(drive_argv, stdout=out, stderr=subprocess.STDOUT,
+                                  start_new_session=True)
+    bridge = DriveBridge(BridgeConfig(interface=interface, channel=channel,
+                                      bus_options=options, rpdo_transmission_type=rpdo_type,
+                                      tpdo_timeout_ns=1_000_000_000,
+                                      command_watchdog_ns=1_000_000_000), units)
+    hold: list[np.ndarray] = []
+
+    def answer(feedback: JointFeedback) -> None:
+        if not hold:
+            hold.append(feedback.position.copy())
+        bridge.set_command(3.0 * (hold[0] - feedback.position) - 0.05 * feedback.velocity)
+
+    try:
+        bridge.connect()
+        deadline = time.monotonic() + 15.0
+        while True:
+            try:
+                bridge.configure()
+                break
+            except DriveNotRespondingError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.3)
+        bridge.add_feedback_callback(answer)
+        bridge.start_realtime()
+        if not bridge.wait_for_state(BridgeState.RUNNING, 5.0):
+            raise RuntimeError(f"bridge not running: {bridge.status()}")
+        time.sleep(1.0)  # warm-up
+        start = bridge.status()
+        cpu0, drives_cpu0, wall0 = time.process_time(), _cpu_seconds(drives.pid), time.monotonic()
+        time.sleep(duration_s)
+        end = bridge.status()
+        wall = time.monotonic() - wall0
+        bridge_cpu = (time.process_time() - cpu0) / wall
+        drives_cpu = (_cpu_seconds(drives.pid) - drives_cpu0) / wall
+        rate, std_us, max_dev_us = bridge.sync_statistics()
+        sent = np.diff(np.asarray(list(bridge._sync_sent_ns), dtype=np.int64)) / 1e3
+        dev = np.abs(sent - bridge.config.sync_period_ns / 1e3)
+        p50, p99, lat_max = bridge.feedback_latency_us()
+        result: dict[str, object] = {
+            "interface": interface, "rpdo_transmission_type": rpdo_type,
+            "duration_s": duration_s,
+            "sync_rate_hz": round(rate, 1),
+            "sync_period_std_us": round(std_us, 1),
+            "sync_abs_deviation_p50_us": round(float(np.percentile(dev, 50)), 1),
+            "sync_abs_deviation_p99_us": round(float(np.percentile(dev, 99)), 1),
+            "sync_abs_deviation_max_us": round(max_dev_us, 1),
+            "overruns": end.overruns - start.overruns,
+            "cycles": end.cycles - start.cycles,
+            "samples": end.feedback_count - start.feedback_count,
+            "incomplete_cycles": end.incomplete_cycles - start.incomplete_cycles,
+            "sync_to_sample_p50_us": round(p50, 0), "sync_to_sample_p99_us": round(p99, 0),
+            "sync_to_sample_max_us": round(lat_max, 0),
+            "trips": end.trips, "trip": str(end.trip) if end.trip else "",
+            "bridge_process_cpu": round(bridge_cpu, 2),
+            "drives_process_cpu": round(drives_cpu, 2),
+            "load_average_1min": round(os.getloadavg()[0], 2),
+        }
+    finally:
+        bridge.close()
+        _stop(drives)
+    stats = [line for line in log.read_text().splitlines() if "SYNC total" in line]
+    result["drives_side"] = stats[-1].split("]: ", 1)[-1] if stats else "(no statistics)"
+    return result
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m delta_can.sync_bench",
+                                     description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=10.0, help="measured seconds")
+    parser.add_argument("--interface", default="udp_multicast")
+    parser.add_argument("--channel", default=UdpMulticastBus.DEFAULT_GROUP_IPv6)
+    parser.add_argument("--port", type=int, default=0, help="udp port (0 = random private)")
+    parser.add_argument("--rpdo-type", type=int, default=255)
+    args = parser.parse_args(argv)
+    port = args.port or random.randint(44000, 44999)
+    result = run(args.duration, args.interface, args.channel, port, args.rpdo_type)
+    print(json.dumps(result, indent=2))
+    return 0 if not result["trips"] else 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
