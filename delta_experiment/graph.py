@@ -1,0 +1,151 @@
+"""The experiment over the ROS 2 graph: every node its own process, lockstep, one bag a run.
+
+For each (scenario, law) the runner starts, in one leased ROS domain with discovery kept
+on this host: the recorder (bag ``<run>/bags/<scenario>_<law>``), the controller, the
+trajectory node and the simulator (``steps`` = path duration + settling). The simulator
+waits for its readers, runs the steps and exits; the runner then stops the recorder
+(SIGINT: the bag is closed cleanly) and the other nodes (SIGINT, SIGTERM, then SIGKILL of
+the process group). Progress comes from the simulator's log. At the end ``delta_analyze``
+reads the bags and the runner prints Tables 3/4 from them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from delta_common.config import load_robot, load_scenarios
+from delta_common.processes import ProcessSet, lease_domain_id
+from delta_traj.trajectory import PickAndPlaceTrajectory
+
+#: Domain IDs the runner leases from (tests use 40-99).
+RUNNER_DOMAINS = range(100, 200)
+STARTUP_BUDGET_S = 120.0
+#: Wall seconds allowed per simulated second before a run counts as hung.
+WALL_PER_SIM_S = 30.0
+
+
+class GraphRunError(RuntimeError):
+    """A node of the graph failed (exit status, timeout); the message names it."""
+
+
+@dataclass
+class RunSpec:
+    scenario: str
+    law: str
+    steps: int
+    bag: Path
+    logs: Path
+
+
+def node_argv(module: str, *params: str) -> list[str]:
+    """``python -m module --ros-args -p a:=b ...`` (works installed or from a checkout)."""
+    argv = [sys.executable, "-m", module]
+    if params:
+        argv.append("--ros-args")
+        for param in params:
+            argv += ["-p", param]
+    return argv
+
+
+def steps_for(scenario: str, settle_s: float, max_steps: int | None) -> int:
+    robot, scenarios = load_robot(), load_scenarios()
+    duration = PickAndPlaceTrajectory.from_config(scenarios, scenario).duration
+    steps = round((duration + settle_s) / float(robot["sampling_period"]))
+    return min(steps, max_steps) if max_steps else steps
+
+
+class ProgressTail:
+    """Prints the simulator's ``progress:`` log lines as they appear."""
+
+    def __init__(self, path: Path, prefix: str) -> None:
+        self.path, self.prefix, self.offset = path, prefix, 0
+
+    def poll(self) -> None:
+        try:
+            with self.path.open("rb") as stream:
+                stream.seek(self.offset)
+                chunk = stream.read()
+        except FileNotFoundError:
+            return
+        end = chunk.rfind(b"\n") + 1
+        self.offset += end
+        for line in chunk[:end].decode(errors="replace").splitlines():
+            if "progress:" in line:
+                print(f"{self.prefix} {line.split('progress:', 1)[1].strip()}", flush=True)
+
+
+def run_one(domain: int, spec: RunSpec, prefix: str, extra_params: list[str]) -> float:
+    """Run one (scenario, law) over the graph; the wall seconds of the stepping."""
+    with ProcessSet(domain, spec.logs) as procs:
+        procs.start("recorder", node_argv(
+            "delta_bag.recorder_node", f"bag_path:={spec.bag}", f"scenario:={spec.scenario}",
+            f"law:={spec.law}"))
+        procs.start("controller", node_argv(
+            "delta_control.node", f"law:={spec.law}", "use_sim_time:=true", *extra_params))
+        procs.start("trajectory", node_argv(
+            "delta_traj.node", f"scenario:={spec.scenario}", "use_sim_time:=true"))
+        sim = procs.start("simulator", node_argv(
+            "delta_sim.node", "mode:=lockstep", f"steps:={spec.steps}",
+            "expected_subscribers:=3", "lockstep_timeout:=30.0"))
+        tail = ProgressTail(spec.logs / "simulator.log", prefix)
+        started = time.monotonic()
+        deadline = started + STARTUP_BUDGET_S + WALL_PER_SIM_S * spec.steps / 1000.0
+        while sim.running():
+            time.sleep(0.25)
+            tail.poll()
+            for proc in procs.exited():
+                if proc is not sim:
+                    raise GraphRunError(f"{proc.name} exited with status {proc.returncode} "
+                                        f"during {spec.scenario}/{spec.law}; log: "
+                                        f"{proc.log_path}")
+            if time.monotonic() > deadline:
+                raise GraphRunError(f"simulator did not finish {spec.steps} steps in time; "
+                                    f"log: {sim.log_path}")
+        tail.poll()
+        wall = time.monotonic() - started
+        if sim.returncode != 0:
+            raise GraphRunError(f"simulator exited with status {sim.returncode}; log: "
+                                f"{sim.log_path}")
+        # The recorder first, so that the bag is closed while its publishers still exist.
+        result = procs["recorder"].stop()
+        if not result.clean:
+            raise GraphRunError(f"recorder did not stop cleanly ({result}); log: "
+                                f"{procs['recorder'].log_path}")
+    return wall
+
+
+def run_graph(args: argparse.Namespace) -> int:
+    """``delta_experiment`` (default mode): the paper's experiment over the graph."""
+    from delta_experiment.results import new_run_dir
+
+    run_dir = new_run_dir(args.out, "graph")
+    pairs = [(s, law) for s in args.scenarios for law in args.laws]
+    bags: list[Path] = []
+    print(f"delta_experiment: {len(pairs)} runs over the ROS 2 graph (lockstep), "
+          f"output in {run_dir}", flush=True)
+    try:
+        with lease_domain_id(RUNNER_DOMAINS) as domain:
+            print(f"delta_experiment: ROS domain {domain}, discovery on localhost only",
+                  flush=True)
+            for i, (scenario, law) in enumerate(pairs, 1):
+                steps = steps_for(scenario, args.settle, args.max_steps)
+                name = f"{scenario}_{law}"
+                spec = RunSpec(scenario, law, steps, run_dir / "bags" / name,
+                               run_dir / "logs" / name)
+                prefix = f"[{i}/{len(pairs)}] {scenario} {law}:"
+                print(f"{prefix} starting {steps} steps", flush=True)
+                wall = run_one(domain, spec, prefix, [])
+                print(f"{prefix} done, {steps / 1000:.2f} s simulated in {wall:.1f} s wall "
+                      f"({steps / 1000 / wall:.2f}x real time incl. start-up)", flush=True)
+                bags.append(spec.bag)
+    except GraphRunError as exc:
+        print(f"delta_experiment: {exc}", file=sys.stderr, flush=True)
+        return 1
+    from delta_bag.analyze import main as analyze_main
+
+    print("delta_experiment: analysing the bags", flush=True)
+    return analyze_main([*map(str, bags), "--out", str(run_dir / "analysis")])
