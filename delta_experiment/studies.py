@@ -390,11 +390,9 @@ class StudySettings:
 
     @classmethod
     def quick(cls) -> StudySettings:
-        return cls(gl_memories=(10, 1000, 10000), gl_hold_k_p=(), benchmark_steps=1000,
-                   benchmark_repeats=3,
-                   m_bars=(0.0005, 0.001, 0.005, 0.03), m_bar_bisections=0,
-                   robustness_cases=("none", "payload_0.2kg", "force_step"),
-                   encoder_counts=(1024, 4096, 16384))
+        return cls(gl_memories=(10, 1000), gl_hold_k_p=(), benchmark_steps=1000,
+                   benchmark_repeats=3, m_bars=(0.001, 0.005, 0.03), m_bar_bisections=0,
+                   robustness_cases=("none", "payload_0.2kg"), encoder_counts=(1024, 4096))
 
 
 @dataclasses.dataclass
