@@ -25,7 +25,7 @@ from delta_common.config import load_robot
 from delta_common.timebase import step_stamp_ns
 
 #: How long :meth:`CanLoop.step` waits for the TPDOs of one SYNC.
-DEFAULT_FEEDBACK_TIMEOUT_S = 0.5
+DEFAULT_FEEDBACK_TIMEOUT_S = 5.0
 
 
 class CanLoopError(RuntimeError):

@@ -40,6 +40,16 @@ from delta_common.config import load_robot
 ROBOT = load_robot()
 
 
+def wait_for(predicate, timeout_s: float = 5.0) -> bool:
+    """Poll ``predicate`` (messages travel in the receive threads, outside the cycle)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.001)
+    return predicate()
+
+
 @pytest.fixture
 def loop() -> Iterator[CanLoop]:
     chain = CanLoop(ROBOT)
@@ -199,7 +209,7 @@ def test_statusword_fault_bit_trips_and_reset_recovers(running: CanLoop) -> None
 def test_emcy_trips(running: CanLoop) -> None:
     running.step([0.1, 0.1, 0.1])
     running.drives.send_emcy(3, 0x4210)  # temperature warning, drive stays enabled
-    time.sleep(0.05)  # EMCY travels outside the SYNC cycle
+    assert wait_for(lambda: running.bridge.status().drives[2].emcy_count == 1)
     running.step([0.1, 0.1, 0.1])
     running.step([0.1, 0.1, 0.1])
     trip = running.bridge.trip
@@ -212,7 +222,7 @@ def test_emcy_trips(running: CanLoop) -> None:
 
 def test_fault_with_emcy_trips_once(running: CanLoop) -> None:
     running.drives.inject_fault(1, EMCY_OVERCURRENT, send_emcy=True)
-    time.sleep(0.05)
+    assert wait_for(lambda: running.bridge.status().drives[0].emcy_count == 1)
     for _ in range(3):
         running.step()
     status = running.bridge.status()
@@ -224,13 +234,18 @@ def test_fault_with_emcy_trips_once(running: CanLoop) -> None:
 def test_missing_tpdo_trips_after_the_timeout(running: CanLoop) -> None:
     timeout_cycles = running.config.tpdo_timeout_ns // running.config.sync_period_ns
     running.drives.mute(1)
+    bridge = running.bridge
+
+    def others_answered() -> bool:
+        return all(link.last_tpdo_cycle == bridge.cycle for link in bridge.links[1:])
+
     for _ in range(timeout_cycles - 1):
         running.step(wait=False)
-        time.sleep(0.002)
-        assert running.bridge.state is BridgeState.RUNNING
+        assert wait_for(others_answered)
+        assert bridge.state is BridgeState.RUNNING
     for _ in range(3):
         running.step(wait=False)
-        time.sleep(0.002)
+        assert wait_for(others_answered)
     trip = running.bridge.trip
     assert trip is not None and trip.kind == "tpdo_timeout" and trip.node_id == 1
     assert_stopped(running)
