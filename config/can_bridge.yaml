@@ -32,4 +32,3 @@ delta_can_bridge:
     position_offset: [0.0, 0.0, 0.0]   # rad, joint angle at encoder count 0 (homing) [assumption]
     direction: [1.0, 1.0, 1.0]         # +1 / -1, sign between motor and joint per axis [assumption]
     diagnostics_period: 1.0            # s [assumption]
-    qos_depth: 10                      # keep-last depth of /joint_states and /effort_command [assumption]

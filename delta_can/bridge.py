@@ -48,7 +48,10 @@ Cycle (:meth:`DriveBridge.step`, every ``sync_period``; the realtime thread of
 3. RPDO1 of every drive (controlword + target torque of the latest command), then SYNC
    (canopen's ``SyncProducer.transmit``). The drives apply the RPDO data at this SYNC and
    answer with TPDO1 + TPDO2 sampled at it; when all six have arrived the bridge emits a
-   :class:`JointFeedback` stamped with the time of that SYNC.
+   :class:`JointFeedback` stamped with the plant time of that SYNC: ``k * sync_period``
+   with k the SYNC slot since :meth:`DriveBridge.start_realtime` (late slots skipped, so
+   the stamps follow the wall clock on the simulator's grid, delta_common.timebase), or
+   the ``stamp_ns`` given to :meth:`DriveBridge.step`.
 
 Sending SYNC from the cycle itself (rather than ``SyncProducer.start``, a python-can
 periodic task) keeps RPDOs and SYNC in a fixed order and lets one clock drive both.
@@ -100,6 +103,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from delta_can.units import DriveUnits, UnitConversionError
 from delta_common.config import ConfigError
+from delta_common.timebase import step_stamp_ns
 
 logger = logging.getLogger("delta_can.bridge")
 
@@ -449,12 +453,10 @@ class DriveBridge:
     """
 
     def __init__(self, config: BridgeConfig, units: DriveUnits, *,
-                 bus: can.BusABC | None = None,
-                 stamp_clock: Callable[[], int] = time.time_ns) -> None:
+                 bus: can.BusABC | None = None) -> None:
         self.config = config
         self.units = units
         self._given_bus = bus
-        self._stamp_clock = stamp_clock
         self.network: canopen.Network | None = None
         self.links: list[_DriveLink] = []
         self.state = BridgeState.DISCONNECTED
@@ -490,6 +492,9 @@ class DriveBridge:
         # realtime thread
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        self._stamp_origin_ns = 0
+        #: Command arrival - SYNC of the sample it answers (by stamp), of the last command.
+        self.last_command_latency_ns: int | None = None
 
     # ------------------------------------------------------------------ setup
     def connect(self) -> None:
@@ -780,6 +785,21 @@ class DriveBridge:
                 return cycle, stamp
         return log[0][0], log[0][2]
 
+    def _latency_of(self, stamp_ns: int | None) -> int | None:
+        """Now minus the wall time of the SYNC stamped ``stamp_ns`` (None if unknown)."""
+        if stamp_ns is None:
+            return None
+        for _, sent, stamp in reversed(self._sync_log):
+            if stamp == stamp_ns:
+                return max(0, round((time.time() - sent) * 1e9))
+            if stamp < stamp_ns:
+                break
+        return None
+
+    def _cycle_stamp(self) -> int:
+        """Stamp of the last SYNC sent (0 before the first)."""
+        return self._sync_log[-1][2] if self._sync_log else 0
+
     def _sync_sent_wall(self, cycle: int) -> float | None:
         for logged, sent, _ in reversed(self._sync_log):
             if logged == cycle:
@@ -835,6 +855,7 @@ class DriveBridge:
             if self.state is not BridgeState.RUNNING:
                 self.counters["commands_ignored"] += 1
                 return False
+            self.last_command_latency_ns = self._latency_of(stamp_ns)
             self._command = permille
             self._armed = True
             self._last_command_cycle = self._cycle
@@ -862,9 +883,7 @@ class DriveBridge:
             raise BridgeStateError(f"step() in state {self.state.value}")
         if now_ns is None:
             now_ns = time.monotonic_ns()
-            stamp = self._stamp_clock() if stamp_ns is None else stamp_ns
-        else:
-            stamp = now_ns if stamp_ns is None else stamp_ns
+        stamp = now_ns if stamp_ns is None else stamp_ns
         trips: list[TripReason] = []
         with self._lock:
             if self.state is BridgeState.CONFIGURED:
@@ -1079,6 +1098,9 @@ class DriveBridge:
             raise BridgeStateError(f"start_realtime() in state {self.state.value}")
         if self._thread is not None:
             return
+        # Stamps go on after those of any earlier stepping (plant time never goes back).
+        self._stamp_origin_ns = self._cycle_stamp() + int(self.config.sync_period_ns) \
+            if self._sync_log else 0
         if sys.getswitchinterval() > GIL_SWITCH_INTERVAL_S:
             # A waking SYNC thread waits up to this long for the GIL held by the CAN receive
             # thread (CPython's default is 5 ms, five whole cycles).
@@ -1105,6 +1127,7 @@ class DriveBridge:
         self._prepare_thread()
         period = int(self.config.sync_period_ns)
         next_ns = time.monotonic_ns()
+        start_ns = next_ns
         last_overrun_log_ns = 0
         while not self._stop.is_set():
             delay = next_ns - time.monotonic_ns()
@@ -1120,8 +1143,9 @@ class DriveBridge:
                     last_overrun_log_ns = now
                     logger.warning("SYNC cycle %.1f ms late (%d cycles skipped, %d so far)",
                                    late / 1e6, skipped, self.counters["overruns"])
+            slot = (next_ns - start_ns) // period  # plant time k * h, skipped slots counted
             try:
-                self.step(now_ns=None)
+                self.step(now_ns=now, stamp_ns=self._stamp_origin_ns + step_stamp_ns(slot, period))
             except Exception:  # keep cycling; the safety checks will trip
                 logger.exception("bridge cycle failed")
             next_ns += period
@@ -1193,7 +1217,7 @@ class DriveBridge:
         if self.state in (BridgeState.ENABLING, BridgeState.RUNNING, BridgeState.TRIPPED):
             outputs = [(link, State402.CW_SHUTDOWN, 0) for link in self.links]
             with contextlib.suppress(Exception):
-                self._transmit(outputs, time.monotonic_ns(), self._stamp_clock())
+                self._transmit(outputs, time.monotonic_ns(), self._cycle_stamp())
         for link in self.links:
             with contextlib.suppress(Exception):
                 link.node.nmt.state = "PRE-OPERATIONAL"

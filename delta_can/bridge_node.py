@@ -4,9 +4,11 @@ A thin shell around :class:`delta_can.bridge.DriveBridge` (all CAN, CiA 402 and 
 logic lives there, ROS-free):
 
 * publishes ``/joint_states`` (``sensor_msgs/JointState``, ``joint_1..3``, position rad,
-  velocity rad/s, effort = applied joint torque N*m), one message per SYNC sample, stamped
-  with the ROS time of that SYNC, from the CAN receive thread as soon as the three drives'
-  TPDOs are in;
+  velocity rad/s, effort = applied joint torque N*m), one message per SYNC sample, from
+  the CAN receive thread as soon as the three drives' TPDOs are in, stamped like the
+  simulator's samples: plant time ``k * sync_period`` (delta_common.timebase), k the SYNC
+  slot since start on the wall clock, so the trajectory and controller nodes pair
+  states and references by stamp exactly as with the simulator;
 * takes ``/effort_command`` (``sensor_msgs/JointState``, effort only, names optional but
   checked when given): each valid command goes to the drives (asynchronous RPDO by
   default: at once); invalid ones are counted as ``rejected messages``, non-finite efforts
@@ -16,7 +18,8 @@ logic lives there, ROS-free):
   ``command_watchdog`` trips the bridge;
 * ``/diagnostics`` (``diagnostic_msgs/DiagnosticArray``) every ``diagnostics_period`` and at
   once on a trip: the loop status (rate, jitter, latency state stamp -> command arrival,
-  counters, bridge state, trip reason; ERROR while tripped) and one status per drive (CiA
+  counters, bridge state, trip reason; ERROR while tripped; latency = command arrival -
+  SYNC of the sample it answers) and one status per drive (CiA
   402 state, statusword, NMT state, torques, TPDO age, EMCY);
 * service ``~/reset`` (``std_srvs/srv/Trigger``): clears a trip (drive fault reset, back to
   OPERATION ENABLED); answers once the bridge runs again, or why not.
@@ -187,9 +190,7 @@ class BridgeNode:
         except (ConfigError, ValueError) as exc:
             raise ParameterValidationError(str(exc)) from None
         self.startup_timeout_s = float(params.startup_timeout)
-        clock = node.get_clock()
-        self.bridge = DriveBridge(self.config, self.units,
-                                  stamp_clock=lambda: clock.now().nanoseconds)
+        self.bridge = DriveBridge(self.config, self.units)
         depth = int(params.qos_depth)
         self.joint_pub = node.create_publisher(JointState, qos.JOINT_STATES,
                                                qos.data_qos(depth))
@@ -257,11 +258,12 @@ class BridgeNode:
             self.node_rejected += 1
             self.log.warning(f"/effort_command rejected: {reason}", throttle_duration_sec=1.0)
             return
-        accepted = self.bridge.set_command(msg.effort)  # non-finite: rejected and counted
-        if accepted:
-            latency = self.node.get_clock().now().nanoseconds - header_stamp_ns(msg)
+        # Non-finite efforts: rejected and counted by the core.
+        accepted = self.bridge.set_command(msg.effort, header_stamp_ns(msg))
+        latency = self.bridge.last_command_latency_ns
+        if accepted and latency is not None:
             with self._diag_lock:
-                self.diag.latency_ns(max(0, latency))
+                self.diag.latency_ns(latency)
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Any:
         status = self.bridge.status()
