@@ -178,10 +178,12 @@ class BridgeNode:
     def __init__(self, node: Any, params: Any) -> None:
         self.node = node
         self.log = node.get_logger()
-        core_logger = logging.getLogger("delta_can")
-        core_logger.setLevel(logging.INFO)
-        core_logger.propagate = False
-        core_logger.addHandler(_RosLogHandler(self.log))
+        for name, level in (("delta_can", logging.INFO), ("canopen", logging.WARNING),
+                            ("can", logging.WARNING)):
+            library_logger = logging.getLogger(name)
+            library_logger.setLevel(level)
+            library_logger.propagate = False
+            library_logger.addHandler(_RosLogHandler(self.log))
         mapping = _parameter_mapping(params)
         try:
             robot = load_robot(params.robot_config or None)
