@@ -1,0 +1,89 @@
+"""Fixed-layout CDR codecs of the 1 kHz topics (delta_common.cdr_layout)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from geometry_msgs.msg import PointStamped
+from rclpy.serialization import deserialize_message, serialize_message
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from trajectory_msgs.msg import JointTrajectory
+
+from delta_common.cdr_layout import (
+    clock_layout,
+    float_array_layout,
+    joint_state_layout,
+    point_stamped_layout,
+    trajectory_point_layout,
+)
+from delta_common.messages import JOINT_NAMES, header_stamp_ns
+
+STAMP = 1_234_567_890_123
+
+
+def test_joint_state_pack_is_what_rclpy_deserializes() -> None:
+    layout = joint_state_layout(JOINT_NAMES)
+    values = [0.1, 0.2, 0.3, -1.0, -2.0, -3.0, 1e-3, 2e-3, 3e-3]
+    msg = deserialize_message(layout.pack(values, STAMP), JointState)
+    assert list(msg.name) == list(JOINT_NAMES)
+    assert [*msg.position, *msg.velocity, *msg.effort] == values
+    assert header_stamp_ns(msg) == STAMP
+
+
+def test_unpack_of_rclpy_bytes_and_stamp() -> None:
+    layout = joint_state_layout(JOINT_NAMES, position=False, velocity=False)
+    msg = JointState(name=list(JOINT_NAMES), effort=[0.5, -0.25, 1.5])
+    msg.header.stamp.sec, msg.header.stamp.nanosec = 12, 345
+    raw = serialize_message(msg)
+    assert layout.matches(raw)
+    assert layout.unpack(raw) == (0.5, -0.25, 1.5)
+    assert layout.stamp_ns(raw) == 12_000_000_345
+
+
+@pytest.mark.parametrize("msg", [
+    JointState(name=["joint_1", "joint_2", "joint_x"], effort=[0.0, 0.0, 0.0]),
+    JointState(name=list(JOINT_NAMES), effort=[0.0, 0.0]),
+    JointState(name=list(JOINT_NAMES), position=[0.0] * 3, effort=[0.0] * 3),
+    JointState(name=list(JOINT_NAMES[:2]), effort=[0.0, 0.0, 0.0]),
+])
+def test_other_layouts_do_not_match(msg: JointState) -> None:
+    layout = joint_state_layout(JOINT_NAMES, position=False, velocity=False)
+    assert not layout.matches(serialize_message(msg))
+
+
+def test_non_finite_values_come_through_for_the_caller_to_reject() -> None:
+    layout = joint_state_layout(JOINT_NAMES, position=False, velocity=False)
+    raw = serialize_message(JointState(name=list(JOINT_NAMES),
+                                       effort=[math.nan, math.inf, 0.0]))
+    assert layout.matches(raw)
+    a, b, c = layout.unpack(raw)
+    assert math.isnan(a) and math.isinf(b) and c == 0.0
+
+
+def test_trajectory_point_round_trip() -> None:
+    layout = trajectory_point_layout(JOINT_NAMES)
+    values = [float(i) / 7 for i in range(9)]
+    raw = layout.pack(values, STAMP)
+    msg = deserialize_message(raw, JointTrajectory)
+    point = msg.points[0]
+    assert [*point.positions, *point.velocities, *point.accelerations] == values
+    assert layout.matches(serialize_message(msg))
+    assert layout.unpack(serialize_message(msg)) == tuple(values)
+    two_points = JointTrajectory(joint_names=list(JOINT_NAMES), points=[point, point])
+    assert not layout.matches(serialize_message(two_points))
+
+
+def test_point_clock_and_float_array() -> None:
+    pose = deserialize_message(point_stamped_layout("task").pack((1.0, 2.0, 3.0), STAMP),
+                               PointStamped)
+    assert (pose.point.x, pose.point.y, pose.point.z) == (1.0, 2.0, 3.0)
+    assert pose.header.frame_id == "task" and header_stamp_ns(pose) == STAMP
+    clock = deserialize_message(clock_layout().pack(STAMP), Clock)
+    assert clock.clock.sec * 10**9 + clock.clock.nanosec == STAMP
+    layout = float_array_layout(["a", "b", "c"])
+    array_msg = deserialize_message(layout.pack((4.0, 5.0, 6.0)), Float64MultiArray)
+    assert list(array_msg.data) == [4.0, 5.0, 6.0]
+    assert array_msg.layout.dim[0].label == "a,b,c"
