@@ -660,7 +660,12 @@ class DriveBridge:
                 maps.save()
         except (canopen.SdoAbortedError, canopen.SdoCommunicationError) as exc:
             raise DriveSetupError(f"node {node.id}: PDO mapping failed: {exc}") from None
-        node.setup_pdos(upload=False)  # BaseNode402: tpdo_values / rpdo_pointers
+        node.setup_pdos(upload=False)  # BaseNode402: rpdo_pointers, PDO subscriptions
+        for pdo_map in node.tpdo.map.values():
+            # BaseNode402 caches every TPDO value through canopen's per-variable decoding
+            # (~15 us per TPDO); the bridge decodes its TPDOs itself, in one struct call.
+            pdo_map.callbacks = [cb for cb in pdo_map.callbacks
+                                 if cb != node.on_TPDOs_update_callback]
         network = self.network
         assert network is not None
         link.rpdo_map = node.rpdo.map[1]

@@ -147,6 +147,7 @@ class VirtualDrive:
         self.pdo_dirty = True
         self.tpdos: list[_PdoLayout] = []
         self.rpdo_sync: dict[int, bool] = {}  # cob_id -> synchronous
+        self.rpdo_structs: dict[int, tuple[tuple[int, ...], struct.Struct]] = {}
         self.pending: dict[int, int] = {}  # RPDO values waiting for the next SYNC
         self.sample = JointSample(np.zeros(3), np.zeros(3), np.zeros(3))
         self.position_counts = 0
@@ -231,6 +232,11 @@ class VirtualDrive:
             for m in self.node.rpdo.map.values()
             if m.enabled
         }
+        self.rpdo_structs = {
+            m.cob_id: layout
+            for m in self.node.rpdo.map.values()
+            if m.enabled and (layout := pdo_struct(m)) is not None
+        }
         self.tpdos = []
         for pdo_map in self.node.tpdo.map.values():
             # A drive does not listen to its own TPDOs (udp_multicast echoes them back).
@@ -247,7 +253,11 @@ class VirtualDrive:
     def _on_rpdo(self, pdo_map: canopen.pdo.PdoMap) -> None:
         if self.node.nmt.state != "OPERATIONAL":
             return
-        values = {var.index: int(var.raw) for var in pdo_map if var.length}
+        layout = self.rpdo_structs.get(pdo_map.cob_id)
+        if layout is not None and len(pdo_map.data) == layout[1].size:
+            values = dict(zip(layout[0], layout[1].unpack(pdo_map.data), strict=True))
+        else:
+            values = {var.index: int(var.raw) for var in pdo_map if var.length}
         with self.lock:
             if self.rpdo_sync.get(pdo_map.cob_id, True):
                 self.pending.update(values)  # synchronous: applied at the next SYNC
