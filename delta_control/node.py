@@ -19,21 +19,26 @@ state older than the newest answered one is dropped as stale (counted).
 
 from __future__ import annotations
 
-import array
+import math
 import sys
 import time
 
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory
 
 from delta_common import qos
+from delta_common.cdr_layout import (
+    float_array_layout,
+    joint_state_layout,
+    trajectory_point_layout,
+)
 from delta_common.diagnostics import REJECTED, LoopDiagnostics
 from delta_common.messages import (
-    JointStateBuffer,
+    JOINT_NAMES,
     header_stamp_ns,
     joint_state_problem,
-    read_trajectory_point,
     trajectory_problem,
 )
 from delta_common.ros_params import ParameterValidationError, ParamSpec, declare_parameters
@@ -52,6 +57,51 @@ NODE_NAME = "delta_controller"
 STALE = "stale messages"
 LAW_ERRORS = "law errors"
 STATE_LAYOUT = ("stamp_s", *DIAGNOSTIC_NAMES)
+
+
+_STATE_LAYOUT = joint_state_layout(JOINT_NAMES)
+_REFERENCE_LAYOUT = trajectory_point_layout(JOINT_NAMES)
+
+
+def _first_non_finite(values: tuple[float, ...], label: str) -> str | None:
+    for i, v in enumerate(values):
+        if not math.isfinite(v):
+            return f"{label}[{i}] is not finite ({v})"
+    return None
+
+
+def decode_joint_state(raw: bytes) -> tuple[int, tuple[float, ...] | None, str | None]:
+    """``(stamp_ns, positions, reason)`` of a serialized ``/joint_states`` sample.
+
+    The simulator's layout is read in place; any other (a bridge without velocities, a
+    rogue writer) is deserialized and checked by :func:`joint_state_problem`.
+    """
+    if _STATE_LAYOUT.matches(raw):
+        q = _STATE_LAYOUT.unpack(raw)[:3]
+        return _STATE_LAYOUT.stamp_ns(raw), q, _first_non_finite(q, "position")
+    try:
+        msg = deserialize_message(raw, JointState)
+    except Exception as exc:  # malformed bytes
+        return -1, None, f"cannot deserialize: {type(exc).__name__}"
+    reason = joint_state_problem(msg, fields=("position",))
+    return header_stamp_ns(msg), None if reason else tuple(msg.position), reason
+
+
+def decode_reference(raw: bytes) -> tuple[int, tuple[float, ...] | None, str | None]:
+    """``(stamp_ns, q_d + q̇_d + q̈_d, reason)`` of a serialized ``/reference``."""
+    if _REFERENCE_LAYOUT.matches(raw):
+        values = _REFERENCE_LAYOUT.unpack(raw)
+        return _REFERENCE_LAYOUT.stamp_ns(raw), values, _first_non_finite(values, "point")
+    try:
+        msg = deserialize_message(raw, JointTrajectory)
+    except Exception as exc:
+        return -1, None, f"cannot deserialize: {type(exc).__name__}"
+    reason = trajectory_problem(msg)
+    if reason:
+        return header_stamp_ns(msg), None, reason
+    point = msg.points[0]
+    return (header_stamp_ns(msg),
+            (*point.positions, *point.velocities, *point.accelerations), None)
 
 
 def _open_unit_interval(value: float) -> str | None:
@@ -106,54 +156,49 @@ class ControllerNode:
         self.loop = FastLoop(node, housekeeping_period_s=0.25 if self.p.mode == "lockstep"
                              else None)
         session.on_close(self.loop.close)
+        # Raw subscriptions, serialized publishing in place (delta_common.cdr_layout).
         self.joint_sub = self.loop.create_subscription(JointState, qos.JOINT_STATES,
-                                                       qos.data_qos(depth))
+                                                       qos.data_qos(depth), raw=True)
         # References arrive ahead of the states: room for the trajectory's lookahead burst.
         self.ref_sub = self.loop.create_subscription(JointTrajectory, qos.REFERENCE,
-                                                     qos.data_qos(max(depth, 100)))
-        self.cmd_msg = JointStateBuffer(position=False, velocity=False, effort=True)
-        self.ctl_msg = Float64MultiArray()
-        dim = MultiArrayDimension(label=",".join(STATE_LAYOUT), size=len(STATE_LAYOUT),
-                                  stride=len(STATE_LAYOUT))
-        self.ctl_msg.layout.dim = [dim]
-        self.ctl_data = array.array("d", bytes(8 * len(STATE_LAYOUT)))
+                                                     qos.data_qos(max(depth, 100)), raw=True)
+        self.cmd_layout = joint_state_layout(JOINT_NAMES, position=False, velocity=False)
+        self.ctl_layout = float_array_layout(STATE_LAYOUT)
         self.diag = LoopDiagnostics(node, counters=(REJECTED, STALE, LAW_ERRORS),
                                     warn_counters=(REJECTED, LAW_ERRORS))
         self.diag.set_value("law", self.p.law)
         self.diag.set_value("mode", self.p.mode)
-        self.references: dict[int, tuple] = {}
-        self.states: dict[int, tuple[JointState, int]] = {}
+        self.references: dict[int, tuple[float, ...]] = {}
+        self.states: dict[int, tuple[tuple[float, ...], int]] = {}
         self.last_answered_ns = -1
         self.armed = False
 
     # -- intake -----------------------------------------------------------------------------
     def take_references(self) -> None:
-        while (msg := self.loop.take(self.ref_sub)) is not None:
-            reason = trajectory_problem(msg)
+        while (raw := self.loop.take(self.ref_sub)) is not None:
+            stamp, values, reason = decode_reference(raw)
             if reason:
                 self._reject("/reference", reason)
                 continue
-            stamp, q_d, qd_d, qdd_d = read_trajectory_point(msg)
             if stamp <= self.last_answered_ns:
                 self.diag.count(STALE)
                 continue
-            self.references[stamp] = (q_d, qd_d, qdd_d)
+            self.references[stamp] = values
             if len(self.references) > 1000:  # a reference nobody asks for: drop the oldest
                 del self.references[min(self.references)]
 
     def take_states(self) -> None:
-        while (msg := self.loop.take(self.joint_sub)) is not None:
-            reason = joint_state_problem(msg, fields=("position",))
+        while (raw := self.loop.take(self.joint_sub)) is not None:
+            stamp, q, reason = decode_joint_state(raw)
             if reason:
                 self._reject("/joint_states", reason)
                 continue
-            stamp = header_stamp_ns(msg)
             if stamp <= self.last_answered_ns or stamp in self.states:
                 self.diag.count(STALE)
                 self.log.warning(f"stale /joint_states stamp {stamp} ns (answered up to "
                                  f"{self.last_answered_ns} ns)", throttle_duration_sec=1.0)
                 continue
-            self.states[stamp] = (msg, time.perf_counter_ns())
+            self.states[stamp] = (q, time.perf_counter_ns())
             if self.p.mode == "realtime":  # answer only the newest state
                 for old in [s for s in self.states if s < stamp]:
                     del self.states[old]
@@ -169,17 +214,17 @@ class ControllerNode:
             ref = self.references.pop(stamp, None)
             if ref is None:
                 return  # wait for the reference of this stamp (it is published ahead)
-            msg, taken_ns = self.states.pop(stamp)
-            self.answer(stamp, msg, ref, taken_ns)
+            q, taken_ns = self.states.pop(stamp)
+            self.answer(stamp, q, ref, taken_ns)
 
-    def answer(self, stamp: int, msg: JointState, ref: tuple, taken_ns: int) -> None:
+    def answer(self, stamp: int, q: tuple[float, ...], ref: tuple[float, ...],
+               taken_ns: int) -> None:
         """One law step for the state stamped ``stamp``; latency = take to publish."""
-        q = msg.position
         if not self.armed:
             self.law.reset(q)
             self.armed = True
         try:
-            tau = self.law.step(q, *ref)
+            tau = self.law.step(q, ref[0:3], ref[3:6], ref[6:9])
         except ControllerInputError as exc:
             self.diag.count(LAW_ERRORS)
             self.log.error(f"law step failed at {stamp} ns: {exc}", throttle_duration_sec=1.0)
@@ -187,14 +232,9 @@ class ControllerNode:
         self.last_answered_ns = stamp
         for old in [s for s in self.references if s <= stamp]:
             del self.references[old]
-        self.cmd_msg.copy_stamp_from(msg)
-        self.cmd_msg.set_effort_from(tau)
-        self.cmd_pub.publish(self.cmd_msg.msg)
-        data = self.ctl_data
-        data[0] = stamp_to_seconds(stamp)
-        data[1:] = array.array("d", self.law.diagnostics)
-        self.ctl_msg.data = data
-        self.state_pub.publish(self.ctl_msg)
+        self.cmd_pub.publish(self.cmd_layout.pack(tau.tolist(), stamp))
+        self.state_pub.publish(self.ctl_layout.pack(
+            [stamp_to_seconds(stamp), *self.law.diagnostics.tolist()]))
         self.diag.latency_ns(time.perf_counter_ns() - taken_ns)
         self.diag.tick()
 

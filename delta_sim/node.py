@@ -21,25 +21,26 @@ torque from then on, an ERROR on ``/diagnostics`` and in the log.
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from typing import Any
 
 import numpy as np
 from geometry_msgs.msg import PointStamped
+from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
 from delta_common import qos
+from delta_common.cdr_layout import (
+    clock_layout,
+    joint_state_layout,
+    point_stamped_layout,
+)
 from delta_common.config import load_robot, load_scenarios
 from delta_common.diagnostics import LEVEL_ERROR, REJECTED, WATCHDOG_TRIPS, LoopDiagnostics
-from delta_common.messages import (
-    ClockBuffer,
-    JointStateBuffer,
-    PointStampedBuffer,
-    effort_command_problem,
-    header_stamp_ns,
-)
+from delta_common.messages import JOINT_NAMES, effort_command_problem, header_stamp_ns
 from delta_common.ros_params import ParamSpec, declare_parameters
 from delta_common.spin import FastLoop, RosSession, StopRequested, run_node, wait_for_matched
 from delta_common.timebase import step_stamp_ns
@@ -77,6 +78,32 @@ SIMULATOR_PARAMS = (
 )
 
 
+_EFFORT_LAYOUT = joint_state_layout(JOINT_NAMES, position=False, velocity=False)
+
+
+def decode_effort_command(raw: bytes) -> tuple[int, tuple[float, ...] | None, str | None]:
+    """``(stamp_ns, efforts, reason)`` of a serialized ``/effort_command``.
+
+    The graph's own layout (names joint_1..3, efforts only) is read in place; any other
+    layout is deserialized and checked by :func:`effort_command_problem`. ``reason`` is the
+    one-line cause of a rejection (then ``efforts`` is None).
+    """
+    layout = _EFFORT_LAYOUT
+    if layout.matches(raw):
+        values = layout.unpack(raw)
+        stamp = layout.stamp_ns(raw)
+        for i, v in enumerate(values):
+            if not math.isfinite(v):
+                return stamp, None, f"effort[{i}] is not finite ({v})"
+        return stamp, values, None
+    try:
+        msg = deserialize_message(raw, JointState)
+    except Exception as exc:  # malformed bytes from a rogue writer
+        return -1, None, f"cannot deserialize: {type(exc).__name__}"
+    reason = effort_command_problem(msg)
+    return header_stamp_ns(msg), None if reason else tuple(msg.effort), reason
+
+
 class CommandGate:
     """Validation and watchdog of effort commands (ROS-free logic of both modes)."""
 
@@ -87,11 +114,10 @@ class CommandGate:
         self.tripped = False
         self.last_reason = ""
 
-    def offer(self, msg: JointState, *, expected_ns: int | None = None,
+    def offer(self, raw: bytes, *, expected_ns: int | None = None,
               newest_allowed_ns: int | None = None) -> str | None:
-        """Accept ``msg`` as the command to apply, or return why it is rejected."""
-        reason = effort_command_problem(msg)
-        stamp = header_stamp_ns(msg)
+        """Accept a serialized command as the one to apply, or return why it is rejected."""
+        stamp, values, reason = decode_effort_command(raw)
         if reason is None and expected_ns is not None and stamp != expected_ns:
             reason = f"stamp {stamp} ns does not answer step {expected_ns} ns"
         if reason is None and newest_allowed_ns is not None and stamp > newest_allowed_ns:
@@ -102,7 +128,7 @@ class CommandGate:
         if reason is not None:
             self.last_reason = reason
             return reason
-        self.torque[:] = msg.effort
+        self.torque[:] = values
         self.stamp_ns = stamp
         return None
 
@@ -143,10 +169,11 @@ class SimulatorNode:
         self.loop = FastLoop(node, housekeeping_period_s=housekeeping)
         session.on_close(self.loop.close)
         self.cmd_sub = self.loop.create_subscription(JointState, qos.EFFORT_COMMAND,
-                                                     qos.data_qos(depth))
-        self.state_msg = JointStateBuffer()
-        self.pose_msg = PointStampedBuffer(frame_id="task")
-        self.clock_msg = ClockBuffer()
+                                                     qos.data_qos(depth), raw=True)
+        # Serialized in place (delta_common.cdr_layout): no message conversion at 1 kHz.
+        self.state_layout = joint_state_layout(JOINT_NAMES)
+        self.pose_layout = point_stamped_layout(frame_id="task")
+        self.clock_layout = clock_layout()
         self.gate = CommandGate(round(self.p.watchdog_timeout * 1e9))
         nominal = self.period_ns / 1e9 if self.p.mode == "realtime" else None
         self.diag = LoopDiagnostics(node, nominal_period_s=nominal,
@@ -155,26 +182,21 @@ class SimulatorNode:
                                     warn_counters=(WATCHDOG_TRIPS, REJECTED, MISSED_CYCLES))
         self.diag.set_value("mode", self.p.mode)
         self.fault = ""
-        self.prev_q: np.ndarray | None = None
+        self.prev_q: list[float] | None = None
 
     # -- publishing -------------------------------------------------------------------------
     def publish_state(self, k: int, state: Any) -> int:
         stamp = step_stamp_ns(k, self.period_ns)
         if self.clock_pub is not None:
-            self.clock_msg.set_stamp_ns(stamp)
-            self.clock_pub.publish(self.clock_msg.msg)
-        q = state.q
-        qd = (q - self.prev_q) * (1e9 / self.period_ns) if self.prev_q is not None else q * 0.0
+            self.clock_pub.publish(self.clock_layout.pack(stamp))
+        q = state.q.tolist()
+        prev = self.prev_q
+        rate = 1e9 / self.period_ns
+        qd = [(a - b) * rate for a, b in zip(q, prev, strict=True)] if prev else [0.0] * 3
         self.prev_q = q
-        msg = self.state_msg
-        msg.set_stamp_ns(stamp)
-        msg.set_position_from(q)
-        msg.set_velocity_from(qd)
-        msg.set_effort_from(state.tau_applied)
-        self.state_pub.publish(msg.msg)
-        plate = state.plate
-        self.pose_msg.set(stamp, float(plate[0]), float(plate[1]), float(plate[2]))
-        self.pose_pub.publish(self.pose_msg.msg)
+        self.state_pub.publish(self.state_layout.pack(q + qd + state.tau_applied.tolist(),
+                                                      stamp))
+        self.pose_pub.publish(self.pose_layout.pack(state.plate.tolist(), stamp))
         return stamp
 
     def apply(self, k: int, torque: np.ndarray) -> Any:
@@ -188,9 +210,10 @@ class SimulatorNode:
             self.log.error(f"plant fault, safe state (zero torque) from now on: {self.fault}")
         return state
 
-    def _reject(self, msg: Any, stamp: int) -> None:
+    def _reject(self, raw: bytes, stamp: int, reason: str | None = None) -> None:
         self.diag.count(REJECTED)
-        reason = effort_command_problem(msg) or f"stamp {stamp} ns is not the step awaited"
+        reason = reason or decode_effort_command(raw)[2] or \
+            f"stamp {stamp} ns is not the step awaited"
         self.log.warning(f"rejected /effort_command: {reason}", throttle_duration_sec=1.0)
 
     def progress(self, k: int, started: float) -> None:
@@ -227,6 +250,7 @@ class SimulatorNode:
             while True:
                 try:
                     msg = self.loop.wait_for_stamp(self.cmd_sub, stamp, timeout,
+                                                   stamp_of=_EFFORT_LAYOUT.stamp_ns,
                                                    on_other=self._reject)
                 except TimeoutError:
                     self.log.error(f"lockstep: no /effort_command for step {k} (stamp "
@@ -238,7 +262,7 @@ class SimulatorNode:
                 reason = self.gate.offer(msg, expected_ns=stamp)
                 if reason is None:
                     break
-                self._reject(msg, stamp)
+                self._reject(msg, stamp, reason)
             state = self.apply(k, self.gate.torque)
             self.diag.tick()
             if (k + 1) % PROGRESS_EVERY_STEPS == 0:
@@ -263,10 +287,11 @@ class SimulatorNode:
             answered = False
             while True:  # take commands until this step's deadline
                 while (msg := self.loop.take(self.cmd_sub)) is not None:
-                    if self.gate.offer(msg, newest_allowed_ns=stamp) is None:
+                    reason = self.gate.offer(msg, newest_allowed_ns=stamp)
+                    if reason is None:
                         answered = answered or self.gate.stamp_ns == stamp
                     else:
-                        self._reject(msg, header_stamp_ns(msg))
+                        self._reject(msg, -1, reason)
                 remaining = next_tick - time.perf_counter_ns()
                 if remaining <= 0:
                     break

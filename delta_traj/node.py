@@ -22,9 +22,10 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
 from delta_common import qos
+from delta_common.cdr_layout import point_stamped_layout, trajectory_point_layout
 from delta_common.config import load_robot, load_scenarios
 from delta_common.diagnostics import REJECTED, LoopDiagnostics
-from delta_common.messages import PointStampedBuffer, TrajectoryPointBuffer
+from delta_common.messages import JOINT_NAMES
 from delta_common.ros_params import ParamSpec, declare_parameters
 from delta_common.spin import FastLoop, RosSession, StopRequested, run_node
 from delta_common.timebase import join_stamp, stamp_to_seconds
@@ -79,8 +80,8 @@ class TrajectoryNode:
         session.on_close(self.loop.close)
         self.state_sub = self.loop.create_subscription(JointState, qos.JOINT_STATES,
                                                        qos.data_qos(depth), raw=True)
-        self.ref_msg = TrajectoryPointBuffer()
-        self.pose_msg = PointStampedBuffer(frame_id="task")
+        self.ref_layout = trajectory_point_layout(JOINT_NAMES)
+        self.pose_layout = point_stamped_layout(frame_id="task")
         self.diag = LoopDiagnostics(node)
         self.diag.set_value("scenario", self.p.scenario)
         self.diag.set_value("duration [s]", f"{self.trajectory.duration:.4f}")
@@ -90,12 +91,9 @@ class TrajectoryNode:
     def publish_point(self, stamp_ns: int) -> None:
         t = stamp_to_seconds(stamp_ns - self.origin_ns)
         q, qd, qdd = self.reference.sample_tuple(t)
-        self.ref_msg.set_stamp_ns(stamp_ns)
-        self.ref_msg.set_point(q, qd, qdd)
-        self.ref_pub.publish(self.ref_msg.msg)
-        p = self.trajectory.state_tuple(t)[0]
-        self.pose_msg.set(stamp_ns, p[0], p[1], p[2])
-        self.pose_pub.publish(self.pose_msg.msg)
+        self.ref_pub.publish(self.ref_layout.pack((*q, *qd, *qdd), stamp_ns))
+        self.pose_pub.publish(self.pose_layout.pack(self.trajectory.state_tuple(t)[0],
+                                                    stamp_ns))
 
     def on_state(self, stamp_ns: int) -> None:
         if self.origin_ns is None:
