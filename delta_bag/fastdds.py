@@ -1,0 +1,60 @@
+"""A Fast DDS XML profile with larger shared-memory buffers, for lossless 1 kHz traffic
+on an overloaded machine (measured in docs/rosbags.md, "Loss under overload").
+
+With Fast DDS's defaults (512 kB shared-memory segment per participant, 512-descriptor
+port queues), a subscriber process that gets no CPU for ~100 ms while ~7000 messages/s
+arrive loses a block of messages: the publisher's segment runs out of buffers, and a
+reliable writer with the graph's keep-last-10 history cannot repair the gap. Giving
+every process of the graph this profile (``FASTRTPS_DEFAULT_PROFILES_FILE``) removes that
+failure mode. It is opt-in: nodes work without it. No rclpy import here.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+#: Shared-memory segment per participant, bytes (default 512 kB).
+SEGMENT_SIZE = 16 * 1024 * 1024
+#: Descriptors a listening port can queue (default 512).
+PORT_QUEUE_CAPACITY = 16384
+
+PROFILE_XML = f"""<?xml version="1.0" encoding="UTF-8"?>
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <transport_descriptors>
+    <transport_descriptor>
+      <transport_id>delta_shm</transport_id>
+      <type>SHM</type>
+      <segment_size>{SEGMENT_SIZE}</segment_size>
+      <port_queue_capacity>{PORT_QUEUE_CAPACITY}</port_queue_capacity>
+    </transport_descriptor>
+    <transport_descriptor>
+      <transport_id>delta_udp</transport_id>
+      <type>UDPv4</type>
+    </transport_descriptor>
+  </transport_descriptors>
+  <participant profile_name="delta_large_shm" is_default_profile="true">
+    <rtps>
+      <userTransports>
+        <transport_id>delta_shm</transport_id>
+        <transport_id>delta_udp</transport_id>
+      </userTransports>
+      <useBuiltinTransports>false</useBuiltinTransports>
+    </rtps>
+  </participant>
+</profiles>
+"""
+
+ENV_VAR = "FASTRTPS_DEFAULT_PROFILES_FILE"
+
+
+def write_profile(path: str | os.PathLike[str]) -> Path:
+    """Write :data:`PROFILE_XML` to ``path`` (then point ``FASTRTPS_DEFAULT_PROFILES_FILE``
+    at it in the environment of every node)."""
+    path = Path(path)
+    path.write_text(PROFILE_XML, encoding="utf-8")
+    return path
+
+
+if __name__ == "__main__":  # python -m delta_bag.fastdds > profile.xml
+    print(PROFILE_XML, end="")

@@ -1,0 +1,69 @@
+"""``delta_recorder``: record the graph's topics into a rosbag2 bag (MCAP or sqlite3).
+
+The serialized messages go into the bag untouched (raw subscriptions, no deserialize /
+serialize round trip), through :class:`delta_bag.recorder.BagRecorder` (writer thread,
+periodic flush); the rclpy shell is :mod:`delta_bag.recorder_ros`.
+
+Parameters (read-only; ``--ros-args -p name:=value``):
+
+``bag_path``
+    Bag folder to create (never overwritten); default ``delta_bag_<UTC date-time>``.
+``storage``
+    ``mcap`` (default) or ``sqlite3``.
+``topics``
+    Topics to record; default every topic of ARCHITECTURE.md.
+``topic_types``
+    ``/topic=pkg/msg/Type`` entries; a topic without one takes the type of the
+    ARCHITECTURE table, or else the type its publishers advertise on the graph (polled).
+``flush_interval``
+    Seconds between two flushes; bounds what a SIGKILL can lose (docs/rosbags.md).
+``queue_depth``
+    History depth of each subscription (keep last): how far the loop may fall behind.
+``graph_poll_period``
+    Seconds between two looks at the graph (types of topics not known yet; best-effort
+    publishers, which need a best-effort subscription).
+``scenario``, ``law``
+    Written into the bag's ``custom_data`` (``delta_analyze`` titles its figures with them).
+
+SIGINT or SIGTERM at any time: the subscriptions are dropped, the queue is drained and the
+bag closed with everything taken so far. Exit status 0 on a clean stop, 2 for a bad
+parameter or a bag that cannot be created (exists, unwritable folder), 1 if writing failed
+(e.g. disk full); each failure is one line on stderr.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+from collections.abc import Sequence
+
+_early: list[int] = []
+
+
+def _early_stop(signum: int, _frame: object) -> None:
+    """A stop signal while rclpy is still being imported: remembered, acted on later."""
+    _early.append(signum)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console script ``delta_recorder``.
+
+    The stop signals are caught before rclpy is even imported, so SIGINT or SIGTERM at any
+    moment of the start-up ends the process cleanly (exit 0, no traceback).
+    """
+    previous = {s: signal.signal(s, _early_stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        from delta_bag.recorder_ros import run
+
+        code = run(list(sys.argv if argv is None else argv), _early[0] if _early else None)
+    finally:
+        if argv is not None:  # called from Python (tests): give the handlers back
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+    if argv is None:
+        sys.exit(code)
+    return code
+
+
+if __name__ == "__main__":
+    main()

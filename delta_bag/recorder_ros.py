@@ -1,0 +1,355 @@
+"""The rclpy part of ``delta_recorder`` (entry point: :mod:`delta_bag.recorder_node`).
+
+A thin rclpy shell around :class:`delta_bag.recorder.BagRecorder`. One raw subscription
+per topic (the loop takes the serialized CDR bytes, which go to the bag untouched), taken
+by a :class:`delta_common.spin.FastLoop` (one wait set, no executor: the cheapest way to
+take ~7000 messages/s in Python). Bag timestamp = receive time: the system clock, or with
+``use_sim_time:=true`` the latest ``/clock`` time taken (``/clock`` is taken first at
+every wake-up, so a step's messages carry that step's time). The offered QoS of each
+topic's publishers goes into the bag metadata.
+
+Parameters and exit statuses: see :mod:`delta_bag.recorder_node`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import struct
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+
+from delta_bag import topics as graph
+from delta_bag.errors import (
+    EXIT_BAD_INPUT,
+    EXIT_RECORD_FAILED,
+    BagError,
+    RecorderError,
+    one_line,
+)
+from delta_bag.recorder import DEFAULT_FLUSH_INTERVAL_S, STORAGE_PLUGINS, BagRecorder
+from delta_bag.ros_glue import message_class, qos_to_bag, subscription_qos
+from delta_common.ros_params import (
+    ParameterValidationError,
+    ParamKind,
+    ParamSpec,
+    check_params_files,
+    declare_parameters,
+)
+from delta_common.spin import (
+    FastLoop,
+    RosSession,
+    StopRequested,
+    install_stop_signals,
+    request_stop,
+    stop_requested,
+    stop_signal,
+)
+from delta_common.timebase import join_stamp
+
+NODE_NAME = "delta_recorder"
+DIAGNOSTICS_PERIOD_S = 1.0
+#: Longest wait of the loop, seconds (graph polls and diagnostics are served between).
+LOOP_WAIT_S = 0.05
+_CLOCK_FIELDS = struct.Struct("<iI")  # builtin_interfaces/Time after the 4-byte CDR header
+
+
+def parse_topic_types(entries: Sequence[str]) -> dict[str, str]:
+    """``["/a=pkg/msg/T", ...]`` -> ``{"/a": "pkg/msg/T"}``; :class:`RecorderError` if bad."""
+    types: dict[str, str] = {}
+    for entry in entries:
+        topic, sep, msgtype = entry.partition("=")
+        if not sep or not topic.strip() or msgtype.strip().count("/") != 2:
+            raise RecorderError(f"'{entry}' is not of the form /topic=pkg/msg/Type")
+        types[topic.strip()] = msgtype.strip()
+    return types
+
+
+def _check_topic_types(entries: list[str]) -> str | None:
+    try:
+        parse_topic_types(entries)
+    except RecorderError as exc:
+        return str(exc)
+    return None
+
+
+RECORDER_PARAMS = (
+    ParamSpec("bag_path", "", "bag folder to create (never overwritten); '' = "
+              "delta_bag_<UTC date-time>", read_only=True),
+    ParamSpec("storage", "mcap", "rosbag2 storage plugin", choices=tuple(STORAGE_PLUGINS),
+              read_only=True),
+    ParamSpec("topics", list(graph.GRAPH_TOPICS), "topics to record", read_only=True),
+    ParamSpec("topic_types", [], "'/topic=pkg/msg/Type' entries for topics not in "
+              "ARCHITECTURE.md (else taken from the graph)", kind=ParamKind.STR_ARRAY,
+              read_only=True, check=_check_topic_types),
+    ParamSpec("flush_interval", DEFAULT_FLUSH_INTERVAL_S, "seconds between two flushes "
+              "(bounds the loss on SIGKILL)", range=(0.01, 60.0), unit="s", read_only=True),
+    ParamSpec("queue_depth", 1000, "history depth of each subscription", range=(1, 100_000),
+              read_only=True),
+    ParamSpec("graph_poll_period", 0.5, "seconds between two graph polls",
+              range=(0.05, 60.0), unit="s", read_only=True),
+    ParamSpec("scenario", "", "scenario name written into the bag metadata", read_only=True),
+    ParamSpec("law", "", "control law name written into the bag metadata", read_only=True),
+)
+
+
+def default_bag_path() -> Path:
+    """``delta_bag_<UTC date-time>`` in the current folder."""
+    return Path(time.strftime("delta_bag_%Y%m%d-%H%M%S", time.gmtime()))
+
+
+class TopicTap:
+    """One recorded topic: its raw subscription and what is known of it."""
+
+    def __init__(self, name: str, msgtype: str | None) -> None:
+        self.name = name
+        self.msgtype = msgtype
+        self.subscription: Any = None
+        self.best_effort = False
+        self.added = False
+        self.record = True
+
+
+class Recorder:
+    """The recorder node's state and loop (created inside :func:`run_node`)."""
+
+    def __init__(self, session: RosSession) -> None:
+        self.node = session.create_node(NODE_NAME)
+        params = declare_parameters(self.node, RECORDER_PARAMS)
+        overrides = parse_topic_types(params.topic_types)
+        wanted = [self.node.resolve_topic_name(t) for t in params.topics]
+        if not wanted:
+            raise RecorderError("parameter 'topics': no topic to record")
+        self.taps = {
+            t: TopicTap(t, overrides.get(t, graph.GRAPH_TOPICS.get(t))) for t in wanted
+        }
+        self.use_sim_time = bool(self.node.get_parameter("use_sim_time").value)
+        if self.use_sim_time and graph.CLOCK not in self.taps:
+            clock_tap = TopicTap(graph.CLOCK, graph.CLOCK_TYPE)
+            clock_tap.record = False
+            self.taps[graph.CLOCK] = clock_tap
+        self.sim_time_ns = 0
+        self.queue_depth = int(params.queue_depth)
+        self.poll_period_s = float(params.graph_poll_period)
+        custom = {graph.META_ROBOT: graph.ROBOT_ID}
+        if params.scenario:
+            custom[graph.META_SCENARIO] = params.scenario
+        if params.law:
+            custom[graph.META_LAW] = params.law
+        self.recorder = BagRecorder(
+            Path(params.bag_path) if params.bag_path else default_bag_path(),
+            storage=params.storage,
+            flush_interval_s=float(params.flush_interval),
+            custom_data=custom,
+        )
+        self.loop = FastLoop(self.node)
+        self.diagnostics = self.node.create_publisher(DiagnosticArray, graph.DIAGNOSTICS, 10)
+        self.closed = False
+        self.close_status = 0
+        self.order: list[tuple[TopicTap, Any]] = []
+        self.max_burst = 0
+        self.recorder.open()
+        session.on_close(self.close)
+        self.node.get_logger().info(f"recording into {self.recorder.path} ({params.storage})")
+
+    # -- graph ------------------------------------------------------------------------------
+    def _offered(self, topic: str) -> list[QoSProfile]:
+        return [info.qos_profile for info in self.node.get_publishers_info_by_topic(topic)]
+
+    def _subscribe(self, tap: TopicTap, offered: list[QoSProfile]) -> None:
+        assert tap.msgtype is not None
+        qos = subscription_qos(offered, self.queue_depth)
+        if tap.subscription is not None:
+            # A FastLoop cannot drop one subscription: keep the old one, it gets nothing
+            # from the best-effort publisher anyway (and its messages are still taken).
+            self.node.get_logger().warning(f"{tap.name}: adding a best-effort subscription")
+        tap.subscription = self.loop.create_subscription(
+            message_class(tap.msgtype), tap.name, qos, raw=True
+        )
+        tap.best_effort = qos.reliability == ReliabilityPolicy.BEST_EFFORT
+
+    def poll_graph(self) -> None:
+        """Subscribe to topics whose type became known; adapt to best-effort publishers."""
+        advertised: dict[str, list[str]] | None = None
+        for tap in self.taps.values():
+            if tap.msgtype is None:
+                if advertised is None:
+                    advertised = dict(self.node.get_topic_names_and_types())
+                types = advertised.get(tap.name)
+                if not types:
+                    continue
+                tap.msgtype = types[0]
+                self.node.get_logger().info(f"{tap.name}: type {tap.msgtype} from the graph")
+            if tap.subscription is None:
+                self._subscribe(tap, self._offered(tap.name))
+            elif not tap.best_effort:
+                offered = self._offered(tap.name)
+                if any(p.reliability == ReliabilityPolicy.BEST_EFFORT for p in offered):
+                    self._subscribe(tap, offered)
+
+    # -- recording --------------------------------------------------------------------------
+    def _add(self, tap: TopicTap) -> None:
+        assert tap.msgtype is not None
+        offered = [qos_to_bag(p) for p in self._offered(tap.name)]
+        self.recorder.add_topic(tap.name, tap.msgtype, offered)
+        tap.added = True
+
+    def take_all(self, order: list[tuple[TopicTap, Any]]) -> int:
+        """Take every waiting message of every subscription; ``/clock`` comes first."""
+        taken = 0
+        take = self.loop.take
+        write = self.recorder.write
+        for tap, sub in order:
+            while True:
+                data = take(sub)
+                if data is None:
+                    break
+                taken += 1
+                if tap.name == graph.CLOCK and self.use_sim_time and len(data) >= 12:
+                    sec, nanosec = _CLOCK_FIELDS.unpack_from(data, 4)
+                    self.sim_time_ns = join_stamp(sec, nanosec)
+                if not tap.record:
+                    continue
+                if not tap.added:
+                    self._add(tap)
+                stamp = self.sim_time_ns if self.use_sim_time else time.time_ns()
+                write(tap.name, stamp, data)
+        return taken
+
+    def run(self) -> None:
+        """Record until a stop signal or a write error."""
+        self.poll_graph()
+        next_poll = time.monotonic() + self.poll_period_s
+        next_diag = time.monotonic() + DIAGNOSTICS_PERIOD_S
+        subs_seen = -1
+        try:
+            while self.recorder.error is None:
+                subs = self.loop.subscriptions
+                if len(subs) != subs_seen:
+                    by_sub = {id(t.subscription): t for t in self.taps.values()}
+                    self.order = sorted(
+                        ((by_sub.get(id(s)) or self._tap_of(s), s) for s in subs),
+                        key=lambda pair: pair[0].name != graph.CLOCK,
+                    )
+                    subs_seen = len(subs)
+                self.loop.wait(LOOP_WAIT_S)
+                taken = self.take_all(self.order)
+                if taken > self.max_burst:
+                    self.max_burst = taken
+                now = time.monotonic()
+                if now >= next_poll:
+                    self.poll_graph()
+                    next_poll = now + self.poll_period_s
+                if now >= next_diag:
+                    self.publish_diagnostics()
+                    next_diag = now + DIAGNOSTICS_PERIOD_S
+        except StopRequested:
+            pass
+
+    def _tap_of(self, sub: Any) -> TopicTap:
+        return next(t for t in self.taps.values() if t.name == sub.topic_name)
+
+    def publish_diagnostics(self) -> None:
+        """Counts, queue length and errors on ``/diagnostics``, once a second."""
+        stats = self.recorder.stats
+        error = self.recorder.error
+        status = DiagnosticStatus(name=NODE_NAME, hardware_id=str(self.recorder.path))
+        status.level = DiagnosticStatus.ERROR if error else DiagnosticStatus.OK
+        status.message = str(error) if error else "recording"
+        values = {
+            "received": sum(stats.received.values()),
+            "written": sum(stats.written.values()),
+            "queue_length": self.recorder.queue_length(),
+            "max_batch": stats.max_queue_length,
+            "flushes": stats.flushes,
+        }
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.node.get_clock().now().to_msg()
+        with contextlib.suppress(Exception):  # context may be shutting down
+            self.diagnostics.publish(msg)
+
+    def close(self) -> int:
+        """Close the bag with everything taken (also after a stop signal); idempotent.
+
+        Returns 0, or :data:`EXIT_RECORD_FAILED` after printing the write error (one line).
+        """
+        if self.closed:
+            return self.close_status
+        self.closed = True
+        with contextlib.suppress(Exception):  # what DDS holds already is "received" too
+            self.take_all(self.order)
+        for tap in self.taps.values():
+            if tap.record and not tap.added and tap.msgtype is not None:
+                with contextlib.suppress(Exception):
+                    self._add(tap)
+        with contextlib.suppress(Exception):
+            self.loop.close()
+        try:
+            stats = self.recorder.close()
+        except RecorderError as exc:
+            print(f"{NODE_NAME}: error: {exc}", file=sys.stderr, flush=True)
+            self.close_status = EXIT_RECORD_FAILED
+            return self.close_status
+        written = ", ".join(f"{t}={n}" for t, n in sorted(stats.written.items()))
+        signum = stop_signal()
+        why = f" on signal {signum}" if signum is not None else ""
+        print(f"{NODE_NAME}: closed {self.recorder.path}{why}: {stats.total_written()} "
+              f"messages ({written}); largest burst taken at once: {self.max_burst}",
+              flush=True)
+        return 0
+
+
+def _body(session: RosSession) -> int:
+    if stop_requested():
+        return 0  # stopped during start-up: no bag to create
+    try:
+        recorder = Recorder(session)
+    except BagError as exc:  # bag exists, unwritable folder, bad topic_types
+        print(f"{NODE_NAME}: error: {exc}", file=sys.stderr, flush=True)
+        return EXIT_BAD_INPUT
+    try:
+        recorder.run()
+    finally:
+        status = recorder.close()
+    return status
+
+
+def run(args: Sequence[str], early_signal: int | None = None) -> int:
+    """Run the recorder with ROS arguments ``args``; the exit status.
+
+    Stop signals only set a flag (:func:`delta_common.spin.install_stop_signals`), which
+    the loop checks at least every ``LOOP_WAIT_S``; rclpy's own signal handlers are not
+    installed, so nothing shuts the ROS context down under the loop's feet while it takes
+    messages or closes the bag (that race crashed the process in tests).
+    """
+    install_stop_signals()
+    if early_signal is not None:
+        request_stop(early_signal)
+    session: RosSession | None = None
+    try:
+        check_params_files(args)
+        try:
+            rclpy.init(args=list(args), signal_handler_options=SignalHandlerOptions.NO)
+        except Exception as exc:  # UnknownROSArgsError, RCLError: one line
+            print(f"{NODE_NAME}: bad ROS arguments: {one_line(exc)}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        session = RosSession(rclpy.get_default_context(), args)
+        return _body(session)
+    except ParameterValidationError as exc:
+        print(f"{NODE_NAME}: {exc}", file=sys.stderr, flush=True)
+        return EXIT_BAD_INPUT
+    except StopRequested:
+        return 0
+    finally:
+        if session is not None:
+            session.close()
+        else:
+            rclpy.try_shutdown()

@@ -1,0 +1,353 @@
+"""Recorder: the ROS-free writer core, crash recovery, and the node over DDS at 1 kHz."""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability
+from rosbags.interfaces import QosTime as T
+from rosbags.rosbag2 import Reader
+from rosbags.typesys import Stores, get_typestore
+
+from delta_bag import topics as graph
+from delta_bag.bagio import open_bag
+from delta_bag.cdr import decode_columns
+from delta_bag.errors import RecorderError, UnclosedBagError
+from delta_bag.fastdds import ENV_VAR, write_profile
+from delta_bag.recorder import BagRecorder
+from delta_bag.recover import recover_bag, salvage_mcap, salvage_sqlite
+from delta_common.processes import ProcessSet, lease_domain_id
+
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+QOS = Qos(QosHistory.KEEP_LAST, 10, QosReliability.RELIABLE, QosDurability.VOLATILE,
+          T(0, 0), T(0, 0), QosLiveliness.AUTOMATIC, T(0, 0), False)
+PY = sys.executable
+
+
+def joint_state_bytes(k: int) -> bytes:
+    """A serialized JointState of step k (stamp k ms)."""
+    js = TYPESTORE.types["sensor_msgs/msg/JointState"]
+    header = TYPESTORE.types["std_msgs/msg/Header"]
+    stamp = TYPESTORE.types["builtin_interfaces/msg/Time"]
+    sec, ns = divmod(k * 1_000_000, 1_000_000_000)
+    msg = js(header=header(stamp=stamp(sec=sec, nanosec=ns), frame_id=""),
+             name=list(graph.JOINT_NAMES), position=np.array([k * 1e-3, 0.0, 0.0]),
+             velocity=np.zeros(3), effort=np.zeros(3))
+    return bytes(TYPESTORE.serialize_cdr(msg, "sensor_msgs/msg/JointState"))
+
+
+def clock_bytes(k: int) -> bytes:
+    clock = TYPESTORE.types["rosgraph_msgs/msg/Clock"]
+    stamp = TYPESTORE.types["builtin_interfaces/msg/Time"]
+    sec, ns = divmod(k * 1_000_000, 1_000_000_000)
+    return bytes(TYPESTORE.serialize_cdr(clock(clock=stamp(sec=sec, nanosec=ns)),
+                                         "rosgraph_msgs/msg/Clock"))
+
+
+def steps_of(bag_path: Path, topic: str = graph.JOINT_STATES) -> np.ndarray:
+    """Step indices (stamp / 1 ms) of ``topic`` in the bag, in bag order."""
+    with open_bag(bag_path) as bag:
+        raw = bag.read_raw([topic])[topic]
+        if topic == graph.CONTROLLER_STATE:
+            cols = decode_columns(raw.data, raw.msgtype, bag.typestore, ["data"])
+            return cols.numeric["data"][:, 0].astype(np.int64)
+        prefix = "clock." if topic == graph.CLOCK else "header.stamp."
+        cols = decode_columns(raw.data, raw.msgtype, bag.typestore,
+                              [prefix + "sec", prefix + "nanosec"])
+    ns = cols.numeric[prefix + "sec"].astype(np.int64) * 10**9 + cols.numeric[prefix + "nanosec"]
+    return ns // 1_000_000
+
+
+def assert_gap_free(steps: np.ndarray) -> None:
+    assert steps.size > 0
+    assert np.array_equal(steps, np.arange(steps[0], steps[0] + steps.size)), "gap or reorder"
+
+
+def wait_for(predicate, timeout_s: float = 5.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.01)
+
+
+# -- ROS-free core ---------------------------------------------------------------------------
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_core_writes_every_message_with_types_qos_and_custom_data(tmp_path, storage):
+    bag = tmp_path / "run"
+    rec = BagRecorder(bag, storage=storage, custom_data={graph.META_LAW: "tdcfos"}).open()
+    rec.add_topic(graph.JOINT_STATES, graph.JOINT_STATE_TYPE, [QOS])
+    rec.add_topic(graph.CLOCK, graph.CLOCK_TYPE)
+    for k in range(3000):
+        rec.write(graph.CLOCK, k * 1_000_000, clock_bytes(k))
+        rec.write(graph.JOINT_STATES, k * 1_000_000, joint_state_bytes(k))
+    stats = rec.close()
+    assert stats.written == {graph.JOINT_STATES: 3000, graph.CLOCK: 3000}
+    with Reader(bag) as reader:  # plain rosbags, as any rosbag2 tool would
+        assert reader.message_count == 6000
+        topics = {c.topic: c for c in reader.connections}
+        assert topics[graph.JOINT_STATES].msgtype == graph.JOINT_STATE_TYPE
+        assert topics[graph.JOINT_STATES].ext.offered_qos_profiles == [QOS]
+        assert topics[graph.CLOCK].msgtype == graph.CLOCK_TYPE
+        first = next(reader.messages([topics[graph.JOINT_STATES]]))
+        assert first[2] == joint_state_bytes(0)  # bytes untouched
+    assert open_bag(bag).custom_data[graph.META_LAW] == "tdcfos"
+    assert_gap_free(steps_of(bag))
+
+
+def test_core_refuses_to_overwrite_and_reports_unwritable_folders(tmp_path):
+    existing = tmp_path / "bag"
+    existing.mkdir()
+    (existing / "keep.txt").write_text("precious")
+    with pytest.raises(RecorderError, match="exists already"):
+        BagRecorder(existing).open()
+    assert (existing / "keep.txt").read_text() == "precious"
+    a_file = tmp_path / "file"
+    a_file.write_text("x")
+    with pytest.raises(RecorderError, match="refusing to overwrite"):
+        BagRecorder(a_file).open()
+    with pytest.raises(RecorderError, match="cannot"):
+        BagRecorder(a_file / "sub" / "bag").open()
+    with pytest.raises(RecorderError, match="unknown storage"):
+        BagRecorder(tmp_path / "x", storage="rosbag1")
+    rec = BagRecorder(tmp_path / "y").open()
+    with pytest.raises(RecorderError, match="not a ROS 2 Jazzy type"):
+        rec.add_topic("/x", "my_pkg/msg/Custom")
+    rec.close()
+
+
+def test_core_write_error_is_reported_once_and_flushed_data_survives(tmp_path, monkeypatch):
+    bag = tmp_path / "bag"
+    rec = BagRecorder(bag, flush_interval_s=0.05).open()
+    rec.add_topic(graph.JOINT_STATES, graph.JOINT_STATE_TYPE)
+    for k in range(100):
+        rec.write(graph.JOINT_STATES, k, joint_state_bytes(k))
+    wait_for(lambda: rec.stats.flushes >= 2 and rec.stats.written[graph.JOINT_STATES] == 100)
+
+    def full(*_args, **_kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(rec._writer, "write", full)
+    for k in range(100, 150):
+        rec.write(graph.JOINT_STATES, k, joint_state_bytes(k))
+    wait_for(lambda: rec.error is not None)
+    assert "disk full" in str(rec.error)
+    with pytest.raises(RecorderError, match="disk full"):
+        rec.close()
+    assert rec.stats.dropped_after_error == 49
+    recovered = recover_bag(bag)
+    assert recovered.messages == 100
+    assert_gap_free(steps_of(bag))
+
+
+def test_core_real_full_disk_on_a_tiny_tmpfs(tmp_path):
+    mount = tmp_path / "tiny"
+    mount.mkdir()
+    result = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(mount)],
+                            capture_output=True, check=False)
+    if result.returncode != 0:
+        pytest.skip("cannot mount a tmpfs here (needs root)")
+    try:
+        rec = BagRecorder(mount / "bag", flush_interval_s=0.02).open()
+        rec.add_topic(graph.JOINT_STATES, graph.JOINT_STATE_TYPE)
+        for k in range(20000):  # ~3 MB, far beyond 256 kB
+            rec.write(graph.JOINT_STATES, k, joint_state_bytes(k % 100))
+        with pytest.raises(RecorderError, match="disk full"):
+            rec.close()
+    finally:
+        subprocess.run(["umount", "-l", str(mount)], check=False)
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_flushed_data_of_a_killed_recorder_is_recovered(tmp_path, storage):
+    bag = tmp_path / "bag"
+    rec = BagRecorder(bag, storage=storage, flush_interval_s=0.05).open()
+    rec.add_topic(graph.JOINT_STATES, graph.JOINT_STATE_TYPE, [QOS])
+    for k in range(500):
+        rec.write(graph.JOINT_STATES, k * 1_000_000, joint_state_bytes(k))
+    flushes = rec.stats.flushes
+    wait_for(lambda: rec.stats.written[graph.JOINT_STATES] == 500
+             and rec.stats.flushes >= flushes + 2)
+    # What a SIGKILL leaves on disk now: a copy of the files of the still-open bag.
+    crashed = tmp_path / "crashed"
+    shutil.copytree(bag, crashed)
+    rec.close()
+    assert not (crashed / "metadata.yaml").exists()
+    with pytest.raises(UnclosedBagError, match=r"delta_bag\.recover"):
+        open_bag(crashed)
+    storage_file = next(crashed.iterdir())
+    found = salvage_mcap(storage_file) if storage == "mcap" else salvage_sqlite(storage_file)
+    assert len(found.messages) == 500
+    result = recover_bag(crashed)
+    assert result.messages == 500 and result.original is not None
+    with Reader(crashed) as reader:
+        assert reader.message_count == 500
+        assert reader.connections[0].ext.offered_qos_profiles == [QOS]
+    assert_gap_free(steps_of(crashed))
+
+
+def test_recover_stops_at_a_truncated_chunk_and_keeps_the_complete_ones(tmp_path):
+    bag = tmp_path / "bag"
+    rec = BagRecorder(bag, flush_interval_s=0.05).open()
+    rec.add_topic(graph.JOINT_STATES, graph.JOINT_STATE_TYPE)
+    for k in range(300):
+        rec.write(graph.JOINT_STATES, k, joint_state_bytes(k))
+    wait_for(lambda: rec.stats.written[graph.JOINT_STATES] == 300 and rec.stats.flushes >= 2)
+    crashed = tmp_path / "crashed"
+    shutil.copytree(bag, crashed)
+    size_300 = (crashed / "bag.mcap").stat().st_size
+    for k in range(300, 600):
+        rec.write(graph.JOINT_STATES, k, joint_state_bytes(k))
+    wait_for(lambda: rec.stats.written[graph.JOINT_STATES] == 600 and rec.stats.flushes >= 4)
+    rec.close()
+    # A file cut in the middle of the second chunk (a kill during write()).
+    data = (bag / "bag.mcap").read_bytes()
+    (crashed / "bag.mcap").write_bytes(data[: size_300 + 5000])
+    result = recover_bag(crashed, discard_original=True)
+    assert result.messages == 300 and "truncated" in result.stopped_at
+    assert_gap_free(steps_of(crashed))
+    assert sorted(p.name for p in crashed.iterdir()) == ["crashed.mcap", "metadata.yaml"]
+
+
+# -- the node over DDS -------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def domain():
+    with lease_domain_id(range(50, 60)) as domain_id:
+        yield domain_id
+
+
+@pytest.fixture(scope="module")
+def dds_env(tmp_path_factory):
+    """The large-shared-memory Fast DDS profile for the recorder and the traffic, so that
+    the load other tests put on this 2-core machine cannot make DDS drop messages (the
+    recorder is what is tested here; docs/rosbags.md shows the loss without it)."""
+    profile = write_profile(tmp_path_factory.mktemp("dds") / "profile.xml")
+    return {ENV_VAR: str(profile)}
+
+
+def recorder_argv(bag: Path, *params: str) -> list[str]:
+    argv = [PY, "-m", "delta_bag.recorder_node", "--ros-args", "-p", f"bag_path:={bag}"]
+    for p in params:
+        argv += ["-p", p]
+    return argv
+
+
+def traffic_argv(*args: str) -> list[str]:
+    return [PY, "-m", "delta_bag.traffic", *args]
+
+
+def published(proc) -> dict[str, int]:
+    line = [ln for ln in proc.read_log().splitlines() if ln.startswith("{")][-1]
+    report = json.loads(line)
+    assert report["matched"], "traffic never saw the recorder"
+    return report["published"]
+
+
+def bag_counts(bag: Path) -> dict[str, int]:
+    with open_bag(bag) as b:
+        return {t: i.count for t, i in b.topics.items()}
+
+
+@pytest.mark.nodes
+def test_node_records_1khz_realtime_without_loss_and_stops_on_sigint(tmp_path, domain, dds_env):
+    bag = tmp_path / "rt"
+    with ProcessSet(domain, tmp_path / "logs", extra_env=dds_env) as procs:
+        rec = procs.start("recorder", recorder_argv(bag, "scenario:=scenario1", "law:=tdcfos"))
+        traffic = procs.start("traffic", traffic_argv("--duration", "2"))
+        assert traffic.wait(40) == 0, traffic.read_log()
+        counts = published(traffic)
+        rec.send_signal(signal.SIGINT)
+        assert rec.wait(15) == 0, rec.read_log()
+    assert all(n == 2000 for n in counts.values())
+    in_bag = bag_counts(bag)
+    for topic, n in counts.items():
+        assert in_bag[topic] == n, (topic, in_bag[topic], n, steps_of(bag, topic)[[0, -1]])
+    assert in_bag[graph.DIAGNOSTICS] >= 1  # the recorder's own diagnostics
+    for topic in (graph.JOINT_STATES, graph.REFERENCE, graph.CONTROLLER_STATE, graph.CLOCK):
+        assert_gap_free(steps_of(bag, topic))
+    with open_bag(bag) as b:
+        assert b.custom_data[graph.META_SCENARIO] == "scenario1"
+        assert b.topics[graph.JOINT_STATES].qos[0].reliability == QosReliability.RELIABLE
+
+
+@pytest.mark.nodes
+def test_node_lockstep_sim_time_sqlite_best_effort(tmp_path, domain, dds_env):
+    bag = tmp_path / "ls"
+    with ProcessSet(domain, tmp_path / "logs", extra_env=dds_env) as procs:
+        rec = procs.start("recorder", recorder_argv(bag, "storage:=sqlite3",
+                                                    "use_sim_time:=true"))
+        traffic = procs.start("traffic", traffic_argv(
+            "--duration", "2", "--mode", "lockstep", "--rate-factor", "2",
+            "--topics", graph.CLOCK, graph.JOINT_STATES, graph.PLATFORM_POSE,
+            "--best-effort"))
+        assert traffic.wait(40) == 0, traffic.read_log()
+        counts = published(traffic)
+        rec.send_signal(signal.SIGTERM)
+        assert rec.wait(15) == 0, rec.read_log()
+    in_bag = bag_counts(bag)
+    assert (bag / "ls.db3").exists()
+    for topic, n in counts.items():
+        assert in_bag[topic] == n == 2000, (topic, in_bag[topic], n)
+    with open_bag(bag) as b:
+        assert b.topics[graph.JOINT_STATES].qos[0].reliability == QosReliability.BEST_EFFORT
+        stamps = b.read_raw([graph.JOINT_STATES])[graph.JOINT_STATES].timestamps
+    # Bag time is sim time (/clock), not the wall clock: within the 2 s of the run.
+    assert stamps.min() >= 0 and stamps.max() <= 2_000_000_000
+    assert np.all(np.diff(stamps) >= 0)
+
+
+@pytest.mark.nodes
+def test_node_sigint_sigterm_at_random_moments_leave_gap_free_bags(tmp_path, domain, dds_env):
+    rng = random.Random(5)
+    with ProcessSet(domain, tmp_path / "logs", extra_env=dds_env) as procs:
+        traffic = procs.start("traffic", traffic_argv("--duration", "30",
+                                                      "--wait-subscribers", "30"))
+        for i in range(3):
+            bag = tmp_path / f"stop{i}"
+            rec = procs.start(f"recorder{i}", recorder_argv(bag))
+            time.sleep(rng.uniform(0.0, 1.6))  # includes moments during start-up
+            rec.send_signal(signal.SIGINT if i % 2 else signal.SIGTERM)
+            code = rec.wait(15)
+            if not bag.exists():
+                continue  # stopped while Python was still importing: no bag, nothing lost
+            assert code == 0, rec.read_log()
+            assert (bag / "metadata.yaml").exists()
+            counts = bag_counts(bag)
+            for topic in (graph.JOINT_STATES, graph.CLOCK):
+                if counts.get(topic):
+                    assert_gap_free(steps_of(bag, topic))
+        traffic.send_signal(signal.SIGINT)
+
+
+@pytest.mark.nodes
+def test_node_sigkill_loses_at_most_the_flush_interval(tmp_path, domain, dds_env):
+    bag = tmp_path / "killed"
+    with ProcessSet(domain, tmp_path / "logs", extra_env=dds_env) as procs:
+        rec = procs.start("recorder", recorder_argv(bag, "flush_interval:=0.2"))
+        traffic = procs.start("traffic", traffic_argv("--duration", "6"))
+        wait_for(lambda: (bag / "killed.mcap").exists()
+                 and (bag / "killed.mcap").stat().st_size > 200_000, 30)
+        time.sleep(0.5)
+        rec.send_signal(signal.SIGKILL)
+        killed_at = time.time_ns()
+        rec.wait(5)
+        traffic.send_signal(signal.SIGINT)
+    assert not (bag / "metadata.yaml").exists()
+    recover_bag(bag)
+    steps = steps_of(bag)
+    assert_gap_free(steps)
+    with open_bag(bag) as b:
+        last = b.read_raw([graph.JOINT_STATES])[graph.JOINT_STATES].timestamps[-1]
+    lost_s = (killed_at - last) / 1e9
+    assert lost_s < 0.2 + 0.5, f"lost {lost_s:.3f} s of traffic"
+    os.sync()
