@@ -187,8 +187,6 @@ class SimulatorNode:
     # -- publishing -------------------------------------------------------------------------
     def publish_state(self, k: int, state: Any) -> int:
         stamp = step_stamp_ns(k, self.period_ns)
-        if self.clock_pub is not None:
-            self.clock_pub.publish(self.clock_layout.pack(stamp))
         q = state.q.tolist()
         prev = self.prev_q
         rate = 1e9 / self.period_ns
@@ -196,7 +194,11 @@ class SimulatorNode:
         self.prev_q = q
         self.state_pub.publish(self.state_layout.pack(q + qd + state.tau_applied.tolist(),
                                                       stamp))
+        # The state first: it is on the lockstep critical path (each publish costs tens of
+        # µs per matched reader in Fast DDS here, docs/benchmarks.md); pose and clock after.
         self.pose_pub.publish(self.pose_layout.pack(state.plate.tolist(), stamp))
+        if self.clock_pub is not None:
+            self.clock_pub.publish(self.clock_layout.pack(stamp))
         return stamp
 
     def apply(self, k: int, torque: np.ndarray) -> Any:
