@@ -18,8 +18,10 @@ from typing import Any
 import numpy as np
 from rosbags.interfaces import MessageDefinitionFormat, Qos
 from rosbags.rosbag2 import Reader
+from rosbags.rosbag2.storage_mcap import McapReader
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
+from delta_bag.cdr import MessageBlock
 from delta_bag.errors import (
     BagError,
     BagFormatError,
@@ -29,6 +31,7 @@ from delta_bag.errors import (
     WrongTypeError,
     one_line,
 )
+from delta_bag.mcap_index import read_channels
 
 STORAGE_SUFFIXES = (".mcap", ".db3")
 RECOVER_HINT = "python -m delta_bag.recover"
@@ -52,15 +55,21 @@ class TopicInfo:
 
 @dataclass
 class RawTopic:
-    """Serialized messages of one topic: bag timestamps (ns) and CDR bytes, in bag order."""
+    """Serialized messages of one topic in bag time order: bag timestamps (ns) and the
+    CDR bytes, packed in one :class:`~delta_bag.cdr.MessageBlock`."""
 
     name: str
     msgtype: str
     timestamps: np.ndarray
-    data: list[bytes]
+    block: MessageBlock
 
     def __len__(self) -> int:
-        return len(self.data)
+        return len(self.block)
+
+    @property
+    def data(self) -> list[bytes]:
+        """The messages as a list of bytes (slower than :attr:`block`)."""
+        return self.block.messages()
 
 
 def _reason(exc: BaseException) -> str:
@@ -172,19 +181,48 @@ class Bag:
         except Exception as exc:
             raise BagFormatError(f"bag {self.path} is corrupt: {_reason(exc)}") from None
 
+    def _read_indexed(self, names: list[str]) -> dict[str, RawTopic] | None:
+        """Fast path (:mod:`delta_bag.mcap_index`): one indexed MCAP file, no per-message
+        compression. None when it does not apply."""
+        storage = self._reader.storage
+        mcaps = getattr(storage, "storages", [storage])
+        if len(mcaps) != 1 or not isinstance(mcaps[0], McapReader):
+            return None
+        if getattr(getattr(storage, "metadata", None), "compression_mode", None) == "message":
+            return None
+        mcap = mcaps[0]
+        ids = {c.topic: c.id for c in mcap.connections if c.topic in names}
+        try:
+            found = read_channels(mcap, list(ids.values()))
+        except BagError:
+            raise
+        except Exception as exc:
+            raise BagFormatError(f"bag {self.path} is corrupt: {_reason(exc)}") from None
+        if found is None:
+            return None
+        empty = (np.zeros(0, np.int64), MessageBlock.from_list([]))
+        return {
+            t: RawTopic(t, self.topics[t].msgtype, *found.get(ids.get(t, -1), empty))
+            for t in names
+        }
+
     def read_raw(self, topics: Iterable[str]) -> dict[str, RawTopic]:
         """All messages of ``topics`` (each must exist), as :class:`RawTopic` per topic."""
         names = list(dict.fromkeys(topics))
         for name in names:
             if name not in self.topics:
                 raise MissingTopicError(f"bag {self.path} has no topic {name}")
+        fast = self._read_indexed(names)
+        if fast is not None:
+            return fast
         stamps: dict[str, list[int]] = {t: [] for t in names}
         datas: dict[str, list[bytes]] = {t: [] for t in names}
         for topic, timestamp, data in self.iter_raw(names):
             stamps[topic].append(timestamp)
             datas[topic].append(data)
         return {
-            t: RawTopic(t, self.topics[t].msgtype, np.array(stamps[t], dtype=np.int64), datas[t])
+            t: RawTopic(t, self.topics[t].msgtype, np.array(stamps[t], dtype=np.int64),
+                        MessageBlock.from_list(datas[t]))
             for t in names
         }
 

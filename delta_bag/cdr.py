@@ -159,6 +159,56 @@ class Columns:
     layouts: int = 0
 
 
+@dataclass
+class MessageBlock:
+    """Many serialized messages in one byte buffer: message i is
+    ``buffer[starts[i]:starts[i] + lengths[i]]`` (no per-message bytes objects)."""
+
+    buffer: np.ndarray
+    starts: np.ndarray
+    lengths: np.ndarray
+
+    @classmethod
+    def from_list(cls, raws: Sequence[bytes | memoryview]) -> MessageBlock:
+        """Pack a list of messages."""
+        lengths = np.fromiter((len(r) for r in raws), dtype=np.int64, count=len(raws))
+        starts = np.zeros(len(raws), dtype=np.int64)
+        if len(raws) > 1:
+            np.cumsum(lengths[:-1], out=starts[1:])
+        buffer = np.frombuffer(b"".join(bytes(r) for r in raws), dtype=np.uint8)
+        return cls(buffer, starts, lengths)
+
+    def __len__(self) -> int:
+        return int(self.starts.size)
+
+    def message(self, i: int) -> bytes:
+        """Message ``i`` as bytes."""
+        start = int(self.starts[i])
+        return self.buffer[start:start + int(self.lengths[i])].tobytes()
+
+    def messages(self) -> list[bytes]:
+        """Every message as bytes."""
+        return [self.message(i) for i in range(len(self))]
+
+    def rows(self, index: np.ndarray, size: int) -> np.ndarray:
+        """Messages ``index`` (all of length ``size``) as a ``(len(index), size)`` array."""
+        return self.buffer[self.starts[index][:, None] + np.arange(size)]
+
+    def encapsulation_ok(self) -> bool:
+        """Every message starts with the little-endian CDR header."""
+        if not len(self):
+            return True
+        if np.any(self.lengths < 4):
+            return False
+        return bool(np.all(self.buffer[self.starts] == CDR_LE[0])
+                    and np.all(self.buffer[self.starts + 1] == CDR_LE[1]))
+
+
+def as_block(messages: Sequence[bytes] | MessageBlock) -> MessageBlock:
+    """``messages`` as a :class:`MessageBlock`."""
+    return messages if isinstance(messages, MessageBlock) else MessageBlock.from_list(messages)
+
+
 def _attr_path(msg: Any, path: str) -> Any:
     obj = msg
     for part in path.split("."):
@@ -198,118 +248,108 @@ def _decode_slow(
 
 
 def decode_columns(
-    raws: Sequence[bytes],
+    messages: Sequence[bytes] | MessageBlock,
     msgtype: str,
     typestore: Any,
     numeric: Sequence[str] = (),
     strings: Sequence[str] = (),
 ) -> Columns:
-    """Decode the fields ``numeric`` (arrays) and ``strings`` of every message in ``raws``.
+    """Decode the fields ``numeric`` (arrays) and ``strings`` of every message.
 
     Raises :class:`CdrError` if a message is not a ``msgtype`` message, lacks a requested
     field, or a field changes length between messages.
     """
-    n = len(raws)
+    block = as_block(messages)
+    n = len(block)
     cols = Columns(n)
     if n == 0:
         cols.numeric = {p: np.zeros((0,)) for p in numeric}
         cols.strings = {p: [] for p in strings}
         return cols
-    if not all(bytes(r[:2]) == CDR_LE for r in raws):
-        return _decode_slow(raws, msgtype, typestore, numeric, strings)
-    lengths = np.fromiter((len(r) for r in raws), dtype=np.int64, count=n)
+    if not block.encapsulation_ok():
+        return _decode_slow(block.messages(), msgtype, typestore, numeric, strings)
     out_numeric: dict[str, np.ndarray] = {}
     out_strings: dict[str, list[str]] = {p: [""] * n for p in strings}
-    for size in np.unique(lengths):
-        group = np.flatnonzero(lengths == size)
-        block = np.frombuffer(b"".join([raws[i] for i in group]), dtype=np.uint8)
-        block = block.reshape(len(group), int(size))
-        pending = np.arange(len(group))
-        while pending.size:
-            template = int(pending[0])
+    for _size, group, layout, rows, data in _layout_groups(block, msgtype, typestore):
+        cols.layouts += 1
+        index = group[rows]
+        for path in numeric:
+            if path not in layout.numeric:
+                raise CdrError(f"message {int(index[0])} has no field {path}")
+            off, dtype, count = layout.numeric[path]
+            width = np.dtype(dtype).itemsize * (1 if count < 0 else count)
+            chunk = np.ascontiguousarray(data[:, off:off + width]).view(dtype)
+            values = chunk[:, 0] if count < 0 else chunk.reshape(len(rows), count)
+            if path not in out_numeric:
+                out_numeric[path] = np.zeros((n, *values.shape[1:]), dtype=values.dtype)
+            elif out_numeric[path].shape[1:] != values.shape[1:]:
+                raise CdrError(f"field {path} changes length between messages")
+            out_numeric[path][index] = values
+        for path in strings:
+            if path not in layout.strings:
+                raise CdrError(f"message {int(index[0])} has no field {path}")
+            off, length = layout.strings[path]
+            chars = data[:, off:off + length]
+            target = out_strings[path]
             try:
-                layout = layout_of(raws[group[template]], msgtype, typestore)
-            except CdrError as exc:
-                raise CdrError(f"message {int(group[template])}: {exc}") from None
-            rows = pending
-            if layout.prefixes:
-                offsets = np.array([off for off, _ in layout.prefixes], dtype=np.int64)
-                expected = np.array([val for _, val in layout.prefixes], dtype="<u4")
-                gathered = block[rows[:, None, None], offsets[None, :, None] + np.arange(4)]
-                found = np.ascontiguousarray(gathered).view("<u4")[..., 0]
-                same = np.all(found == expected, axis=1)
-                rows, pending = pending[same], pending[~same]
-            else:
-                pending = pending[:0]
-            cols.layouts += 1
-            index = group[rows]
-            for path in numeric:
-                if path not in layout.numeric:
-                    raise CdrError(
-                        f"message {int(group[template])} has no field {path}"
-                    )
-                off, dtype, count = layout.numeric[path]
-                width = np.dtype(dtype).itemsize * (1 if count < 0 else count)
-                chunk = np.ascontiguousarray(block[rows, off:off + width]).view(dtype)
-                values = chunk[:, 0] if count < 0 else chunk.reshape(len(rows), count)
-                if path not in out_numeric:
-                    out_numeric[path] = np.zeros((n, *values.shape[1:]), dtype=values.dtype)
-                elif out_numeric[path].shape[1:] != values.shape[1:]:
-                    raise CdrError(f"field {path} changes length between messages")
-                out_numeric[path][index] = values
-            for path in strings:
-                if path not in layout.strings:
-                    raise CdrError(f"message {int(group[template])} has no field {path}")
-                off, length = layout.strings[path]
-                chars = block[rows, off:off + length]
-                target = out_strings[path]
-                try:
-                    if np.all(chars == chars[0]):
-                        text = chars[0].tobytes().decode()
-                        for i in index:
-                            target[i] = text
-                    else:
-                        for i, row in zip(index, chars, strict=True):
-                            target[i] = row.tobytes().decode()
-                except UnicodeDecodeError:
-                    raise CdrError(f"field {path} is not valid UTF-8") from None
+                if np.all(chars == chars[0]):
+                    text = chars[0].tobytes().decode()
+                    for i in index:
+                        target[i] = text
+                else:
+                    for i, row in zip(index, chars, strict=True):
+                        target[i] = row.tobytes().decode()
+            except UnicodeDecodeError:
+                raise CdrError(f"field {path} is not valid UTF-8") from None
     for path in numeric:
         cols.numeric[path] = out_numeric[path]
     cols.strings = out_strings
     return cols
 
 
-def check_messages(raws: Sequence[bytes], msgtype: str, typestore: Any) -> int:
-    """Check that every message in ``raws`` decodes as ``msgtype`` (vectorized prefix
-    check plus a full ``rosbags`` deserialization of one message of each layout).
-    Returns the number of distinct layouts; :class:`CdrError` on the first bad one."""
-    if not raws:
-        return 0
-    if not all(bytes(r[:2]) == CDR_LE for r in raws):
-        _decode_slow(raws, msgtype, typestore, (), ())
-        return -1
-    lengths = np.fromiter((len(r) for r in raws), dtype=np.int64, count=len(raws))
-    layouts = 0
-    for size in np.unique(lengths):
-        group = np.flatnonzero(lengths == size)
-        block = np.frombuffer(b"".join([raws[i] for i in group]), dtype=np.uint8)
-        block = block.reshape(len(group), int(size))
-        pending = np.arange(len(group))
+def _layout_groups(block: MessageBlock, msgtype: str, typestore: Any) -> Any:
+    """Yield ``(size, group, layout, rows, data)``: the messages ``group[rows]`` (all of
+    byte length ``size``, their bytes ``data``) share ``layout``."""
+    for size in np.unique(block.lengths):
+        group = np.flatnonzero(block.lengths == size)
+        data_all = block.rows(group, int(size))
+        pending = np.arange(group.size)
         while pending.size:
-            index = int(group[pending[0]])
+            template = int(group[pending[0]])
             try:
-                layout = layout_of(raws[index], msgtype, typestore)
-                typestore.deserialize_cdr(raws[index], msgtype)
+                layout = layout_of(block.message(template), msgtype, typestore)
             except CdrError as exc:
-                raise CdrError(f"message {index}: {exc}") from None
-            except Exception as exc:
-                raise CdrError(f"message {index} does not decode as {msgtype}: {exc}") from None
-            layouts += 1
-            if not layout.prefixes:
-                break
-            offsets = np.array([off for off, _ in layout.prefixes], dtype=np.int64)
-            expected = np.array([val for _, val in layout.prefixes], dtype="<u4")
-            gathered = block[pending[:, None, None], offsets[None, :, None] + np.arange(4)]
-            found = np.ascontiguousarray(gathered).view("<u4")[..., 0]
-            pending = pending[~np.all(found == expected, axis=1)]
+                raise CdrError(f"message {template}: {exc}") from None
+            rows = pending
+            if layout.prefixes:
+                offsets = np.array([off for off, _ in layout.prefixes], dtype=np.int64)
+                expected = np.array([val for _, val in layout.prefixes], dtype="<u4")
+                gathered = data_all[rows[:, None, None], offsets[None, :, None] + np.arange(4)]
+                found = np.ascontiguousarray(gathered).view("<u4")[..., 0]
+                same = np.all(found == expected, axis=1)
+                rows, pending = pending[same], pending[~same]
+            else:
+                pending = pending[:0]
+            yield int(size), group, layout, rows, data_all[rows]
+
+
+def check_messages(messages: Sequence[bytes] | MessageBlock, msgtype: str,
+                   typestore: Any) -> int:
+    """Check that every message decodes as ``msgtype`` (vectorized length-prefix check of
+    all messages, plus a full ``rosbags`` deserialization of one message of each layout).
+    Returns the number of distinct layouts; :class:`CdrError` on the first bad one."""
+    block = as_block(messages)
+    if not len(block):
+        return 0
+    if not block.encapsulation_ok():
+        _decode_slow(block.messages(), msgtype, typestore, (), ())
+        return -1
+    layouts = 0
+    for _size, group, _layout, rows, _data in _layout_groups(block, msgtype, typestore):
+        index = int(group[rows[0]])
+        try:
+            typestore.deserialize_cdr(block.message(index), msgtype)
+        except Exception as exc:
+            raise CdrError(f"message {index} does not decode as {msgtype}: {exc}") from None
+        layouts += 1
     return layouts

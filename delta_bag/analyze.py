@@ -1,0 +1,124 @@
+"""``delta_analyze BAG [BAG ...]``: tracking-error tables and figures from recorded bags.
+
+Prints the tables of the paper's layout (Tables 3, 4) as Markdown: per joint the RMSE and
+MAE (maximum absolute error) of every run, the aggregates (‖RMSE‖₂ and the largest MAE),
+the reductions of every run against its scenario's baseline (the first bag of that
+scenario, or ``--baseline LAW``), and the chattering (total variation of the torque per
+second). With ``--out DIR`` it also writes ``DIR/metrics.csv``, ``DIR/metrics.json`` and
+the figures (PNG; ``--no-figures`` to skip them).
+
+Scenario and law of a bag come from ``--label`` (``scenario_law`` or ``scenario/law``;
+one per bag, in order), else from the bag's metadata (written by the recorder's
+``scenario``/``law`` parameters), else from its folder name ``<scenario>_<law>``.
+
+A missing topic, an empty, corrupt or unclosed bag, wrong message types, or a bag of
+another robot: one line on stderr and exit status 2, never a traceback (``--debug``
+shows one).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from delta_bag.errors import EXIT_BAD_INPUT, BagError, one_line
+
+PROG = "delta_analyze"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of ``delta_analyze``."""
+    parser = argparse.ArgumentParser(
+        prog=PROG, description="RMSE/MAE tables (paper Tables 3-4) and figures from bags.")
+    parser.add_argument("bags", nargs="+", metavar="BAG", help="rosbag2 folder (or .mcap/.db3)")
+    parser.add_argument("--label", action="append", default=[], metavar="SCENARIO_LAW",
+                        help="name of the n-th bag: scenario_law, scenario/law or law")
+    parser.add_argument("--baseline", metavar="LAW",
+                        help="law each scenario's runs are compared with (default: first bag)")
+    parser.add_argument("--out", metavar="DIR", type=Path,
+                        help="write metrics.csv, metrics.json and the figures here")
+    parser.add_argument("--no-figures", action="store_true", help="tables only")
+    parser.add_argument("--timing", action="store_true", help="print the time taken")
+    parser.add_argument("--debug", action="store_true", help="tracebacks instead of one line")
+    return parser
+
+
+class _ArgumentError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise _ArgumentError(message)
+
+
+def run(argv: Sequence[str] | None = None) -> int:
+    """Run the analysis; the exit status (0, or 2 for bad input)."""
+    parser = build_parser()
+    parser.__class__ = _Parser
+    try:
+        args = parser.parse_args(argv)
+    except _ArgumentError as exc:
+        print(f"{PROG}: error: {one_line(exc)}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    start = time.perf_counter()
+    try:
+        from delta_bag.analysis import analyse, csv_rows, json_report, markdown_report
+
+        tables = analyse(args.bags, args.label, args.baseline)
+        analysed = time.perf_counter()
+        report = markdown_report(tables)
+        written: list[Path] = []
+        if args.out is not None:
+            try:
+                args.out.mkdir(parents=True, exist_ok=True)
+                rows = csv_rows(tables)
+                with (args.out / "metrics.csv").open("w", newline="", encoding="utf-8") as f:
+                    writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+                    writer.writeheader()
+                    writer.writerows(rows)
+                (args.out / "metrics.json").write_text(
+                    json.dumps(json_report(tables), indent=2) + "\n", encoding="utf-8")
+                written += [args.out / "metrics.csv", args.out / "metrics.json"]
+                if not args.no_figures:
+                    from delta_bag.figures import write_figures
+
+                    written += write_figures(tables, args.out)
+            except OSError as exc:
+                raise BagError(f"cannot write to {args.out}: {exc.strerror or exc}") from None
+    except BagError as exc:
+        if args.debug:
+            raise
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except Exception as exc:  # never a traceback for bad input
+        if args.debug:
+            raise
+        print(f"{PROG}: error: cannot analyse {', '.join(args.bags)}: "
+              f"{type(exc).__name__}: {one_line(exc)}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    sys.stdout.write(report)
+    for path in written:
+        print(f"wrote {path}")
+    if args.timing:
+        done = time.perf_counter()
+        print(f"timing: analysis {analysed - start:.3f} s, reports and figures "
+              f"{done - analysed:.3f} s", file=sys.stderr)
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console script ``delta_analyze``."""
+    code = run(argv)
+    if argv is None:
+        sys.exit(code)
+    return code
+
+
+if __name__ == "__main__":
+    main()
