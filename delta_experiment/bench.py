@@ -1,23 +1,83 @@
-"""``delta_bench``: benchmark figures of the 1 kHz loop, printed and written as JSON.
+"""``delta_bench``: benchmark figures of the 1 kHz loop (issue 7), printed and written as JSON.
 
-Sections (``--only`` picks some): ``headless`` (plant + controller steps per second, no
-DDS), ``controller`` (law step cost against GL memory). The graph, realtime, recorder and
-analysis sections are added by the performance work (issue 7).
+Sections (``--only`` picks some; all are measured in the same run, in this order):
+
+``headless``
+    Plant + controller steps per second, no DDS: the ceiling of this stack.
+``controller``
+    Law step cost (µs) at GL memory 100, 1,000 and 10,000, and whether it grows no faster
+    than linearly (ratio of the cost increments against the ratio of the memory increments).
+``graph``
+    The lockstep graph, every node its own process as ``delta_experiment`` runs it, with the
+    recorder and without: simulated seconds per wall second (steady state, from the
+    simulator's ``progress:`` log lines; and start-to-done), its ratio to the headless
+    figure, and per-process CPU µs per step (``/proc/<pid>/stat`` utime+stime deltas over
+    the same window). Runs are interleaved and repeated (``--graph-repeats``); variants
+    (``--graph-variants``) try Fast DDS settings and graph settings (see
+    :data:`GRAPH_VARIANTS`).
+``realtime``
+    The realtime graph (simulator and controller ``mode:=realtime``, trajectory, recorder)
+    at 1 kHz for ``--realtime-seconds`` (default 60). A listener in this process takes
+    ``/joint_states`` and ``/effort_command`` with their DDS sample info: the plant's period
+    jitter is the spread of the states' *source timestamps* (the simulator's publish
+    instants, so the listener's own scheduling does not enter); the state-to-command latency
+    is the command's *reception timestamp* (its arrival, stamped by the DDS receive thread)
+    minus the source timestamp of the state with the same stamp (plant time k·h mapped to
+    wall time by the instant the simulator published it). Missed cycles and watchdog trips
+    come from the simulator's ``/diagnostics`` totals.
+``recorder``
+    A publisher process sends N JointState topics at 1 kHz for ``--recorder-seconds``; the
+    bag is read back with ``rosbags`` and every topic's count compared with what was
+    published. Levels ``--recorder-topics`` (messages/s = 1000 N); the recorder's CPU share
+    is its CPU seconds per wall second over the publishing window.
+``analysis``
+    ``delta_analyze`` on a 60 s bag of the full graph (``delta_bag.synthetic``, plus the
+    realtime section's real bag when it ran): wall seconds of the command (start-up
+    included) and the analysis time it reports (``--timing``).
+
+Every figure comes with the load average of the machine at the time (the 2-core machine is
+shared). JSON: ``--json`` (default ``runs/bench.json``). ``./run.sh bench`` runs this.
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime as dt
+import importlib.metadata
 import json
+import math
 import os
 import platform
+import re
+import signal
+import statistics
+import struct
+import subprocess
 import sys
-from collections.abc import Callable
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 
+#: Domain IDs of the benchmark's graphs (tests and the runner use others).
+BENCH_DOMAINS = range(140, 160)
+PERIOD_NS = 1_000_000
+#: Steps skipped before the steady-state window of a lockstep run (start-up transient).
+WARMUP_STEPS = 2000
+POLL_S = 0.02
+_STAMP = struct.Struct("<iI")
+
+
+class BenchError(RuntimeError):
+    """A benchmark run failed (a node exited, a timeout); the message says which and where."""
+
+
+# -- machine --------------------------------------------------------------------------------
 def cpu_model() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -28,60 +88,869 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
-def bench_headless(args: argparse.Namespace) -> dict[str, Any]:
+def package_versions() -> dict[str, str]:
+    """Versions of the stack (rclpy from its ROS wheel, the rmw and Fast DDS too)."""
+    wanted = {
+        "rclpy": ("ros-rclpy", "rclpy"), "pybullet": ("pybullet",), "numpy": ("numpy",),
+        "rosbags": ("rosbags",), "rmw_fastrtps_cpp": ("ros-rmw-fastrtps-cpp",),
+        "fastdds": ("ros-fastrtps",),
+    }
+    out: dict[str, str] = {}
+    for name, dists in wanted.items():
+        for dist in dists:
+            try:
+                out[name] = importlib.metadata.version(dist)
+                break
+            except importlib.metadata.PackageNotFoundError:
+                continue
+        else:
+            out[name] = "not installed"
+    out["rmw_implementation"] = os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+    return out
+
+
+def load_average() -> float:
+    """1-minute load average (the 2-core machine is shared: it goes next to each figure)."""
+    return round(os.getloadavg()[0], 2)
+
+
+def proc_cpu_s(pid: int) -> float | None:
+    """User + system CPU seconds of process ``pid`` (all threads), None if it is gone."""
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = text[text.rindex(")") + 2:].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def pct(samples: Sequence[float] | np.ndarray) -> dict[str, float]:
+    """p50, p99 and max of ``samples`` (NaN when empty)."""
+    a = np.asarray(samples, dtype=float)
+    if a.size == 0:
+        return {"p50": math.nan, "p99": math.nan, "max": math.nan}
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
+            "max": float(a.max())}
+
+
+def _median(values: Sequence[float]) -> float:
+    vals = [v for v in values if v == v]
+    return statistics.median(vals) if vals else math.nan
+
+
+def print_table(title: str, header: Sequence[str], rows: Sequence[Sequence[Any]]) -> None:
+    """A Markdown table on stdout (pasted into docs/benchmarks.md as it is)."""
+    def cell(v: Any) -> str:
+        if isinstance(v, float):
+            return "nan" if v != v else (f"{v:.0f}" if abs(v) >= 100 else f"{v:.3g}")
+        return str(v)
+    print(f"\n{title}\n")
+    print("| " + " | ".join(header) + " |")
+    print("|" + "|".join("---" for _ in header) + "|")
+    for row in rows:
+        print("| " + " | ".join(cell(v) for v in row) + " |")
+    print(flush=True)
+
+
+def _node_argv(module: str, *params: str) -> list[str]:
+    from delta_experiment.graph import node_argv
+
+    return node_argv(module, *params)
+
+
+# -- headless and controller ----------------------------------------------------------------
+def bench_headless(args: argparse.Namespace, figures: dict[str, Any]) -> dict[str, Any]:
     """Steps per second of the headless loop (PyBullet plant + law), per law."""
     from delta_experiment.headless import run_episode
 
     out: dict[str, Any] = {}
     for law in ("tdcfos", "tdcios", "tdc"):
         best = 0.0
+        load = load_average()
         for _ in range(args.repeats):
             record = run_episode(law, "scenario1", max_steps=args.steps)
             best = max(best, record.steps_per_second)
-        out[law] = {"steps_per_second": best, "real_time_factor": best / 1000.0}
-        print(f"headless {law:7s}: {best:8.0f} steps/s ({best / 1000:.1f}x real time)",
+        out[law] = {"steps_per_second": best, "real_time_factor": best / 1000.0,
+                    "load_average": load}
+        print(f"headless {law:7s}: {best:8.0f} steps/s ({best / 1000:.1f}x real time), "
+              f"load {load}", flush=True)
+    return out
+
+
+def linearity(costs: dict[int, float]) -> dict[str, Any]:
+    """Whether ``costs`` (memory -> µs) grows no faster than linearly in the memory.
+
+    Linear cost a + b·N gives increments in the ratio of the memory increments (10 for
+    100 -> 1,000 -> 10,000). The verdict allows 50 % timing noise on that ratio; when the
+    first increment is below the noise floor (0.5 µs, fixed overhead dominates) it compares
+    the costs themselves (c(10,000) <= 10 c(1,000)).
+    """
+    m = sorted(costs)
+    if len(m) != 3:
+        raise BenchError(f"linearity needs three memory lengths, got {m}")
+    first, second = costs[m[1]] - costs[m[0]], costs[m[2]] - costs[m[1]]
+    linear_ratio = (m[2] - m[1]) / (m[1] - m[0])
+    ratio = second / first if first > 0 else math.inf
+    by_ratio = ratio <= 1.5 * linear_ratio
+    by_cost = costs[m[2]] <= (m[2] / m[1]) * costs[m[1]]
+    ok = by_ratio if first >= 0.5 else by_cost
+    return {"increments_us": [first, second], "increment_ratio": ratio,
+            "linear_ratio": linear_ratio, "no_faster_than_linear": bool(ok)}
+
+
+def bench_controller(args: argparse.Namespace, figures: dict[str, Any]) -> dict[str, Any]:
+    """Microseconds per law step against the GL memory length, and the linearity check."""
+    from delta_control.laws import benchmark_step
+
+    out: dict[str, Any] = {}
+    memories = (100, 1000, 10000)
+    for law in ("tdcfos", "tdcios", "tdc"):
+        costs: dict[int, float] = {}
+        for memory in memories:
+            load = load_average()
+            us = benchmark_step(law, memory, steps=args.controller_steps, repeats=args.repeats)
+            costs[memory] = us
+            out[f"{law}_{memory}"] = {"law": law, "memory": memory, "us_per_step": us,
+                                      "load_average": load}
+            print(f"controller {law:7s} memory {memory:6d}: {us:6.1f} us/step, load {load}",
+                  flush=True)
+        lin = linearity(costs)
+        out[f"{law}_linearity"] = lin
+        print(f"controller {law:7s} increments {lin['increments_us'][0]:+.2f} us "
+              f"(100->1000), {lin['increments_us'][1]:+.2f} us (1000->10000): ratio "
+              f"{lin['increment_ratio']:.1f} (linear: {lin['linear_ratio']:.0f}); grows no "
+              f"faster than linearly: {'yes' if lin['no_faster_than_linear'] else 'NO'}",
               flush=True)
     return out
 
 
-def bench_controller(args: argparse.Namespace) -> dict[str, Any]:
-    """Microseconds per law step against the GL memory length."""
-    from delta_control.laws import benchmark_step
-
-    out: dict[str, Any] = {}
-    for law in ("tdcfos", "tdcios", "tdc"):
-        for memory in (100, 1000, 10000):
-            us = benchmark_step(law, memory, steps=3000, repeats=args.repeats)
-            out[f"{law}_{memory}"] = {"law": law, "memory": memory, "us_per_step": us}
-            print(f"controller {law:7s} memory {memory:6d}: {us:6.1f} us/step", flush=True)
-    return out
+# -- the graph in lockstep ------------------------------------------------------------------
+_LOG_LINE = re.compile(r"\[(?P<ts>\d+\.\d+)\] \[(?P<name>[^\]]+)\]: (?P<msg>.*)")
+_PROGRESS = re.compile(r"progress: step (\d+)")
 
 
-SECTIONS: dict[str, Callable[[argparse.Namespace], dict[str, Any]]] = {
-    "headless": bench_headless,
-    "controller": bench_controller,
+class LogTail:
+    """New complete lines of a growing log file."""
+
+    def __init__(self, path: Path) -> None:
+        self.path, self.offset = path, 0
+
+    def lines(self) -> list[str]:
+        try:
+            with self.path.open("rb") as stream:
+                stream.seek(self.offset)
+                chunk = stream.read()
+        except FileNotFoundError:
+            return []
+        end = chunk.rfind(b"\n") + 1
+        self.offset += end
+        return chunk[:end].decode(errors="replace").splitlines()
+
+
+@dataclass
+class GraphVariant:
+    """One configuration of the lockstep graph: environment and extra node parameters."""
+
+    description: str
+    env: dict[str, str] = field(default_factory=dict)
+    simulator: tuple[str, ...] = ()
+    controller: tuple[str, ...] = ("use_sim_time:=true",)
+    trajectory: tuple[str, ...] = ("use_sim_time:=true",)
+    large_shm_profile: bool = False
+
+
+#: ``default`` is the graph exactly as ``delta_experiment`` starts it (delta_experiment.graph).
+GRAPH_VARIANTS: dict[str, GraphVariant] = {
+    "default": GraphVariant("as delta_experiment runs it (Fast DDS defaults)"),
+    "shm": GraphVariant("FASTDDS_BUILTIN_TRANSPORTS=SHM", {"FASTDDS_BUILTIN_TRANSPORTS": "SHM"}),
+    "udp": GraphVariant("FASTDDS_BUILTIN_TRANSPORTS=UDPv4",
+                        {"FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"}),
+    "large_data": GraphVariant("FASTDDS_BUILTIN_TRANSPORTS=LARGE_DATA",
+                               {"FASTDDS_BUILTIN_TRANSPORTS": "LARGE_DATA"}),
+    "sync": GraphVariant("RMW_FASTRTPS_PUBLICATION_MODE=SYNCHRONOUS",
+                         {"RMW_FASTRTPS_PUBLICATION_MODE": "SYNCHRONOUS"}),
+    "async": GraphVariant("RMW_FASTRTPS_PUBLICATION_MODE=ASYNCHRONOUS",
+                          {"RMW_FASTRTPS_PUBLICATION_MODE": "ASYNCHRONOUS"}),
+    "large_shm": GraphVariant("delta_bag.fastdds profile (16 MB SHM segment)",
+                              large_shm_profile=True),
+    "no_clock": GraphVariant("no /clock (publish_clock:=false, controller and trajectory on "
+                             "wall time): 3 deliveries fewer per step",
+                             simulator=("publish_clock:=false",), controller=(),
+                             trajectory=()),
 }
 
 
-def main(argv: list[str] | None = None) -> int:
+@dataclass
+class Mark:
+    """A point of a lockstep run: simulator step, its log time, and every process's CPU."""
+
+    step: int
+    log_s: float
+    cpu_s: dict[str, float | None]
+
+
+@dataclass
+class Watch:
+    """What :func:`watch_simulator` saw: progress marks and the start and end log times."""
+
+    marks: list[Mark]
+    started_s: float = math.nan
+    done_s: float = math.nan
+
+
+def watch_simulator(procs: Any, sim: Any, pids: dict[str, int], timeout_s: float,
+                    on_started: Callable[[dict[str, int]], None] | None = None) -> Watch:
+    """Follow the simulator's log until it exits; sample every process's CPU at each
+    ``progress:`` line (:class:`BenchError` if another node exits or on timeout)."""
+    tail = LogTail(sim.log_path)
+    watch = Watch([])
+    deadline = time.monotonic() + timeout_s
+    while True:
+        alive = sim.running()
+        for line in tail.lines():
+            match = _LOG_LINE.search(line)
+            if not match:
+                continue
+            msg, log_s = match["msg"], float(match["ts"])
+            if ": starting" in msg and msg.startswith(("lockstep", "realtime")):
+                watch.started_s = log_s
+                if on_started is not None:
+                    on_started(pids)
+            elif "lockstep: done" in msg:
+                watch.done_s = log_s
+            elif (progress := _PROGRESS.search(msg)) is not None:
+                watch.marks.append(Mark(int(progress.group(1)), log_s,
+                                        {n: proc_cpu_s(pid) for n, pid in pids.items()}))
+        if not alive:
+            return watch
+        for proc in procs.exited():
+            if proc is not sim:
+                raise BenchError(f"{proc.name} exited with status {proc.returncode}; "
+                                 f"log: {proc.log_path}")
+        if time.monotonic() > deadline:
+            raise BenchError(f"simulator did not finish in {timeout_s:.0f} s; log: "
+                             f"{sim.log_path}")
+        time.sleep(POLL_S)
+
+
+def cpu_between(first: Mark, last: Mark) -> dict[str, float]:
+    """CPU seconds of each process between two marks (NaN for a process gone)."""
+    out = {}
+    for name, a in first.cpu_s.items():
+        b = last.cpu_s.get(name)
+        out[name] = math.nan if a is None or b is None else b - a
+    return out
+
+
+def run_lockstep_once(domain: int, out_dir: Path, steps: int, recorder: bool,
+                      variant: GraphVariant, on_started: Callable[[dict[str, int]], None]
+                      | None = None) -> dict[str, Any]:
+    """One lockstep run of the graph; rates, per-process CPU µs per step, load average."""
+    from delta_common.processes import ProcessSet
+
+    env = dict(variant.env)
+    if variant.large_shm_profile:
+        from delta_bag.fastdds import ENV_VAR, write_profile
+
+        env[ENV_VAR] = str(write_profile(out_dir / "fastdds_profile.xml"))
+    logs = out_dir / "logs"
+    load_before = load_average()
+    with ProcessSet(domain, logs, extra_env=env) as procs:
+        if recorder:
+            procs.start("recorder", _node_argv(
+                "delta_bag.recorder_node", f"bag_path:={out_dir / 'bag'}",
+                "scenario:=scenario1", "law:=tdcfos"))
+        procs.start("controller", _node_argv("delta_control.node", "law:=tdcfos",
+                                             *variant.controller))
+        procs.start("trajectory", _node_argv("delta_traj.node", "scenario:=scenario1",
+                                             *variant.trajectory))
+        sim = procs.start("simulator", _node_argv(
+            "delta_sim.node", "mode:=lockstep", f"steps:={steps}",
+            f"expected_subscribers:={3 if recorder else 2}", "lockstep_timeout:=30.0",
+            *variant.simulator))
+        pids = {p.name: p.pid for p in procs}
+        watch = watch_simulator(procs, sim, pids, 120.0 + 30.0 * steps / 1000.0, on_started)
+        marks, started_s, done_s = watch.marks, watch.started_s, watch.done_s
+        if sim.returncode != 0:
+            raise BenchError(f"simulator exited with status {sim.returncode}; log: "
+                             f"{sim.log_path}")
+        if recorder:
+            result = procs["recorder"].stop()
+            if not result.clean:
+                raise BenchError(f"recorder did not stop cleanly ({result}); log: "
+                                 f"{procs['recorder'].log_path}")
+    window = [m for m in marks if WARMUP_STEPS <= m.step < steps]
+    if len(window) < 2:
+        raise BenchError(f"lockstep run of {steps} steps too short for a steady window "
+                         f"(need > {WARMUP_STEPS + 2000} steps); log: {sim.log_path}")
+    first, last = window[0], window[-1]
+    n = last.step - first.step
+    cpu_us = {name: cpu / n * 1e6 for name, cpu in cpu_between(first, last).items()}
+    wall = last.log_s - first.log_s
+    total_cpu = sum(v for v in cpu_us.values() if v == v)
+    return {
+        "steps": steps,
+        "steady_rtf": n / 1000.0 / wall,
+        "start_to_done_rtf": steps / 1000.0 / (done_s - started_s),
+        "window_steps": [first.step, last.step],
+        "cpu_us_per_step": cpu_us,
+        "cpu_us_per_step_total": total_cpu,
+        "cpu_cores_busy": total_cpu * n / 1e6 / wall,
+        "load_average": [load_before, load_average()],
+        "bag": str(out_dir / "bag") if recorder else None,
+    }
+
+
+def _headless_ceiling(args: argparse.Namespace, figures: dict[str, Any]) -> float:
+    head = figures.get("headless", {}).get("tdcfos")
+    if head:
+        return float(head["steps_per_second"])
+    from delta_experiment.headless import run_episode
+
+    return max(run_episode("tdcfos", "scenario1", max_steps=args.steps).steps_per_second
+               for _ in range(args.repeats))
+
+
+def bench_graph(args: argparse.Namespace, figures: dict[str, Any]) -> dict[str, Any]:
+    """Lockstep graph with and without the recorder, per variant, interleaved and repeated."""
+    from delta_common.processes import lease_domain_id
+
+    variants = args.graph_variants
+    unknown = [v for v in variants if v not in GRAPH_VARIANTS]
+    if unknown:
+        raise BenchError(f"unknown graph variants {unknown}; known: {sorted(GRAPH_VARIANTS)}")
+    steps = round(args.graph_seconds * 1000)
+    headless = _headless_ceiling(args, figures)
+    root = Path(args.workdir) / "graph"
+    runs: dict[str, list[dict[str, Any]]] = {}
+    with lease_domain_id(BENCH_DOMAINS) as domain:
+        for repeat in range(args.graph_repeats):
+            for name in variants:
+                for recorder in (True, False):
+                    key = f"{name}{'' if recorder else '/no_recorder'}"
+                    run = run_lockstep_once(domain, root / f"{name}_{recorder:d}_{repeat}",
+                                            steps, recorder, GRAPH_VARIANTS[name])
+                    runs.setdefault(key, []).append(run)
+                    cpu = ", ".join(f"{k} {v:.0f}" for k, v in run["cpu_us_per_step"].items())
+                    print(f"graph {key:22s} run {repeat + 1}: {run['steady_rtf']:.3f} sim s/"
+                          f"wall s steady ({run['start_to_done_rtf']:.3f} start to done); "
+                          f"CPU us/step {cpu}; load {run['load_average']}", flush=True)
+    out: dict[str, Any] = {"headless_steps_per_second": headless, "simulated_seconds": steps /
+                           1000.0, "variants": {}}
+    rows = []
+    for key, group in runs.items():
+        rtf = [r["steady_rtf"] for r in group]
+        names = list(group[0]["cpu_us_per_step"])
+        cpu = {n: _median([r["cpu_us_per_step"][n] for r in group]) for n in names}
+        summary = {
+            "runs": group,
+            "steady_rtf_median": _median(rtf), "steady_rtf_best": max(rtf),
+            "start_to_done_rtf_median": _median([r["start_to_done_rtf"] for r in group]),
+            "ratio_to_headless": _median(rtf) * 1000.0 / headless,
+            "cpu_us_per_step_median": cpu,
+            "cpu_us_per_step_total_median": _median([r["cpu_us_per_step_total"]
+                                                     for r in group]),
+            "load_average": [r["load_average"] for r in group],
+        }
+        out["variants"][key] = summary
+        rows.append([key, summary["steady_rtf_median"], f"{min(rtf):.3f}-{max(rtf):.3f}",
+                     summary["start_to_done_rtf_median"], f"{summary['ratio_to_headless']:.4f}",
+                     *(f"{cpu.get(n, math.nan):.0f}" for n in
+                       ("simulator", "controller", "trajectory", "recorder")),
+                     f"{summary['cpu_us_per_step_total_median']:.0f}",
+                     " / ".join(f"{r['load_average'][0]:.1f}" for r in group)])
+    print_table(f"graph (lockstep, {steps / 1000:.0f} s simulated, steady window from step "
+                f"{WARMUP_STEPS}; headless {headless:.0f} steps/s)",
+                ["variant", "sim s / wall s (median)", "range", "start to done",
+                 "ratio to headless", "CPU us/step sim", "ctl", "traj", "rec", "total",
+                 "load avg at start"], rows)
+    return out
+
+
+# -- the realtime graph ---------------------------------------------------------------------
+class SampleListener:
+    """Takes ``/joint_states``, ``/effort_command`` (raw, with DDS sample info) and
+    ``/diagnostics`` in a thread of this process, in domain ``domain``.
+
+    Stores, per stamp, the source timestamp (the writer's publish instant) and reception
+    timestamp (the DDS receive thread's instant) of each sample, both CLOCK_REALTIME ns.
+    """
+
+    def __init__(self, domain: int) -> None:
+        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+        os.environ.pop("ROS_LOCALHOST_ONLY", None)
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from sensor_msgs.msg import JointState
+
+        from delta_common import qos
+        from delta_common.spin import FastLoop
+
+        self._rclpy = rclpy
+        self.context = rclpy.Context()
+        rclpy.init(args=["delta_bench"], context=self.context, domain_id=domain)
+        self.node = rclpy.create_node("delta_bench_listener", context=self.context)
+        self.loop = FastLoop(self.node, housekeeping_period_s=None)
+        self.state_sub = self.loop.create_subscription(JointState, qos.JOINT_STATES,
+                                                       qos.data_qos(1000), raw=True)
+        self.cmd_sub = self.loop.create_subscription(JointState, qos.EFFORT_COMMAND,
+                                                     qos.data_qos(1000), raw=True)
+        self.diag_sub = self.loop.create_subscription(DiagnosticArray, qos.DIAGNOSTICS,
+                                                      qos.diagnostics_qos())
+        self.states: list[tuple[int, int, int]] = []  # (stamp, source ns, received ns)
+        self.commands: list[tuple[int, int, int]] = []
+        self.diagnostics: dict[str, list[dict[str, str]]] = {}
+        self._stop = threading.Event()
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._run, name="bench_listener", daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        loop = self.loop
+        targets = ((self.state_sub, self.states), (self.cmd_sub, self.commands))
+        try:
+            while not self._stop.is_set():
+                if not loop.wait(0.1):
+                    continue
+                for sub, store in targets:
+                    while (got := loop.take_with_info(sub)) is not None:
+                        raw, info = got
+                        sec, nanosec = _STAMP.unpack_from(raw, 4)
+                        store.append((sec * 1_000_000_000 + nanosec, info["source_timestamp"],
+                                      info["received_timestamp"]))
+                while (got := loop.take_with_info(self.diag_sub)) is not None:
+                    for status in got[0].status:
+                        self.diagnostics.setdefault(status.name, []).append(
+                            {kv.key: kv.value for kv in status.values})
+        except BaseException as exc:  # reported by close()
+            if not self._stop.is_set():
+                self.error = exc
+
+    def wait_for_publishers(self, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.state_sub.get_publisher_count() and self.cmd_sub.get_publisher_count():
+                return True
+            time.sleep(0.05)
+        return False
+
+    def close(self) -> None:
+        self._stop.set()
+        self.thread.join(timeout=5)
+        self.loop.close()
+        self.node.destroy_node()
+        self._rclpy.try_shutdown(context=self.context)
+        if self.error is not None:
+            raise BenchError(f"listener failed: {type(self.error).__name__}: {self.error}")
+
+
+def realtime_figures(states: Sequence[tuple[int, int, int]],
+                     commands: Sequence[tuple[int, int, int]],
+                     period_ns: int = PERIOD_NS) -> dict[str, Any]:
+    """Jitter and latency figures from the listener's samples (ROS-free, tested).
+
+    ``states``/``commands``: ``(stamp_ns, source_ns, received_ns)``. Jitter: |Δsource -
+    period| between states of consecutive stamps. Latency: command received - state source,
+    per stamp present in both; ``late``: latencies over one period.
+    """
+    by_stamp = {s: src for s, src, _ in states}
+    stamps = np.array(sorted(by_stamp), dtype=np.int64)
+    src = np.array([by_stamp[s] for s in stamps], dtype=np.int64)
+    consecutive = np.diff(stamps) == period_ns
+    periods = np.diff(src)[consecutive]
+    jitter = np.abs(periods - period_ns)
+    answered = {s: rec for s, _, rec in commands}
+    latency = np.array([answered[s] - by_stamp[s] for s in by_stamp if s in answered],
+                       dtype=np.int64)
+    cmd_src = {s: c for s, c, _ in commands}
+    publish_lat = np.array([cmd_src[s] - by_stamp[s] for s in by_stamp if s in cmd_src],
+                           dtype=np.int64)
+    return {
+        "states": int(stamps.size), "commands": len(answered),
+        "states_without_command": int(sum(1 for s in by_stamp if s not in answered)),
+        "period_us": pct(periods / 1e3), "jitter_us": pct(jitter / 1e3),
+        "latency_us": pct(latency / 1e3),
+        "latency_to_command_publish_us": pct(publish_lat / 1e3),
+        "state_transit_to_listener_us": pct(
+            np.array([rec - src for _, src, rec in states], dtype=np.int64) / 1e3),
+        "latency_over_period": int(np.count_nonzero(latency > period_ns)),
+    }
+
+
+def _diag_number(values: dict[str, str], key: str) -> float:
+    try:
+        return float(values[key])
+    except (KeyError, ValueError):
+        return math.nan
+
+
+def bench_realtime(args: argparse.Namespace, figures: dict[str, Any]) -> dict[str, Any]:
+    """The realtime graph at 1 kHz: jitter, latency, missed cycles, watchdog trips."""
+    from delta_common.processes import ProcessSet, lease_domain_id
+
+    steps = round(args.realtime_seconds * 1000)
+    out_dir = Path(args.workdir) / "realtime"
+    recorder = not args.realtime_no_recorder
+    load_before = load_average()
+    with lease_domain_id(BENCH_DOMAINS) as domain:
+        listener = SampleListener(domain)
+        try:
+            with ProcessSet(domain, out_dir / "logs") as procs:
+                if recorder:
+                    procs.start("recorder", _node_argv(
+                        "delta_bag.recorder_node", f"bag_path:={out_dir / 'bag'}",
+                        "scenario:=scenario1", "law:=tdcfos"))
+                procs.start("controller", _node_argv("delta_control.node", "law:=tdcfos",
+                                                     "mode:=realtime"))
+                procs.start("trajectory", _node_argv("delta_traj.node", "scenario:=scenario1"))
+                readers = 3 + int(recorder)  # controller, trajectory, this listener, recorder
+                sim = procs.start("simulator", _node_argv(
+                    "delta_sim.node", "mode:=realtime", f"steps:={steps}",
+                    f"expected_subscribers:={readers}"))
+                pids = {p.name: p.pid for p in procs}
+                watch = watch_simulator(procs, sim, pids, 120.0 + 3.0 * steps / 1000.0)
+                if sim.returncode != 0:
+                    raise BenchError(f"simulator exited with status {sim.returncode}; log: "
+                                     f"{sim.log_path}")
+                time.sleep(0.3)  # the last commands reach the listener
+                if recorder:
+                    procs["recorder"].stop()
+        finally:
+            listener.close()
+    fig = realtime_figures(listener.states, listener.commands)
+    if len(watch.marks) < 2:
+        raise BenchError(f"realtime run too short (no two progress lines); log: {sim.log_path}")
+    first, last_mark = watch.marks[0], watch.marks[-1]
+    cpu_share = {n: c / (last_mark.log_s - first.log_s)
+                 for n, c in cpu_between(first, last_mark).items()}
+    sim_reports = listener.diagnostics.get("delta_simulator: loop", [])
+    ctl_reports = listener.diagnostics.get("delta_controller: loop", [])
+    if not sim_reports:
+        raise BenchError("no /diagnostics report of the simulator reached the listener")
+    last = sim_reports[-1]
+    sim_steps = _diag_number(last, "steps")
+    missed = _diag_number(last, "missed cycles")
+    fig.update({
+        "seconds": args.realtime_seconds, "recorder": recorder,
+        "simulator_steps_reported": sim_steps,
+        "missed_cycles": missed,
+        "missed_cycles_per_10000": missed / sim_steps * 1e4 if sim_steps else math.nan,
+        "watchdog_trips": _diag_number(last, "watchdog trips"),
+        "rejected_commands": _diag_number(last, "rejected messages"),
+        "simulator_jitter_max_us_worst_window": max(
+            (_diag_number(r, "jitter max [us]") for r in sim_reports), default=math.nan),
+        "controller_take_to_publish_us": {
+            "p50_median_window": _median([_diag_number(r, "latency p50 [us]")
+                                          for r in ctl_reports]),
+            "p99_worst_window": max((_diag_number(r, "latency p99 [us]")
+                                     for r in ctl_reports), default=math.nan)},
+        "cpu_share": cpu_share,
+        "load_average": [load_before, load_average()],
+        "bag": str(out_dir / "bag") if recorder else None,
+    })
+    j, lat = fig["jitter_us"], fig["latency_us"]
+    print_table(f"realtime graph, 1 kHz, {args.realtime_seconds:.0f} s "
+                f"({'with' if recorder else 'without'} the recorder; load avg "
+                f"{fig['load_average'][0]} -> {fig['load_average'][1]})",
+                ["figure", "p50", "p99", "max"],
+                [["plant period jitter [us]", j["p50"], j["p99"], j["max"]],
+                 ["state stamp -> command arrival [us]", lat["p50"], lat["p99"], lat["max"]]])
+    print(f"realtime: missed cycles {missed:.0f} of {sim_steps:.0f} "
+          f"({fig['missed_cycles_per_10000']:.1f} per 10,000), watchdog trips "
+          f"{fig['watchdog_trips']:.0f}, latency over 1 ms {fig['latency_over_period']}, "
+          f"states without command {fig['states_without_command']}; CPU share "
+          + ", ".join(f"{n} {v:.2f}" for n, v in fig["cpu_share"].items()), flush=True)
+    return fig
+
+
+# -- the recorder ---------------------------------------------------------------------------
+PUBLISHER_CHILD = "_publish"
+
+
+def publisher_child(argv: Sequence[str]) -> int:
+    """Child process of the recorder section: ``n`` JointState topics at ``rate`` Hz.
+
+    Publishes serialized bytes (no conversion), paced on the wall clock (late steps go out at
+    once, so the count is exact), after every publisher has matched a reader. Prints
+    ``started`` at step 0 and one JSON line at the end.
+    """
+    import rclpy
+    from sensor_msgs.msg import JointState
+
+    from delta_common import qos
+    from delta_common.cdr_layout import joint_state_layout
+    from delta_common.messages import JOINT_NAMES
+
+    n, rate, seconds = int(argv[0]), float(argv[1]), float(argv[2])
+    stop: list[int] = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda s, _f: stop.append(s))
+    rclpy.init(signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    node = rclpy.create_node("delta_bench_publisher")
+    pubs = [node.create_publisher(JointState, f"/bench/topic_{i}", qos.data_qos())
+            for i in range(n)]
+    layout = joint_state_layout(JOINT_NAMES)
+    deadline = time.monotonic() + 30.0
+    while not all(p.get_subscription_count() for p in pubs) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    matched = all(p.get_subscription_count() for p in pubs)
+    time.sleep(0.5)
+    steps = round(seconds * rate)
+    print("started", flush=True)
+    start = time.monotonic()
+    period = 1.0 / rate
+    k = 0
+    values = [0.0] * 9
+    while matched and k < steps and not stop:
+        due = start + k * period
+        now = time.monotonic()
+        if due > now:
+            time.sleep(due - now)
+        values[0] = float(k)
+        raw = layout.pack(values, k * PERIOD_NS)
+        for pub in pubs:
+            pub.publish(raw)
+        k += 1
+    elapsed = time.monotonic() - start
+    print(json.dumps({"published_per_topic": k, "topics": n, "elapsed_s": elapsed,
+                      "matched": matched}), flush=True)
+    time.sleep(0.5)
+    node.destroy_node()
+    rclpy.try_shutdown()
+    return 0 if matched else 3
+
+
+def bag_stamps(bag: Path) -> dict[str, np.ndarray]:
+    """Header stamps of every message of every topic, read back with ``rosbags``."""
+    from rosbags.rosbag2 import Reader
+
+    out: dict[str, list[int]] = {}
+    with Reader(bag) as reader:
+        for conn, _t, raw in reader.messages():
+            if len(raw) >= 12:
+                sec, nanosec = _STAMP.unpack_from(raw, 4)
+                out.setdefault(conn.topic, []).append(sec * 1_000_000_000 + nanosec)
+    return {t: np.array(v, dtype=np.int64) for t, v in out.items()}
+
+
+def run_recorder_once(domain: int, out_dir: Path, topics: int, seconds: float) -> dict[str, Any]:
+    """The recorder against ``topics`` JointState topics at 1 kHz; loss and CPU share."""
+    from delta_common.processes import ProcessSet
+
+    names = [f"/bench/topic_{i}" for i in range(topics)]
+    bag = out_dir / "bag"
+    load_before = load_average()
+    with ProcessSet(domain, out_dir / "logs") as procs:
+        rec = procs.start("recorder", _node_argv(
+            "delta_bag.recorder_node", f"bag_path:={bag}",
+            # Types come from the graph (the recorder polls it): -p topic_types:=[...] is
+            # refused by the recorder's parameter declaration (BYTE_ARRAY expected).
+            "topics:=[" + ",".join(f"'{t}'" for t in names) + "]"))
+        pub = procs.start("publisher", [sys.executable, "-m", "delta_experiment.bench",
+                                        PUBLISHER_CHILD, str(topics), "1000", str(seconds)])
+        tail = LogTail(pub.log_path)
+        cpu0 = cpu1 = pcpu0 = pcpu1 = None
+        wall0 = wall1 = math.nan
+        report: dict[str, Any] | None = None
+        deadline = time.monotonic() + 90.0 + 5.0 * seconds
+        while report is None:
+            for line in tail.lines():
+                if line.startswith("started"):
+                    cpu0, wall0 = proc_cpu_s(rec.pid), time.monotonic()
+                    pcpu0 = proc_cpu_s(pub.pid)
+                elif line.startswith("{"):
+                    cpu1, wall1 = proc_cpu_s(rec.pid), time.monotonic()
+                    pcpu1 = proc_cpu_s(pub.pid)
+                    report = json.loads(line)
+            if report is None:
+                if not pub.running() or not rec.running() or time.monotonic() > deadline:
+                    raise BenchError(f"recorder benchmark failed (publisher {pub.returncode}, "
+                                     f"recorder {rec.returncode}); logs in {out_dir / 'logs'}")
+                time.sleep(POLL_S)
+        pub.wait(10)
+        result = rec.stop()
+        if not result.clean:
+            raise BenchError(f"recorder did not stop cleanly ({result}); log: {rec.log_path}")
+    if not report["matched"]:
+        raise BenchError(f"publisher never matched the recorder; log: {pub.log_path}")
+    published = int(report["published_per_topic"])
+    stamps = bag_stamps(bag)
+    lost = {t: published - int(np.unique(stamps.get(t, np.zeros(0))).size) for t in names}
+    wall = wall1 - wall0
+    return {
+        "topics": topics, "published_per_topic": published,
+        "offered_msgs_per_s": topics * 1000.0,
+        "achieved_msgs_per_s": topics * published / report["elapsed_s"],
+        "lost": sum(lost.values()), "lost_per_topic": lost,
+        "recorder_cpu_share": (cpu1 - cpu0) / wall if cpu0 is not None and cpu1 is not None
+        else math.nan,
+        "publisher_cpu_share": (pcpu1 - pcpu0) / wall if None not in (pcpu0, pcpu1)
+        else math.nan,
+        "load_average": [load_before, load_average()],
+    }
+
+
+def bench_recorder(args: argparse.Namespace, figures: dict[str, Any]) -> dict[str, Any]:
+    """Messages per second the recorder sustains without loss, and its CPU share."""
+    from delta_common.processes import lease_domain_id
+
+    levels: list[dict[str, Any]] = []
+    with lease_domain_id(BENCH_DOMAINS) as domain:
+        for topics in args.recorder_topics:
+            run = run_recorder_once(domain, Path(args.workdir) / f"recorder_{topics}",
+                                    topics, args.recorder_seconds)
+            levels.append(run)
+            print(f"recorder {topics:3d} topics: {run['achieved_msgs_per_s']:8.0f} msg/s, lost "
+                  f"{run['lost']}, recorder CPU share {run['recorder_cpu_share']:.2f}, "
+                  f"publisher {run['publisher_cpu_share']:.2f}, load {run['load_average']}",
+                  flush=True)
+    lossless = [r for r in levels if r["lost"] == 0]
+    best = max(lossless, key=lambda r: r["achieved_msgs_per_s"]) if lossless else None
+    print_table(f"recorder ({args.recorder_seconds:.0f} s per level, JointState, reliable "
+                "keep-last 100)",
+                ["topics", "offered msg/s", "achieved msg/s", "lost", "recorder CPU share",
+                 "publisher CPU share", "load avg"],
+                [[r["topics"], r["offered_msgs_per_s"], r["achieved_msgs_per_s"], r["lost"],
+                  r["recorder_cpu_share"], r["publisher_cpu_share"],
+                  f"{r['load_average'][0]} -> {r['load_average'][1]}"] for r in levels])
+    return {"levels": levels,
+            "max_lossless_msgs_per_s": best["achieved_msgs_per_s"] if best else 0.0,
+            "cpu_share_at_max": best["recorder_cpu_share"] if best else math.nan}
+
+
+# -- the analysis ---------------------------------------------------------------------------
+def time_analyze(bag: Path, out: Path | None, repeats: int) -> dict[str, Any]:
+    """Wall seconds of ``delta_analyze BAG`` (a fresh process) and its own ``--timing``."""
+    walls, inner = [], []
+    argv = [sys.executable, "-m", "delta_bag.analyze", str(bag), "--timing"]
+    argv += ["--out", str(out)] if out is not None else []
+    load = load_average()
+    for _ in range(repeats):
+        start = time.perf_counter()
+        proc = subprocess.run(argv, capture_output=True, text=True, timeout=600)
+        walls.append(time.perf_counter() - start)
+        if proc.returncode != 0:
+            raise BenchError(f"delta_analyze {bag} failed ({proc.returncode}): "
+                             f"{proc.stderr.strip()[-500:]}")
+        match = re.search(r"timing: analysis ([\d.]+) s, reports and figures ([\d.]+) s",
+                          proc.stderr)
+        if match:
+            inner.append((float(match.group(1)), float(match.group(2))))
+    return {"wall_s_median": _median(walls), "wall_s_best": min(walls), "wall_s": walls,
+            "analysis_s_median": _median([a for a, _ in inner]),
+            "reports_and_figures_s_median": _median([b for _, b in inner]),
+            "load_average": load}
+
+
+def bench_analysis(args: argparse.Namespace, figures: dict[str, Any]) -> dict[str, Any]:
+    """Seconds to analyse a 60 s bag of the full graph with ``delta_analyze``."""
+    from delta_bag.synthetic import make_run, write_run_bag
+
+    root = Path(args.workdir) / "analysis"
+    root.mkdir(parents=True, exist_ok=True)
+    bag = root / "synthetic_60s"
+    if not bag.exists():
+        write_run_bag(bag, make_run(args.analysis_seconds))
+    out: dict[str, Any] = {"bag_seconds": args.analysis_seconds, "bags": {}}
+    cases = [("synthetic, tables only", bag, None),
+             ("synthetic, tables + CSV/JSON + figures", bag, root / "out_synthetic")]
+    real = figures.get("realtime", {}).get("bag")
+    if real and Path(real).exists():
+        cases.append(("realtime graph bag, tables only", Path(real), None))
+    rows = []
+    for label, path, target in cases:
+        fig = time_analyze(path, target, args.repeats)
+        fig["bag"] = str(path)
+        out["bags"][label] = fig
+        rows.append([label, fig["wall_s_median"], fig["wall_s_best"], fig["analysis_s_median"],
+                     fig["reports_and_figures_s_median"], fig["load_average"]])
+    print_table(f"analysis (delta_analyze on a {args.analysis_seconds:.0f} s bag of the "
+                "full graph)",
+                ["bag", "wall s (median)", "wall s (best)", "analysis s", "reports+figures s",
+                 "load avg"], rows)
+    return out
+
+
+SECTIONS: dict[str, Callable[[argparse.Namespace, dict[str, Any]], dict[str, Any]]] = {
+    "headless": bench_headless,
+    "controller": bench_controller,
+    "graph": bench_graph,
+    "realtime": bench_realtime,
+    "recorder": bench_recorder,
+    "analysis": bench_analysis,
+}
+
+
+def _finite(value: Any) -> Any:
+    """JSON has no NaN/inf: they become null."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="delta_bench", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--only", nargs="+", choices=sorted(SECTIONS), default=None)
+    parser.add_argument("--only", nargs="+", choices=list(SECTIONS), default=None)
     parser.add_argument("--steps", type=int, default=2500, help="steps per headless run")
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=3,
+                        help="repeats of headless, controller and analysis timings")
+    parser.add_argument("--controller-steps", type=int, default=3000)
+    parser.add_argument("--graph-seconds", type=float, default=15.0,
+                        help="simulated seconds per lockstep run (>= 5)")
+    parser.add_argument("--graph-repeats", type=int, default=2)
+    parser.add_argument("--graph-variants", type=lambda s: s.split(","), default=["default"],
+                        help="comma-separated, of: " + ", ".join(GRAPH_VARIANTS))
+    parser.add_argument("--realtime-seconds", type=float, default=60.0)
+    parser.add_argument("--realtime-no-recorder", action="store_true")
+    parser.add_argument("--recorder-topics", type=int, nargs="+", default=[4, 8, 16],
+                        help="levels: topics at 1 kHz each")
+    parser.add_argument("--recorder-seconds", type=float, default=10.0)
+    parser.add_argument("--analysis-seconds", type=float, default=60.0)
+    parser.add_argument("--workdir", default=None,
+                        help="logs and bags of the runs (default: a temporary folder)")
     parser.add_argument("--json", default="runs/bench.json", help="where to write the figures")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == [PUBLISHER_CHILD]:
+        return publisher_child(argv[1:])
+    args = build_parser().parse_args(argv)
+    if args.graph_seconds * 1000 < WARMUP_STEPS + 3000:
+        print(f"delta_bench: --graph-seconds must be >= {(WARMUP_STEPS + 3000) / 1000:g}",
+              file=sys.stderr)
+        return 2
+    temp = None
+    if args.workdir is None:
+        temp = tempfile.TemporaryDirectory(prefix="delta_bench_")
+        args.workdir = temp.name
     figures: dict[str, Any] = {
         "date": dt.datetime.now().isoformat(timespec="seconds"),
         "cpu": cpu_model(), "cores": os.cpu_count(), "python": platform.python_version(),
+        "versions": package_versions(), "load_average_at_start": load_average(),
+        "command": "delta_bench " + " ".join(argv),
     }
-    for name in args.only or list(SECTIONS):
-        figures[name] = SECTIONS[name](args)
+    try:
+        for name in args.only or list(SECTIONS):
+            try:
+                figures[name] = SECTIONS[name](args, figures)
+            except BenchError as exc:
+                print(f"delta_bench: {name}: {exc}", file=sys.stderr, flush=True)
+                figures[name] = {"error": str(exc)}
+    finally:
+        if temp is not None:
+            temp.cleanup()
     path = Path(args.json)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(figures, indent=2))
+    path.write_text(json.dumps(_finite(figures), indent=2))
     print(f"figures written to {path}")
-    return 0
+    return 1 if any(isinstance(v, dict) and "error" in v for v in figures.values()) else 0
 
 
 if __name__ == "__main__":

@@ -1,0 +1,77 @@
+"""``delta_bench`` (issue 7): the JSON it writes and the ROS-free figure computations."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from delta_experiment.bench import (
+    BenchError,
+    Mark,
+    cpu_between,
+    linearity,
+    main,
+    realtime_figures,
+)
+
+
+def test_controller_section_writes_finite_figures_and_machine_info(tmp_path, capsys) -> None:
+    out = tmp_path / "bench.json"
+    code = main(["--only", "controller", "--repeats", "1", "--controller-steps", "200",
+                 "--json", str(out)])
+    assert code == 0
+    figures = json.loads(out.read_text())
+    for key in ("date", "cpu", "cores", "versions", "load_average_at_start", "command"):
+        assert key in figures, key
+    assert figures["cores"] >= 1
+    for package in ("rclpy", "pybullet", "numpy", "rosbags"):
+        assert figures["versions"][package] != "not installed", package
+    controller = figures["controller"]
+    for law in ("tdcfos", "tdcios", "tdc"):
+        for memory in (100, 1000, 10000):
+            us = controller[f"{law}_{memory}"]["us_per_step"]
+            assert math.isfinite(us) and us > 0, (law, memory, us)
+        assert isinstance(controller[f"{law}_linearity"]["no_faster_than_linear"], bool)
+    assert "grows no faster than linearly" in capsys.readouterr().out
+
+
+def test_linearity_verdicts() -> None:
+    linear = linearity({100: 10.0, 1000: 19.0, 10000: 109.0})  # 0.01 µs per sample
+    assert linear["increment_ratio"] == pytest.approx(10.0)
+    assert linear["no_faster_than_linear"]
+    quadratic = linearity({100: 10.0, 1000: 11.0, 10000: 110.0})  # increments 1 and 99
+    assert not quadratic["no_faster_than_linear"]
+    flat = linearity({100: 10.0, 1000: 10.1, 10000: 12.0})  # overhead-dominated: by cost
+    assert flat["no_faster_than_linear"]
+    with pytest.raises(BenchError):
+        linearity({100: 1.0, 1000: 2.0})
+
+
+def test_realtime_figures_from_source_and_reception_stamps() -> None:
+    period = 1_000_000
+    base = 1_700_000_000_000_000_000
+    # States published every 1 ms except one 300 µs late; the command of stamp k arrives
+    # 400 µs after the state's publish, except stamp 5 (1.2 ms) and stamp 7 (never).
+    states = [(k * period, base + k * period + (300_000 if k == 3 else 0), 0)
+              for k in range(10)]
+    states = [(s, src, src + 50_000) for s, src, _ in states]
+    commands = [(s, src + 300_000, src + (1_200_000 if s == 5 * period else 400_000))
+                for s, src, _ in states if s != 7 * period]
+    fig = realtime_figures(states, commands, period)
+    assert fig["states"] == 10 and fig["commands"] == 9
+    assert fig["states_without_command"] == 1
+    assert fig["jitter_us"]["max"] == pytest.approx(300.0)
+    assert fig["jitter_us"]["p50"] == pytest.approx(0.0)
+    assert fig["latency_us"]["p50"] == pytest.approx(400.0)
+    assert fig["latency_us"]["max"] == pytest.approx(1200.0)
+    assert fig["latency_over_period"] == 1
+    assert fig["state_transit_to_listener_us"]["max"] == pytest.approx(50.0)
+
+
+def test_cpu_between_marks_a_vanished_process_as_nan() -> None:
+    a = Mark(1000, 1.0, {"sim": 1.0, "ctl": 2.0})
+    b = Mark(2000, 2.0, {"sim": 1.5, "ctl": None})
+    got = cpu_between(a, b)
+    assert got["sim"] == pytest.approx(0.5) and math.isnan(got["ctl"])
