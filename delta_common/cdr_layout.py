@@ -21,11 +21,14 @@ JointTrajectory about 12-25 µs, ``publish(msg)`` about 5 µs; ``unpack`` and ``
 
 from __future__ import annotations
 
+import contextlib
+import os
 import struct
-from collections.abc import Callable, Sequence
+import sys
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
-from rclpy.serialization import serialize_message
+from rclpy.serialization import deserialize_message, serialize_message
 
 from delta_common.timebase import join_stamp, split_stamp
 
@@ -42,6 +45,52 @@ def _sentinel(i: int) -> float:
     return (i + 1) * 1.2345678901234567e-300
 
 
+@contextlib.contextmanager
+def _quiet_stderr() -> Iterator[None]:
+    """Silence the C library's messages about the malformed buffers probed below."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 2)
+    try:
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
+
+
+def _clean_cdr(raw: bytes, msg_type: Any) -> tuple[bytes, list[int]]:
+    """``raw`` cut to its CDR length, with zeroed alignment padding.
+
+    ``serialize_message`` returns the rmw buffer, which here holds bytes past the end of the
+    CDR stream and uninitialised padding; strict readers (rosbags) reject the former and the
+    latter would make other writers' bytes of the same layout fail :meth:`FixedLayout.matches`.
+    A byte is padding when changing it leaves the deserialized message equal.
+    """
+    reference = deserialize_message(raw, msg_type)
+
+    def same(candidate: bytes) -> bool:
+        try:
+            return deserialize_message(candidate, msg_type) == reference
+        except Exception:  # too short, or a length field changed
+            return False
+
+    padding: list[int] = []
+    with _quiet_stderr():
+        end = len(raw)
+        while end > 4 and same(raw[:end - 1]):
+            end -= 1
+        clean = bytearray(raw[:end])
+        for i in range(4, end):
+            flipped = bytearray(clean)
+            flipped[i] ^= 0xFF
+            if same(bytes(flipped)):
+                clean[i] = 0
+                padding.append(i)
+    return bytes(clean), padding
+
+
 class FixedLayout:
     """One message type with a fixed layout: ``n`` float64 slots and (optionally) a stamp."""
 
@@ -50,7 +99,8 @@ class FixedLayout:
         """``build_sample(values)`` returns a message with ``values`` in its float slots, in
         slot order; ``stamped``: the message starts with a ``builtin_interfaces/Time``."""
         sentinels = [_sentinel(i) for i in range(n_slots)]
-        raw = serialize_message(build_sample(sentinels))
+        sample = build_sample(sentinels)
+        raw, padding = _clean_cdr(serialize_message(sample), type(sample))
         offsets = []
         for value in sentinels:
             packed = struct.pack("<d", value)
@@ -83,9 +133,10 @@ class FixedLayout:
                 j += 1
             self._runs.append((offsets[i], struct.Struct(f"<{j - i + 1}d"), i, j + 1))
             i = j + 1
-        variable = [(off, off + 8) for off in offsets]
+        variable = [(off, off + 8) for off in offsets] + [(i, i + 1) for i in padding]
         if stamped:
-            variable.insert(0, _STAMP_SPAN)
+            variable.append(_STAMP_SPAN)
+        variable.sort()
         segments, start = [], 0
         for lo, hi in variable:
             if lo > start:
@@ -96,8 +147,9 @@ class FixedLayout:
         self._fixed = [(lo, hi, bytes(raw[lo:hi])) for lo, hi in segments]
 
     def matches(self, raw: bytes) -> bool:
-        """Whether ``raw`` has exactly this layout (all bytes but stamp and values equal)."""
-        if len(raw) != self.size:
+        """Whether ``raw`` has this layout: every byte but stamp, values and alignment padding
+        equal; every length field lies in that prefix, so another layout cannot match."""
+        if len(raw) < self.size:  # writers may append alignment bytes past the CDR end
             return False
         view = memoryview(raw)
         return all(view[lo:hi] == ref for lo, hi, ref in self._fixed)
@@ -204,7 +256,7 @@ def clock_layout() -> StampOnlyLayout:
     """``rosgraph_msgs/Clock``: the stamp only."""
     from rosgraph_msgs.msg import Clock
 
-    return StampOnlyLayout(serialize_message(Clock()))
+    return StampOnlyLayout(_clean_cdr(serialize_message(Clock()), Clock)[0])
 
 
 def float_array_layout(labels: Sequence[str]) -> FixedLayout:

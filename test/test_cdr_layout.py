@@ -87,3 +87,24 @@ def test_point_clock_and_float_array() -> None:
     array_msg = deserialize_message(layout.pack((4.0, 5.0, 6.0)), Float64MultiArray)
     assert list(array_msg.data) == [4.0, 5.0, 6.0]
     assert array_msg.layout.dim[0].label == "a,b,c"
+
+
+def test_packed_bytes_are_exact_cdr_for_strict_readers() -> None:
+    """rosbags rejects bytes past the CDR end (rclpy's serialize_message leaves some)."""
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    cases = [
+        (joint_state_layout(JOINT_NAMES), "sensor_msgs/msg/JointState", 9),
+        (joint_state_layout(JOINT_NAMES, position=False, velocity=False),
+         "sensor_msgs/msg/JointState", 3),
+        (trajectory_point_layout(JOINT_NAMES), "trajectory_msgs/msg/JointTrajectory", 9),
+        (point_stamped_layout("task"), "geometry_msgs/msg/PointStamped", 3),
+    ]
+    for layout, type_name, n in cases:
+        msg = store.deserialize_cdr(layout.pack([0.5] * n, STAMP), type_name)
+        assert msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec == STAMP
+    array_msg = store.deserialize_cdr(float_array_layout(["a", "b"]).pack((1.0, 2.0)),
+                                      "std_msgs/msg/Float64MultiArray")
+    assert list(array_msg.data) == [1.0, 2.0]
+    assert store.deserialize_cdr(clock_layout().pack(STAMP), "rosgraph_msgs/msg/Clock")
