@@ -304,7 +304,8 @@ class SimulatorNode:
             if tripped:
                 self.diag.count(WATCHDOG_TRIPS)
                 self.log.warning(f"watchdog: no command for {self.p.watchdog_timeout * 1e3:.1f}"
-                                 f" ms at step {k}: zero torque")
+                                 f" ms at step {k} (last command stamped {self.gate.stamp_ns}"
+                                 " ns): zero torque")
             state = self.apply(k, torque)
             stamp = self.publish_state(k + 1, state)
             self.diag.tick()
