@@ -1,0 +1,248 @@
+"""Issue 8, item 1: SIGKILL of the controller during a realtime run, then a restart.
+
+One realtime graph (simulator and controller ``mode:=realtime``, trajectory, and the
+recorder when ``delta_bag.recorder_node`` exists) runs on the wall clock at 1 kHz. The
+controller is killed with SIGKILL, left dead for 1.5 s, and started again. Measured
+from message stamps, not the wall clock: the plant applies zero torque from the first
+step whose newest command is older than ``watchdog_timeout`` (5 ms + at most one period
+after the last command; ``/joint_states`` effort is the torque applied during the step
+that ends at its stamp, and the simulator logs the stamp of the last command it had),
+``/diagnostics`` counts the trip, the recorder keeps recording, and the new controller
+takes over. The plant is made sluggish for this test (see :func:`fault_test_configs`)."""
+
+from __future__ import annotations
+
+import importlib.util
+import re
+import signal
+import time
+
+import numpy as np
+import pytest
+import yaml
+from diagnostic_msgs.msg import DiagnosticArray
+from faults_helpers import MS, GraphProbe, wait_until
+from graph_helpers import node_argv
+from sensor_msgs.msg import JointState
+
+from delta_common import qos
+from delta_common.config import load_robot, load_scenarios
+from delta_common.processes import ProcessSet, lease_domain_id
+
+pytestmark = pytest.mark.nodes
+
+WATCHDOG_S = 0.005  # the simulator's default watchdog_timeout
+PERIOD_NS = MS
+RUN_COMMANDS = 300  # commands before the kill (early: the robot is near its start pose)
+DEAD_S = 1.5  # the controller stays dead this long (at least one /diagnostics report)
+RESTART_COMMANDS = 500  # commands of the restarted controller before the end
+OUTAGE_MIN_NS = 1_000 * MS  # the outage lasts the dead time plus the restart (> 1.5 s)
+HAVE_RECORDER = importlib.util.find_spec("delta_bag.recorder_node") is not None
+# References this many steps ahead: in realtime the controller can answer a state only if
+# its reference is there, i.e. if the trajectory node is less than `lookahead` steps late
+# (the default 2 is enough in lockstep, not on a loaded 2-core machine in realtime).
+LOOKAHEAD = 20
+HOLD_S = 60.0  # scenario 1 rests this long at its start point (a) before moving
+SLUGGISH_VISCOUS = 4.0  # N*m*s/rad, instead of robot.yaml's 0.01 (see fault_test_configs)
+
+
+def fault_test_configs(folder) -> tuple[str, str]:
+    """``(robot_config, scenarios_config)`` for this test, written into ``folder``.
+
+    Zero torque lets the arms fall under gravity; from motion they swing past the 1.9 rad
+    range limit (up to 1.97 rad, measured headless, docs/reliability.md), the plant then
+    latches its safe state, and no restarted controller could take over. A realtime
+    controller starved of CPU (answers late, watchdog zeros in between) also makes the
+    arms bounce into the limits, its TDE wound up by torques it assumes were applied.
+    This test is about the watchdog, its report and the restart, none of which needs
+    that physics: the simulator runs a sluggish plant (gravity off, viscous joint
+    friction 4 N*m*s/rad: one second of full torque moves an arm about 0.45 rad), and the
+    reference holds the start pose (long initial rest). The range check has its own test
+    (test_faults_lockstep.py).
+    """
+    robot = load_robot()
+    robot["gravity"] = 0.0
+    robot["friction"]["viscous"] = SLUGGISH_VISCOUS
+    scenarios = load_scenarios()
+    scenarios["scenarios"]["scenario1"]["initial_rest"] = HOLD_S
+    paths = folder / "robot_sluggish.yaml", folder / "scenarios_hold.yaml"
+    for path, cfg in zip(paths, (robot, scenarios), strict=True):
+        path.write_text(yaml.safe_dump(cfg))
+    return str(paths[0]), str(paths[1])
+
+
+@pytest.fixture(scope="module")
+def realtime_run(tmp_path_factory):
+    logs = tmp_path_factory.mktemp("faults_realtime")
+    bag = logs / "bag"
+    record = ((qos.JOINT_STATES, JointState), (qos.EFFORT_COMMAND, JointState),
+              (qos.DIAGNOSTICS, DiagnosticArray))
+    run: dict = {"bag": bag if HAVE_RECORDER else None}
+    robot, scenarios = fault_test_configs(logs)
+    with lease_domain_id(range(80, 100)) as domain:
+        probe = GraphProbe(domain, record)
+        run["probe"] = probe
+        try:
+            with ProcessSet(domain, logs) as procs:
+                readers = 3  # controller, trajectory, probe
+                if HAVE_RECORDER:
+                    procs.start("recorder", node_argv("delta_bag.recorder_node",
+                                                      f"bag_path:={bag}"))
+                    readers += 1
+                procs.start("controller", node_argv("delta_control.node", "mode:=realtime"))
+                procs.start("trajectory", node_argv("delta_traj.node", "scenario:=scenario1",
+                                                     f"scenarios_config:={scenarios}",
+                                                     f"lookahead:={LOOKAHEAD}"))
+                probe.wait_for_publishers([qos.EFFORT_COMMAND])
+                procs.start("simulator", node_argv(
+                    "delta_sim.node", "mode:=realtime", f"expected_subscribers:={readers}",
+                    f"watchdog_timeout:={WATCHDOG_S}", f"scenarios_config:={scenarios}",
+                    f"robot_config:={robot}"))
+                wait_until(lambda: probe.count(qos.EFFORT_COMMAND) >= RUN_COMMANDS, 90,
+                           f"{RUN_COMMANDS} commands of the first controller")
+                run["t_kill"] = time.monotonic()
+                procs["controller"].send_signal(signal.SIGKILL)
+                run["log_at_kill"] = procs["simulator"].read_log()
+                assert procs["controller"].wait(10) == -signal.SIGKILL
+                time.sleep(DEAD_S)
+                run["t_restart"] = time.monotonic()
+                procs.start("controller_restarted",
+                            node_argv("delta_control.node", "mode:=realtime"))
+                wait_until(lambda: probe.count(qos.EFFORT_COMMAND, since=run["t_restart"])
+                           >= RESTART_COMMANDS, 90,
+                           f"{RESTART_COMMANDS} commands of the restarted controller")
+                time.sleep(0.3)
+                run["alive"] = {p.name: p.running() for p in procs}
+                run["results"] = procs.stop_all()
+                run["sim_log"] = procs["simulator"].read_log()
+        finally:
+            probe.close()
+    return run
+
+
+def _stamp(msg) -> int:
+    return msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+
+
+def _outage(run) -> tuple[dict, int, int, int]:
+    """``(states, last_cmd, zero_from, end)``: states by stamp, the stamp of the killed
+    controller's last command, and the outage: the first run of zero-effort states after
+    it that lasts at least the dead time, ``zero_from <= stamp < end``.
+
+    The outage is found in the states, not from the restarted controller's first command:
+    the probe discovers that new publisher on its own schedule and may miss its first
+    commands, which the simulator did get.
+    """
+    probe = run["probe"]
+    states = probe.by_stamp(qos.JOINT_STATES)
+    last_cmd = max(_stamp(m) for _, m in probe.messages(qos.EFFORT_COMMAND,
+                                                       until=run["t_restart"]))
+    zero_from = None
+    for s in sorted(states):
+        if s <= last_cmd:
+            continue
+        if np.all(np.asarray(states[s].effort) == 0.0):
+            zero_from = s if zero_from is None else zero_from
+        elif zero_from is not None:
+            if s - zero_from >= OUTAGE_MIN_NS:
+                return states, last_cmd, zero_from, s
+            zero_from = None  # a short watchdog trip of the live controller: not the outage
+    raise AssertionError(f"no zero-torque outage of {OUTAGE_MIN_NS / 1e9} s after the last "
+                         f"command ({last_cmd} ns) followed by torque again")
+
+
+def test_plant_held_before_the_kill(realtime_run) -> None:
+    # Otherwise the zero torque below would be the plant's safe state, not the watchdog.
+    log = realtime_run["log_at_kill"]
+    assert "plant fault" not in log, "realtime graph lost the robot before the kill: " + \
+        next(line for line in log.splitlines() if "plant fault" in line)
+
+
+def test_every_node_survived(realtime_run) -> None:
+    alive = realtime_run["alive"]
+    assert alive == {name: name != "controller" for name in alive}, alive
+    results = realtime_run["results"]
+    assert all(r.clean for name, r in results.items() if name != "controller"), results
+
+
+def _trips(log: str) -> dict[int, int]:
+    """Watchdog trips the simulator logged: step -> stamp of the last command it had (ns)."""
+    found = re.findall(r"watchdog: no command for [\d.]+ ms at step (\d+) \(last command "
+                       r"stamped (\d+) ns\)", log)
+    return {int(k): int(c) for k, c in found}
+
+
+def test_zero_torque_within_watchdog(realtime_run) -> None:
+    _, last_cmd, zero_from, end = _outage(realtime_run)
+    # States stamped zero_from onwards carry the torque applied from step k on:
+    k = (zero_from - PERIOD_NS) // PERIOD_NS
+    trips = _trips(realtime_run["sim_log"])
+    assert k in trips, f"no watchdog trip logged at step {k}"
+    # The last command the simulator had (the probe may miss the last ones of a killed
+    # writer: it is a slower reader than the simulator).
+    plant_last = trips[k]
+    assert plant_last >= last_cmd
+    latency_ns = k * PERIOD_NS - plant_last
+    print(f"watchdog: last command stamped {plant_last / 1e6:.0f} ms (probe: "
+          f"{last_cmd / 1e6:.0f} ms), zero torque applied from step {k}: {latency_ns / 1e6:.1f}"
+          f" ms after it; outage of {(end - zero_from) / 1e6:.0f} ms")
+    # A command older than the watchdog time is not applied: zero from the first step whose
+    # command is older than 5 ms, i.e. 5 ms + at most one period after the last command.
+    assert WATCHDOG_S * 1e9 < latency_ns <= WATCHDOG_S * 1e9 + PERIOD_NS
+
+
+def test_trip_reported_on_diagnostics(realtime_run) -> None:
+    _, last_cmd, zero_from, end = _outage(realtime_run)
+    reports = realtime_run["probe"].reports("delta_simulator")
+    # Placed by plant time ('steps' = plant steps so far), not by arrival.
+    before = [r for r in reports if r.count("steps") * PERIOD_NS < last_cmd]
+    during = [r for r in reports if zero_from <= r.count("steps") * PERIOD_NS < end]
+    assert before and during, (len(before), len(during))
+    first = during[0]  # its window holds the trip
+    assert first.count("watchdog trips") >= before[-1].count("watchdog trips") + 1
+    assert first.level == 1 and "watchdog trips" in first.message, first
+    faults = [line for line in realtime_run["sim_log"].splitlines() if "plant fault" in line]
+    assert all(r.count("plant faults") == 0 for r in reports), faults
+
+
+def test_restarted_controller_takes_over(realtime_run) -> None:
+    states, _, _, end = _outage(realtime_run)
+    after = [s for s in sorted(states) if s >= end]
+    driven = [s for s in after if np.any(np.asarray(states[s].effort) != 0.0)]
+    print(f"after the restart: {len(driven)} of {len(after)} steps driven")
+    # The plant applies torque again (commands come in time for a good part of the steps;
+    # how many depends on the machine's load).
+    assert len(after) >= RESTART_COMMANDS
+    faults = [line for line in realtime_run["sim_log"].splitlines() if "plant fault" in line]
+    assert len(driven) >= 200, (len(driven), len(after), faults)
+    assert all(np.all(np.isfinite(states[s].effort)) for s in states)
+
+
+@pytest.mark.skipif(not HAVE_RECORDER, reason="delta_bag.recorder_node is not available")
+def test_recorder_kept_recording(realtime_run) -> None:
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    results = realtime_run["results"]
+    assert results["recorder"].clean, results["recorder"]
+    store = get_typestore(Stores.ROS2_JAZZY)
+    stamps = []
+    with Reader(realtime_run["bag"]) as reader:
+        conns = [c for c in reader.connections if c.topic == qos.JOINT_STATES]
+        for conn, _, raw in reader.messages(connections=conns):
+            msg = store.deserialize_cdr(raw, conn.msgtype)
+            if msg.header.frame_id != "rogue":
+                stamps.append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
+    states, last_cmd, zero_from, end = _outage(realtime_run)
+    stamps = np.array(sorted(stamps))
+    gaps = np.diff(stamps) // PERIOD_NS - 1
+    print(f"recorder: {stamps.size} /joint_states in the bag, {int(gaps.sum())} lost in "
+          f"{int(np.count_nonzero(gaps))} gaps (longest {int(gaps.max(initial=0))})")
+    # It recorded before the kill, through the outage and after the restart: in every
+    # phase at least half of the samples the probe received.
+    phases = {"before the kill": (0, last_cmd), "outage": (zero_from, end),
+              "after the restart": (end, max(states) + 1)}
+    for phase, (lo, hi) in phases.items():
+        in_bag = np.count_nonzero((stamps >= lo) & (stamps < hi))
+        received = sum(1 for s in states if lo <= s < hi)
+        assert in_bag >= 0.5 * received, (phase, in_bag, received)
