@@ -42,7 +42,7 @@ from delta_common.messages import (
     trajectory_problem,
 )
 from delta_common.ros_params import ParameterValidationError, ParamSpec, declare_parameters
-from delta_common.spin import FastLoop, RosSession, StopRequested, run_node
+from delta_common.spin import FastLoop, RosSession, StopRequested, run_node, wait_for_matched
 from delta_common.timebase import stamp_to_seconds
 from delta_control.laws import (
     DIAGNOSTIC_NAMES,
@@ -132,6 +132,8 @@ def controller_param_specs(defaults: ControllerParams | None = None) -> tuple[Pa
                   length=3, range=positive, unit="1/s^2", read_only=True),
         ParamSpec("mode", "lockstep", "timing mode", choices=("lockstep", "realtime"),
                   read_only=True),
+        ParamSpec("startup_timeout", 120.0, "seconds to wait for a /reference publisher",
+                  range=(0.1, 3600.0), unit="s", read_only=True),
         qos.QOS_DEPTH_PARAM,
     )
 
@@ -150,9 +152,11 @@ class ControllerNode:
         except ControllerParameterError as exc:
             raise ParameterValidationError(str(exc)) from None
         depth = self.p.qos_depth
-        self.cmd_pub = node.create_publisher(JointState, qos.EFFORT_COMMAND, qos.data_qos(depth))
-        self.state_pub = node.create_publisher(Float64MultiArray, qos.CONTROLLER_STATE,
-                                               qos.data_qos(depth))
+        # The command publisher is created once references flow (see run()): a lockstep
+        # simulator does not start before it sees it, so step 0 never waits for a
+        # reference that was published before this node had matched the trajectory.
+        self.cmd_pub = None
+        self.state_pub = None
         self.loop = FastLoop(node, housekeeping_period_s=0.25 if self.p.mode == "lockstep"
                              else None)
         session.on_close(self.loop.close)
@@ -238,8 +242,18 @@ class ControllerNode:
         self.diag.latency_ns(time.perf_counter_ns() - taken_ns)
         self.diag.tick()
 
+    def open_outputs(self) -> None:
+        """Wait for a /reference publisher, then create the output publishers."""
+        wait_for_matched([], [self.ref_sub], timeout_s=self.p.startup_timeout, settle_s=0.2)
+        depth = self.p.qos_depth
+        self.cmd_pub = self.node.create_publisher(JointState, qos.EFFORT_COMMAND,
+                                                  qos.data_qos(depth))
+        self.state_pub = self.node.create_publisher(Float64MultiArray, qos.CONTROLLER_STATE,
+                                                    qos.data_qos(depth))
+
     def run(self) -> int:
         try:
+            self.open_outputs()
             while True:
                 if not self.loop.wait(1.0):
                     continue

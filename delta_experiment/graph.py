@@ -26,6 +26,8 @@ RUNNER_DOMAINS = range(100, 200)
 STARTUP_BUDGET_S = 120.0
 #: Wall seconds allowed per simulated second before a run counts as hung.
 WALL_PER_SIM_S = 30.0
+#: Seconds the recorder gets after the last step before it is stopped.
+RECORDER_CATCH_UP_S = 1.5
 
 
 class GraphRunError(RuntimeError):
@@ -110,7 +112,10 @@ def run_one(domain: int, spec: RunSpec, prefix: str, extra_params: list[str]) ->
         if sim.returncode != 0:
             raise GraphRunError(f"simulator exited with status {sim.returncode}; log: "
                                 f"{sim.log_path}")
-        # The recorder first, so that the bag is closed while its publishers still exist.
+        # Let the recorder take what DDS still holds for it (it may lag the lockstep loop by
+        # some milliseconds on a busy machine), then stop it first, so that the bag is
+        # closed while its publishers still exist.
+        time.sleep(RECORDER_CATCH_UP_S)
         result = procs["recorder"].stop()
         if not result.clean:
             raise GraphRunError(f"recorder did not stop cleanly ({result}); log: "
@@ -145,7 +150,38 @@ def run_graph(args: argparse.Namespace) -> int:
     except GraphRunError as exc:
         print(f"delta_experiment: {exc}", file=sys.stderr, flush=True)
         return 1
-    from delta_bag.analyze import main as analyze_main
+    return analyze_run(run_dir, bags, args.laws)
 
-    print("delta_experiment: analysing the bags", flush=True)
-    return analyze_main([*map(str, bags), "--out", str(run_dir / "analysis")])
+
+def analyze_run(run_dir: Path, bags: list[Path], laws: list[str]) -> int:
+    """``delta_analyze`` on the run's bags, then Tables 3/4 beside the paper's numbers."""
+    import json
+    from types import SimpleNamespace
+
+    from delta_bag.analyze import main as analyze_main
+    from delta_experiment.results import write_results
+
+    out = run_dir / "analysis"
+    print("delta_experiment: analysing the bags (delta_analyze)", flush=True)
+    argv = [*map(str, bags), "--out", str(out)]
+    if "tdcios" in laws:
+        argv += ["--baseline", "tdcios"]
+    code = analyze_main(argv)
+    if code != 0:
+        return code
+    metrics = json.loads((out / "metrics.json").read_text())
+    results: dict[str, dict[str, SimpleNamespace]] = {}
+    for scenario in metrics["scenarios"]:
+        for run in scenario["runs"]:
+            results.setdefault(scenario["scenario"], {})[run["law"]] = SimpleNamespace(
+                rmse=run["rmse"], mae=run["mae"], rmse_norm=run["rmse_norm"],
+                mae_max=run["mae_max"])
+    table = write_results(run_dir, results, {"mode": "lockstep graph", "bags": bags},
+                          label="sim graph")
+    print()
+    print("## Tables 3 and 4: simulation over the ROS 2 graph beside the paper")
+    print()
+    print(table)
+    print(f"Run folder: {run_dir} (bags/, analysis/ with figures, logs/, results.json, "
+          "tables.md)")
+    return 0

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import struct
 import sys
+import time
 
 from geometry_msgs.msg import PointStamped
 from sensor_msgs.msg import JointState
@@ -43,6 +44,8 @@ TRAJECTORY_PARAMS = (
               read_only=True),
     ParamSpec("lookahead", 2, "publish the point this many steps ahead of the plant",
               range=(0, 100), read_only=True),
+    ParamSpec("startup_timeout", 120.0, "seconds to wait for a /reference reader",
+              range=(0.1, 3600.0), unit="s", read_only=True),
     qos.QOS_DEPTH_PARAM,
 )
 
@@ -95,8 +98,18 @@ class TrajectoryNode:
         self.pose_pub.publish(self.pose_layout.pack(self.trajectory.state_tuple(t)[0],
                                                     stamp_ns))
 
+    def wait_for_reader(self) -> None:
+        """Before the first point: a /reference reader must be matched (volatile QoS would
+        drop the first points otherwise)."""
+        deadline = time.monotonic() + self.p.startup_timeout
+        while self.ref_pub.get_subscription_count() < 1:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"no /reference reader within {self.p.startup_timeout} s")
+            time.sleep(0.01)
+
     def on_state(self, stamp_ns: int) -> None:
         if self.origin_ns is None:
+            self.wait_for_reader()
             self.origin_ns = stamp_ns
             self.next_ns = stamp_ns
             self.log.info(f"{self.p.scenario}: trajectory of {self.trajectory.duration:.3f} s "
