@@ -398,6 +398,8 @@ def run_lockstep_once(domain: int, out_dir: Path, steps: int, recorder: bool,
         "cpu_cores_busy": total_cpu * n / 1e6 / wall,
         "load_average": [load_before, load_average()],
         "bag": str(out_dir / "bag") if recorder else None,
+        "progress": [[m.step, m.log_s] for m in marks],
+        "pids": pids,
     }
 
 
