@@ -35,6 +35,9 @@ from delta_traj.trajectory import JointReference, PickAndPlaceTrajectory, scenar
 
 NODE_NAME = "delta_trajectory"
 _STAMP = struct.Struct("<iI")  # header.stamp right after the 4-byte CDR encapsulation
+#: A state stamped further ahead of the next reference to publish is rejected (a plant's
+#: stamps advance one period at a time; a stall that long ends the reference stream).
+MAX_STAMP_JUMP_NS = 1_000_000_000
 
 TRAJECTORY_PARAMS = (
     ParamSpec("scenario", "scenario1", "scenario of scenarios.yaml to play",
@@ -118,6 +121,13 @@ class TrajectoryNode:
             self.diag.count(REJECTED)
             self.log.warning(f"rejected /joint_states stamp {stamp_ns} ns before the origin",
                              throttle_duration_sec=1.0)
+            return
+        elif stamp_ns > self.next_ns + MAX_STAMP_JUMP_NS:
+            # A rogue or corrupt stamp: following it would publish every point up to it.
+            self.diag.count(REJECTED)
+            self.log.warning(f"rejected /joint_states stamp {stamp_ns} ns: more than "
+                             f"{MAX_STAMP_JUMP_NS / 1e9:g} s ahead of the next reference "
+                             f"({self.next_ns} ns)", throttle_duration_sec=1.0)
             return
         horizon = stamp_ns + self.p.lookahead * self.period_ns
         while self.next_ns <= horizon:
