@@ -57,6 +57,9 @@ NODE_NAME = "delta_controller"
 STALE = "stale messages"
 LAW_ERRORS = "law errors"
 STATE_LAYOUT = ("stamp_s", *DIAGNOSTIC_NAMES)
+#: A state stamped further ahead of the newest reference (or answer) is rejected: it could
+#: never be paired, and would wait in memory for ever.
+MAX_STAMP_AHEAD_NS = 1_000_000_000
 
 
 _STATE_LAYOUT = joint_state_layout(JOINT_NAMES)
@@ -175,6 +178,7 @@ class ControllerNode:
         self.references: dict[int, tuple[float, ...]] = {}
         self.states: dict[int, tuple[tuple[float, ...], int]] = {}
         self.last_answered_ns = -1
+        self.newest_reference_ns = -1
         self.armed = False
 
     # -- intake -----------------------------------------------------------------------------
@@ -187,6 +191,7 @@ class ControllerNode:
             if stamp <= self.last_answered_ns:
                 self.diag.count(STALE)
                 continue
+            self.newest_reference_ns = max(self.newest_reference_ns, stamp)
             self.references[stamp] = values
             if len(self.references) > 1000:  # a reference nobody asks for: drop the oldest
                 del self.references[min(self.references)]
@@ -196,6 +201,11 @@ class ControllerNode:
             stamp, q, reason = decode_joint_state(raw)
             if reason:
                 self._reject("/joint_states", reason)
+                continue
+            basis = max(self.last_answered_ns, self.newest_reference_ns)
+            if basis >= 0 and stamp > basis + MAX_STAMP_AHEAD_NS:  # rogue or corrupt stamp
+                self._reject("/joint_states", f"stamp {stamp} ns is more than "
+                             f"{MAX_STAMP_AHEAD_NS / 1e9:g} s ahead of the references")
                 continue
             if stamp <= self.last_answered_ns or stamp in self.states:
                 self.diag.count(STALE)
