@@ -130,16 +130,20 @@ class GraphProbe:
         rclpy.try_shutdown(context=self.context)
 
     # -- graph ------------------------------------------------------------------------------
-    def wait_for_publishers(self, topics: Iterable[str], timeout_s: float = 60.0) -> None:
+    def wait_for_publishers(self, topics: Iterable[str], timeout_s: float = 60.0, *,
+                            count: int = 1) -> None:
+        """Until each topic has ``count`` matched publishers (this probe's own included)."""
         for topic in topics:
             sub = self.subscriptions[topic]
-            wait_until(lambda sub=sub: sub.get_publisher_count() >= 1, timeout_s,
-                       f"a publisher on {topic}")
+            wait_until(lambda sub=sub: sub.get_publisher_count() >= count, timeout_s,
+                       f"{count} publishers on {topic}")
 
-    def wait_for_subscribers(self, count: int, timeout_s: float = 60.0) -> None:
-        """Until ``/effort_command`` has ``count`` readers (the simulator among them)."""
-        wait_until(lambda: self.effort_pub.get_subscription_count() >= count, timeout_s,
-                   f"{count} readers of /effort_command")
+    def wait_for_readers(self, commands: int, states: int, timeout_s: float = 60.0) -> None:
+        """Until the rogue publishers have that many matched readers (own ones included)."""
+        wait_until(lambda: self.effort_pub.get_subscription_count() >= commands, timeout_s,
+                   f"{commands} readers of /effort_command")
+        wait_until(lambda: self.state_pub.get_subscription_count() >= states, timeout_s,
+                   f"{states} readers of /joint_states")
 
     # -- recordings -------------------------------------------------------------------------
     def count(self, topic: str, since: float = -math.inf) -> int:

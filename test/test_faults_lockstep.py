@@ -1,0 +1,313 @@
+"""Issue 8, items 2, 3 and 5: rogue traffic, a dead controller, torque and range limits.
+
+Lockstep graphs over real DDS (deterministic whatever the load):
+
+* ``rogue_run``: simulator, controller and trajectory run scenario 1 while a rogue node in
+  the test process publishes effort commands and joint states with NaN, infinity, the
+  wrong number of values, unknown joint names, stamps from the past and the far future.
+  Each one is rejected and counted on ``/diagnostics``; the run stays bit-identical to the
+  headless run (no rogue value reached the physics or the law). Then the controller is
+  SIGKILLed: the simulator stops after ``lockstep_timeout`` with exit status 3 and one
+  line on stderr instead of hanging.
+* ``rogue_controller_run``: the rogue node is the controller. For the first steps it
+  answers each state with four bad commands of the awaited stamp (rejected, counted)
+  before a good one; it always commands 5 N*m, beyond the drives: the applied torque is
+  clamped to the joint-side peak torque, the arms leave their range, and the simulator
+  goes to its safe state (zero torque) and says why (log, ``/diagnostics`` ERROR).
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import time
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from faults_helpers import MS, ROGUE_FRAME, GraphProbe, joint_state, wait_for_report, wait_until
+from graph_helpers import node_argv
+from rclpy.serialization import serialize_message
+from sensor_msgs.msg import JointState
+
+from delta_common import qos
+from delta_common.config import load_robot
+from delta_common.messages import JOINT_NAMES, header_stamp_ns
+from delta_common.processes import ProcessSet, lease_domain_id
+from delta_experiment.headless import run_episode
+
+pytestmark = pytest.mark.nodes
+
+NAN, INF = math.nan, math.inf
+BAD_NAMES = ("joint_1", "joint_2", "joint_X")
+FAR_FUTURE_S = 1_000_000  # seconds added to a stamp
+PAST_NS = 500 * MS
+ROGUE_FROM_STEP = 600  # the rogue starts once the graph runs (past stamps stay >= 0)
+REPEAT = 5  # messages of each kind
+LOCKSTEP_TIMEOUT_S = 3.0
+COMMAND = 5.0  # N*m, the rogue controller's torque (beyond the drives' ~1.9 N*m)
+
+
+def _rogue_commands(stamp: int) -> list[JointState]:
+    """One of each bad /effort_command, built around the plant's current stamp."""
+    ok = (0.1, 0.1, 0.1)
+    nan_fast = joint_state(stamp + 1, effort=(NAN, 0.0, 0.0))
+    nan_fast.header.frame_id = ""  # the graph's own layout: decoded in place
+    return [
+        nan_fast,
+        joint_state(stamp, effort=(INF, 0.0, 0.0)),
+        joint_state(stamp, effort=(0.1, 0.1)),
+        joint_state(stamp, effort=ok, names=BAD_NAMES),
+        joint_state(stamp - PAST_NS, effort=ok),
+        joint_state(stamp, effort=ok, sec=stamp // 10**9 + FAR_FUTURE_S),
+    ]
+
+
+def _rogue_states(stamp: int) -> list[tuple[str, JointState]]:
+    """One of each bad /joint_states and the counter it must raise in the controller."""
+    q, zeros = (1.2, 1.2, 1.2), (0.0, 0.0, 0.0)
+    nan_fast = joint_state(stamp + 1, position=(NAN, 1.2, 1.2), velocity=zeros, effort=zeros)
+    nan_fast.header.frame_id = ""  # the simulator's layout: decoded in place
+    return [
+        ("rejected", nan_fast),
+        ("rejected", joint_state(stamp, position=q, velocity=(INF, 0.0, 0.0))),
+        ("rejected", joint_state(stamp, position=(1.2, 1.2))),
+        ("rejected", joint_state(stamp, position=q, names=BAD_NAMES)),
+        ("stale", joint_state(stamp - PAST_NS, position=q)),
+        ("far future", joint_state(stamp, position=q, sec=stamp // 10**9 + FAR_FUTURE_S)),
+    ]
+
+
+def is_rogue(msg: JointState) -> bool:
+    """Rogue traffic: marked, or stamped off the plant's 1 ms grid."""
+    return msg.header.frame_id == ROGUE_FRAME or header_stamp_ns(msg) % MS != 0
+
+
+class Rogue:
+    """Sends one rogue message per plant state, every kind REPEAT times, then stops."""
+
+    def __init__(self) -> None:
+        stamp = ROGUE_FROM_STEP * MS
+        self.plan = [("command", m) for m in _rogue_commands(stamp)] + \
+            [("state", m) for _, m in _rogue_states(stamp)]
+        self.sent = 0
+        self.armed = False  # set once the rogue publishers have matched their readers
+        self.expected = {"sim rejected": 0, "ctl rejected": 0, "ctl stale": 0,
+                         "traj rejected": 0}
+
+    @property
+    def done(self) -> bool:
+        return self.sent == len(self.plan) * REPEAT
+
+    def __call__(self, probe: GraphProbe, state: JointState) -> None:
+        stamp = header_stamp_ns(state)
+        if not self.armed or stamp < ROGUE_FROM_STEP * MS or self.done:
+            return
+        kind_index = self.sent % len(self.plan)
+        commands, states = _rogue_commands(stamp), _rogue_states(stamp)
+        if kind_index < len(commands):
+            probe.effort_pub.publish(commands[kind_index])
+            self.expected["sim rejected"] += 1
+        else:
+            counter, msg = states[kind_index - len(commands)]
+            probe.state_pub.publish(msg)
+            if counter == "stale":
+                self.expected["ctl stale"] += 1
+            else:  # bad content, or a stamp from the far future
+                self.expected["ctl rejected"] += 1
+            if counter == "far future":
+                self.expected["traj rejected"] += 1
+        self.sent += 1
+
+
+@pytest.fixture(scope="module")
+def rogue_run(tmp_path_factory):
+    logs = tmp_path_factory.mktemp("faults_rogue")
+    record = ((qos.JOINT_STATES, JointState), (qos.EFFORT_COMMAND, JointState),
+              (qos.DIAGNOSTICS, DiagnosticArray))
+    rogue = Rogue()
+    run: dict = {"rogue": rogue}
+    with lease_domain_id(range(80, 100)) as domain:
+        probe = GraphProbe(domain, record, answer=rogue)
+        run["probe"] = probe
+        try:
+            with ProcessSet(domain, logs) as procs:
+                procs.start("controller", node_argv("delta_control.node", "law:=tdcfos"))
+                procs.start("trajectory", node_argv("delta_traj.node", "scenario:=scenario1"))
+                # The controller's command publisher (the probe's own is the other one).
+                probe.wait_for_publishers([qos.EFFORT_COMMAND], count=2)
+                procs.start("simulator", node_argv(
+                    "delta_sim.node", "expected_subscribers:=3",
+                    f"lockstep_timeout:={LOCKSTEP_TIMEOUT_S}"))
+                # Readers of the rogue: simulator (+ own recorder), controller and
+                # trajectory (+ own recorder and answer subscription).
+                probe.wait_for_readers(commands=2, states=4)
+                rogue.armed = True
+                wait_until(lambda: rogue.done, 120, "the rogue traffic")
+                expected = dict(rogue.expected)
+                run["expected"] = expected
+                # Reports carry totals: wait for the ones that hold every rogue message.
+                for node, key, label in (
+                        ("delta_simulator", "rejected messages", "sim rejected"),
+                        ("delta_controller", "rejected messages", "ctl rejected"),
+                        ("delta_controller", "stale messages", "ctl stale"),
+                        ("delta_trajectory", "rejected messages", "traj rejected")):
+                    wait_for_report(probe, node, lambda r, key=key, n=expected[label]:
+                                    r.count(key) >= n, 60, f"{node} {key} >= {expected[label]}")
+                run["reports"] = {n: probe.reports(n)[-1] for n in
+                                  ("delta_simulator", "delta_controller", "delta_trajectory")}
+                run["alive"] = {p.name: p.running() for p in procs}
+                # Item 2: the controller dies in the middle of a lockstep run.
+                procs["controller"].send_signal(signal.SIGKILL)
+                t_kill = time.monotonic()
+                run["sim_code"] = procs["simulator"].wait(LOCKSTEP_TIMEOUT_S + 30)
+                run["sim_exit_after_s"] = time.monotonic() - t_kill
+                run["sim_log"] = procs["simulator"].read_log()
+                run["trajectory_alive"] = procs["trajectory"].running()
+                run["results"] = procs.stop_all()
+        finally:
+            probe.close()
+    return run
+
+
+def test_every_rogue_message_rejected_and_counted(rogue_run) -> None:
+    expected, reports = rogue_run["expected"], rogue_run["reports"]
+    assert expected["sim rejected"] == expected["ctl rejected"] + expected["ctl stale"] \
+        == 6 * REPEAT
+    sim, ctl, traj = (reports[n] for n in ("delta_simulator", "delta_controller",
+                                           "delta_trajectory"))
+    # Exactly: nothing else of the graph is rejected in a lockstep run.
+    assert sim.count("rejected messages") == expected["sim rejected"]
+    assert ctl.count("rejected messages") == expected["ctl rejected"]
+    assert ctl.count("stale messages") == expected["ctl stale"]
+    assert traj.count("rejected messages") == expected["traj rejected"]
+    assert sim.count("plant faults") == 0 and ctl.count("law errors") == 0
+    assert "rejected /effort_command" in rogue_run["sim_log"]
+
+
+def test_no_node_crashed(rogue_run) -> None:
+    assert all(rogue_run["alive"].values()), rogue_run["alive"]
+    assert rogue_run["trajectory_alive"]
+    results = rogue_run["results"]
+    assert results["trajectory"].clean, results
+    assert "Traceback" not in rogue_run["sim_log"]
+
+
+def test_rogue_traffic_changed_nothing(rogue_run) -> None:
+    """Every state finite, and the run equals the headless run bit for bit."""
+    probe = rogue_run["probe"]
+    states = {header_stamp_ns(m): m for _, m in probe.messages(qos.JOINT_STATES)
+              if not is_rogue(m)}
+    steps = len(states)
+    assert sorted(states) == [k * MS for k in range(steps)]  # none lost, none twice
+    assert steps > ROGUE_FROM_STEP + 100
+    values = np.array([[*m.position, *m.velocity, *m.effort] for m in states.values()])
+    assert np.all(np.isfinite(values))
+    record = run_episode("tdcfos", "scenario1", max_steps=steps)
+    n = len(record.q)
+    q_graph = np.array([states[k * MS].position for k in range(n)])
+    tau_applied = np.array([states[k * MS].effort for k in range(n)])
+    assert np.abs(q_graph - record.q).max() < 1e-9
+    assert np.abs(tau_applied - record.tau_applied).max() < 1e-9
+
+
+def test_dead_controller_stops_lockstep_simulator(rogue_run) -> None:
+    assert rogue_run["sim_code"] == 3, rogue_run["sim_log"][-2000:]
+    assert LOCKSTEP_TIMEOUT_S - 0.5 < rogue_run["sim_exit_after_s"] < LOCKSTEP_TIMEOUT_S + 20
+    lines = [line for line in rogue_run["sim_log"].splitlines()
+             if line.startswith("delta_simulator: ")]
+    assert len(lines) == 1, lines
+    assert "no /effort_command for step" in lines[0] and f"{LOCKSTEP_TIMEOUT_S}" in lines[0]
+    assert "Traceback" not in rogue_run["sim_log"]
+
+
+# -- item 5 ---------------------------------------------------------------------------------
+BAD_STEPS = 10  # steps answered with four bad commands before the good one
+
+
+def peak_joint_torque(robot: dict) -> float:
+    """Joint-side peak torque of a drive: i_peak * K_t * N * eta (delta_sim.actuator)."""
+    motor, gear = robot["motor"], robot["gear"]
+    return motor["peak_current"] * motor["torque_constant"] * gear["ratio"] * gear["efficiency"]
+
+
+def _rogue_controller(probe: GraphProbe, state: JointState) -> None:
+    stamp = header_stamp_ns(state)
+    if stamp < BAD_STEPS * MS:
+        nan_fast = joint_state(stamp, effort=(NAN, COMMAND, COMMAND))
+        nan_fast.header.frame_id = ""  # the graph's own layout: decoded in place
+        for bad in (nan_fast, joint_state(stamp, effort=(COMMAND, INF, COMMAND)),
+                    joint_state(stamp, effort=(COMMAND, COMMAND)),
+                    joint_state(stamp, effort=(COMMAND,) * 3, names=BAD_NAMES)):
+            probe.effort_pub.publish(bad)
+    good = joint_state(stamp, effort=(COMMAND,) * 3)
+    probe.effort_pub.publish(good)
+
+
+@pytest.fixture(scope="module")
+def rogue_controller_run(tmp_path_factory):
+    logs = tmp_path_factory.mktemp("faults_limits")
+    record = ((qos.JOINT_STATES, JointState), (qos.DIAGNOSTICS, DiagnosticArray))
+    run: dict = {}
+    with lease_domain_id(range(80, 100)) as domain:
+        probe = GraphProbe(domain, record, answer=_rogue_controller)
+        run["probe"] = probe
+        try:
+            with ProcessSet(domain, logs) as procs:
+                procs.start("simulator", node_argv("delta_sim.node", "expected_subscribers:=1",
+                                                   "startup_settle:=0.5"))
+                run["error"] = wait_for_report(probe, "delta_simulator",
+                                               lambda r: r.level == 2, 90,
+                                               "an ERROR report of the simulator")
+                wait_until(lambda: probe.answered > 300, 60, "300 steps")
+                run["alive"] = procs["simulator"].running()
+                run["results"] = procs.stop_all()
+                run["sim_log"] = procs["simulator"].read_log()
+        finally:
+            probe.close()
+    return run
+
+
+def test_torque_clamped_to_motor_limit(rogue_controller_run) -> None:
+    peak = peak_joint_torque(load_robot())
+    assert 1.9 < peak < 1.95  # 8 A * 0.0235 N*m/A * 12 * 0.85
+    states = rogue_controller_run["probe"].by_stamp(qos.JOINT_STATES)
+    effort = np.array([m.effort for m in states.values()])
+    assert np.all(np.isfinite(effort))
+    assert np.abs(effort).max() <= peak + 1e-12
+    # The 5 N*m command was applied as the peak torque (the drive's current limit).
+    assert np.isclose(np.abs(effort).max(), peak, rtol=0, atol=1e-9)
+
+
+def test_joint_range_fault_gives_safe_state(rogue_controller_run) -> None:
+    run = rogue_controller_run
+    assert run["alive"] and run["results"]["simulator"].clean, run["results"]
+    error = run["error"]
+    assert error.message.startswith("safe state (zero torque): step ")
+    assert "above its upper limit 1.9 rad" in error.message
+    assert error.count("plant faults") == 1
+    # The four bad commands of each of the first steps were rejected, nothing else.
+    assert error.count("rejected messages") == 4 * BAD_STEPS
+    log_lines = [line for line in run["sim_log"].splitlines() if "plant fault" in line]
+    assert len(log_lines) == 1 and "[ERROR]" in log_lines[0], log_lines
+    fault_step = int(error.message.split("step ")[1].split(":")[0])
+    states = run["probe"].by_stamp(qos.JOINT_STATES)
+    after = [s for s in sorted(states) if s > fault_step * MS]
+    before = [s for s in sorted(states) if BAD_STEPS * MS < s <= fault_step * MS]
+    assert len(after) > 200 and before
+    # Driven up to the fault, zero torque from then on while 5 N*m keep being commanded.
+    assert all(np.all(np.asarray(states[s].effort) != 0.0) for s in before)
+    assert all(np.all(np.asarray(states[s].effort) == 0.0) for s in after)
+
+
+def test_rogue_messages_serialise_as_intended() -> None:
+    """The fast-path rogue messages really have the graph's layout (else they would only
+    test the deserialising fallback)."""
+    from delta_common.cdr_layout import joint_state_layout
+
+    state_layout = joint_state_layout(JOINT_NAMES)
+    command_layout = joint_state_layout(JOINT_NAMES, position=False, velocity=False)
+    assert command_layout.matches(serialize_message(_rogue_commands(ROGUE_FROM_STEP * MS)[0]))
+    assert state_layout.matches(serialize_message(_rogue_states(ROGUE_FROM_STEP * MS)[0][1]))
+    assert not command_layout.matches(serialize_message(
+        _rogue_commands(ROGUE_FROM_STEP * MS)[1]))
