@@ -17,6 +17,7 @@ from __future__ import annotations
 import struct
 import sys
 import time
+from collections.abc import Callable
 
 from geometry_msgs.msg import PointStamped
 from sensor_msgs.msg import JointState
@@ -24,10 +25,10 @@ from trajectory_msgs.msg import JointTrajectory
 
 from delta_common import qos
 from delta_common.cdr_layout import point_stamped_layout, trajectory_point_layout
-from delta_common.config import load_robot, load_scenarios
+from delta_common.config import ConfigError, load_robot, load_scenarios
 from delta_common.diagnostics import REJECTED, LoopDiagnostics
 from delta_common.messages import JOINT_NAMES
-from delta_common.ros_params import ParamSpec, declare_parameters
+from delta_common.ros_params import ParameterValidationError, ParamSpec, declare_parameters
 from delta_common.spin import FastLoop, RosSession, StopRequested, run_node
 from delta_common.timebase import join_stamp, stamp_to_seconds
 from delta_traj.kinematics import DeltaGeometry
@@ -53,6 +54,14 @@ TRAJECTORY_PARAMS = (
 )
 
 
+def load_config(loader: Callable[[str | None], dict], name: str, path: str) -> dict:
+    """``loader(path)``; a missing or malformed file is a bad parameter (one line)."""
+    try:
+        return loader(path or None)
+    except ConfigError as exc:
+        raise ParameterValidationError(f"parameter '{name}': {exc}", name) from None
+
+
 def stamp_of_raw_joint_state(raw: bytes) -> int:
     """Header stamp (ns) of a serialized JointState, read in place."""
     sec, nanosec = _STAMP.unpack_from(raw, 4)
@@ -67,10 +76,11 @@ class TrajectoryNode:
         self.node = node
         self.log = node.get_logger()
         self.p = declare_parameters(node, TRAJECTORY_PARAMS)
-        robot_cfg = load_robot(self.p.robot_config or None)
-        scenarios_cfg = load_scenarios(self.p.scenarios_config or None)
+        robot_cfg = load_config(load_robot, "robot_config", self.p.robot_config)
+        scenarios_cfg = load_config(load_scenarios, "scenarios_config", self.p.scenarios_config)
         if self.p.scenario not in scenario_names(scenarios_cfg):
-            raise ValueError(f"unknown scenario '{self.p.scenario}'")
+            raise ParameterValidationError(f"parameter 'scenario': '{self.p.scenario}' is not "
+                                           "a scenario of the scenarios file", "scenario")
         self.period_ns = round(float(robot_cfg["sampling_period"]) * 1e9)
         geometry = DeltaGeometry.from_config(robot_cfg)
         self.trajectory = PickAndPlaceTrajectory.from_config(scenarios_cfg, self.p.scenario)
