@@ -10,7 +10,9 @@ Per scenario (one figure holds every law of the scenario, so they compare on one
   does not measure).
 
 Curves longer than :data:`MAX_POINTS` are thinned for drawing only (min/max per bucket,
-so spikes stay visible); the metrics always use every sample. No rclpy import here.
+so spikes stay visible); the metrics always use every sample. Fixed layouts and legend
+places (no layout engine, no ``loc="best"``) keep the four figures of a 60 s run near
+half a second of CPU. No rclpy import here.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ import numpy as np
 from delta_bag.analysis import CHATTER_WINDOW_S, RunResult, ScenarioTable, chattering_curve
 
 #: Points per drawn curve at most (the figures stay fast and small).
-MAX_POINTS = 4000
+MAX_POINTS = 2000
 DPI = 110
 
 
@@ -61,7 +63,8 @@ def _title(table: ScenarioTable, what: str) -> str:
 
 def _per_joint_figure(table: ScenarioTable, what: str, unit: str, series: list[tuple[
         RunResult, np.ndarray, np.ndarray]], path: Path) -> Path:
-    fig, axes = plt.subplots(3, 1, figsize=(9, 7.5), sharex=True, constrained_layout=True)
+    fig, axes = plt.subplots(3, 1, figsize=(9, 7.5), sharex=True)
+    fig.subplots_adjust(left=0.1, right=0.97, top=0.93, bottom=0.07, hspace=0.12)
     for j, ax in enumerate(axes):
         for run, t, values in series:
             tt, yy = thin(t, values[:, j])
@@ -98,7 +101,8 @@ def plate_path_figure(table: ScenarioTable, out: Path) -> Path | None:
     runs = [r for r in table.runs if r.series.plate is not None]
     if not runs:
         return None
-    fig = plt.figure(figsize=(8, 7), constrained_layout=True)
+    fig = plt.figure(figsize=(8, 7))
+    fig.subplots_adjust(left=0.02, right=0.95, top=0.93, bottom=0.04)
     ax = fig.add_subplot(projection="3d")
     ref = next((r.series.plate_ref for r in table.runs if r.series.plate_ref is not None), None)
     if ref is not None:
@@ -127,8 +131,9 @@ def chattering_figure(table: ScenarioTable, out: Path) -> Path | None:
     runs = [r for r in table.runs if r.chattering is not None]
     if not runs:
         return None
-    fig, axes = plt.subplots(4, 1, figsize=(9, 10), constrained_layout=True,
+    fig, axes = plt.subplots(4, 1, figsize=(9, 10),
                              gridspec_kw={"height_ratios": [1.2, 1, 1, 1]})
+    fig.subplots_adjust(left=0.1, right=0.97, top=0.93, bottom=0.06, hspace=0.35)
     width = 0.8 / len(runs)
     joints = np.arange(3)
     for i, r in enumerate(runs):

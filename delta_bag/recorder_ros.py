@@ -91,7 +91,8 @@ RECORDER_PARAMS = (
               read_only=True, check=_check_topic_types),
     ParamSpec("flush_interval", DEFAULT_FLUSH_INTERVAL_S, "seconds between two flushes "
               "(bounds the loss on SIGKILL)", range=(0.01, 60.0), unit="s", read_only=True),
-    ParamSpec("queue_depth", 1000, "history depth of each subscription", range=(1, 100_000),
+    ParamSpec("queue_depth", 10000, "history depth of each subscription (10 s at 1 kHz)",
+              range=(1, 100_000),
               read_only=True),
     ParamSpec("graph_poll_period", 0.5, "seconds between two graph polls",
               range=(0.05, 60.0), unit="s", read_only=True),
