@@ -513,6 +513,28 @@ def wait_for_matched(
         time.sleep(settle_s)
 
 
+def wait_for_subscribers(required: Sequence[tuple[Any, int]], *, timeout_s: float = 60.0,
+                         poll_s: float = 0.01) -> None:
+    """Wait until each ``(publisher, n)`` has at least ``n`` matched readers.
+
+    Used before the first message of a topic that a recorder must not miss (volatile QoS
+    gives a late reader nothing of what came before). Raises :class:`DiscoveryTimeoutError`
+    naming the topics short of readers, or :class:`StopRequested`.
+    """
+    deadline = time.monotonic() + timeout_s
+    while True:
+        if stop_requested():
+            raise StopRequested()
+        short = [f"{p.topic_name} ({p.get_subscription_count()}/{n})" for p, n in required
+                 if p is not None and p.get_subscription_count() < n]
+        if not short:
+            return
+        if time.monotonic() > deadline:
+            raise DiscoveryTimeoutError(
+                f"too few readers within {timeout_s:.1f} s on: {', '.join(short)}")
+        time.sleep(poll_s)
+
+
 def spin_callbacks(node: Any, *, period_s: float = 0.5) -> None:
     """Run ``node``'s callbacks until a stop signal (returns then; callback style nodes).
 

@@ -42,7 +42,14 @@ from delta_common.messages import (
     trajectory_problem,
 )
 from delta_common.ros_params import ParameterValidationError, ParamSpec, declare_parameters
-from delta_common.spin import FastLoop, RosSession, StopRequested, run_node, wait_for_matched
+from delta_common.spin import (
+    FastLoop,
+    RosSession,
+    StopRequested,
+    run_node,
+    wait_for_matched,
+    wait_for_subscribers,
+)
 from delta_common.timebase import stamp_to_seconds
 from delta_control.laws import (
     DIAGNOSTIC_NAMES,
@@ -135,6 +142,8 @@ def controller_param_specs(defaults: ControllerParams | None = None) -> tuple[Pa
                   length=3, range=positive, unit="1/s^2", read_only=True),
         ParamSpec("mode", "lockstep", "timing mode", choices=("lockstep", "realtime"),
                   read_only=True),
+        ParamSpec("recorders", 0, "extra readers (recorders) every output topic must have before "
+                  "its first message", range=(0, 10), read_only=True),
         ParamSpec("startup_timeout", 120.0, "seconds to wait for a /reference publisher",
                   range=(0.1, 3600.0), unit="s", read_only=True),
         qos.QOS_DEPTH_PARAM,
@@ -260,6 +269,9 @@ class ControllerNode:
                                                   qos.data_qos(depth))
         self.state_pub = self.node.create_publisher(Float64MultiArray, qos.CONTROLLER_STATE,
                                                     qos.data_qos(depth))
+        extra = self.p.recorders
+        wait_for_subscribers([(self.cmd_pub, 1 + extra), (self.state_pub, extra)],
+                             timeout_s=self.p.startup_timeout)
 
     def run(self) -> int:
         try:

@@ -87,12 +87,14 @@ def run_one(domain: int, spec: RunSpec, prefix: str, extra_params: list[str]) ->
             "delta_bag.recorder_node", f"bag_path:={spec.bag}", f"scenario:={spec.scenario}",
             f"law:={spec.law}"))
         procs.start("controller", node_argv(
-            "delta_control.node", f"law:={spec.law}", "use_sim_time:=true", *extra_params))
+            "delta_control.node", f"law:={spec.law}", "use_sim_time:=true", "recorders:=1",
+            *extra_params))
         procs.start("trajectory", node_argv(
-            "delta_traj.node", f"scenario:={spec.scenario}", "use_sim_time:=true"))
+            "delta_traj.node", f"scenario:={spec.scenario}", "use_sim_time:=true",
+            "recorders:=1"))
         sim = procs.start("simulator", node_argv(
             "delta_sim.node", "mode:=lockstep", f"steps:={spec.steps}",
-            "expected_subscribers:=3", "lockstep_timeout:=30.0"))
+            "expected_subscribers:=3", "recorders:=1", "lockstep_timeout:=30.0"))
         tail = ProgressTail(spec.logs / "simulator.log", prefix)
         started = time.monotonic()
         deadline = started + STARTUP_BUDGET_S + WALL_PER_SIM_S * spec.steps / 1000.0

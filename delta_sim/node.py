@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 from geometry_msgs.msg import PointStamped
+from rclpy.duration import Duration
 from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
@@ -42,7 +43,14 @@ from delta_common.config import load_robot, load_scenarios
 from delta_common.diagnostics import LEVEL_ERROR, REJECTED, WATCHDOG_TRIPS, LoopDiagnostics
 from delta_common.messages import JOINT_NAMES, effort_command_problem, header_stamp_ns
 from delta_common.ros_params import ParamSpec, declare_parameters
-from delta_common.spin import FastLoop, RosSession, StopRequested, run_node, wait_for_matched
+from delta_common.spin import (
+    FastLoop,
+    RosSession,
+    StopRequested,
+    run_node,
+    wait_for_matched,
+    wait_for_subscribers,
+)
 from delta_common.timebase import step_stamp_ns
 from delta_sim.plant import DeltaPlant
 from delta_traj.kinematics import DeltaGeometry
@@ -73,6 +81,8 @@ SIMULATOR_PARAMS = (
               range=(0.1, 3600.0), unit="s", read_only=True),
     ParamSpec("startup_settle", 1.0, "seconds to wait after discovery, for peers to match "
               "each other", range=(0.0, 60.0), unit="s", read_only=True),
+    ParamSpec("recorders", 0, "extra readers (recorders) every output topic must have before "
+              "its first message", range=(0, 10), read_only=True),
     ParamSpec("publish_clock", True, "lockstep: publish /clock at every step", read_only=True),
     qos.QOS_DEPTH_PARAM,
 )
@@ -236,6 +246,9 @@ class SimulatorNode:
                     f"only {self.state_pub.get_subscription_count()} of "
                     f"{self.p.expected_subscribers} /joint_states readers appeared")
             self.loop.wait(0.05)
+        extra = self.p.recorders
+        wait_for_subscribers([(self.pose_pub, extra), (self.clock_pub, extra)],
+                             timeout_s=self.p.startup_timeout)
         end = time.monotonic() + self.p.startup_settle
         while time.monotonic() < end:
             self.loop.wait(0.05)
@@ -271,9 +284,19 @@ class SimulatorNode:
                 self.progress(k + 1, started)
         self.publish_state(steps, state)
         self.progress(steps, started)
+        self.flush_outputs()
         self.log.info(f"lockstep: done after {steps} steps"
                       + (f" (fault: {self.fault})" if self.fault else ""))
         return 0
+
+    def flush_outputs(self, timeout_s: float = 5.0) -> None:
+        """Before exiting: wait until every reliable reader acknowledged what was published
+        (a recorder that lags would otherwise lose the last samples with the writer)."""
+        timeout = Duration(nanoseconds=int(timeout_s * 1e9))
+        for pub in (self.state_pub, self.pose_pub, self.clock_pub):
+            if pub is not None and not pub.wait_for_all_acked(timeout):
+                self.log.warning(f"{pub.topic_name}: not every reader acknowledged the last "
+                                 f"samples within {timeout_s} s")
 
     def run_realtime(self) -> int:
         state = self.plant.reset(self.q0)
@@ -311,6 +334,7 @@ class SimulatorNode:
             self.diag.tick()
             if (k + 1) % PROGRESS_EVERY_STEPS == 0:
                 self.progress(k + 1, started)
+        self.flush_outputs()
         return 0
 
     def run(self) -> int:

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import struct
 import sys
-import time
 from collections.abc import Callable
 
 from geometry_msgs.msg import PointStamped
@@ -29,7 +28,13 @@ from delta_common.config import ConfigError, load_robot, load_scenarios
 from delta_common.diagnostics import REJECTED, LoopDiagnostics
 from delta_common.messages import JOINT_NAMES
 from delta_common.ros_params import ParameterValidationError, ParamSpec, declare_parameters
-from delta_common.spin import FastLoop, RosSession, StopRequested, run_node
+from delta_common.spin import (
+    FastLoop,
+    RosSession,
+    StopRequested,
+    run_node,
+    wait_for_subscribers,
+)
 from delta_common.timebase import join_stamp, stamp_to_seconds
 from delta_traj.kinematics import DeltaGeometry
 from delta_traj.trajectory import JointReference, PickAndPlaceTrajectory, scenario_names
@@ -48,6 +53,8 @@ TRAJECTORY_PARAMS = (
               read_only=True),
     ParamSpec("lookahead", 2, "publish the point this many steps ahead of the plant",
               range=(0, 100), read_only=True),
+    ParamSpec("recorders", 0, "extra readers (recorders) every output topic must have before "
+              "its first message", range=(0, 10), read_only=True),
     ParamSpec("startup_timeout", 120.0, "seconds to wait for a /reference reader",
               range=(0.1, 3600.0), unit="s", read_only=True),
     qos.QOS_DEPTH_PARAM,
@@ -114,11 +121,9 @@ class TrajectoryNode:
     def wait_for_reader(self) -> None:
         """Before the first point: a /reference reader must be matched (volatile QoS would
         drop the first points otherwise)."""
-        deadline = time.monotonic() + self.p.startup_timeout
-        while self.ref_pub.get_subscription_count() < 1:
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"no /reference reader within {self.p.startup_timeout} s")
-            time.sleep(0.01)
+        extra = self.p.recorders
+        wait_for_subscribers([(self.ref_pub, 1 + extra), (self.pose_pub, extra)],
+                             timeout_s=self.p.startup_timeout)
 
     def on_state(self, stamp_ns: int) -> None:
         if self.origin_ns is None:

@@ -1,0 +1,36 @@
+"""``delta_experiment`` over the graph: processes, bags, analysis, tables (issue 4/5)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from rosbags.highlevel import AnyReader
+
+from delta_experiment.cli import main
+
+pytestmark = [pytest.mark.nodes, pytest.mark.slow]
+STEPS = 400
+
+
+def test_graph_experiment_records_bags_and_prints_tables(tmp_path, capsys) -> None:
+    code = main(["--scenarios", "scenario1", "--laws", "tdcfos", "tdcios",
+                 "--max-steps", str(STEPS), "--out", str(tmp_path)])
+    printed = capsys.readouterr().out
+    assert code == 0, printed[-3000:]
+    assert "Scenario 1 (Table 3)" in printed and "TDCIOS (paper)" in printed
+    assert "step 400/400" in printed  # progress lines from the simulator
+    run_dir = next(tmp_path.iterdir())
+    payload = json.loads((run_dir / "results.json").read_text())
+    fos = payload["results"]["scenario1"]["tdcfos"]
+    ios = payload["results"]["scenario1"]["tdcios"]
+    assert all(0 < v < 0.01 for v in fos["rmse"] + ios["rmse"])
+    for law in ("tdcfos", "tdcios"):
+        bag = run_dir / "bags" / f"scenario1_{law}"
+        with AnyReader([bag]) as reader:
+            counts = {c.topic: c.msgcount for c in reader.connections}
+        # Every step's state (plus the final one) and every answer are in the bag.
+        assert counts["/joint_states"] == STEPS + 1
+        assert counts["/effort_command"] >= STEPS
+        assert counts["/reference"] >= STEPS
+    assert (run_dir / "analysis" / "tracking_error_scenario1.png").stat().st_size > 10_000
