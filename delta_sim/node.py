@@ -9,7 +9,8 @@ Timing modes (ARCHITECTURE.md):
 * ``lockstep`` (default): the simulator owns time. At step k it publishes ``/clock`` and
   the state stamped t_k, waits for the ``/effort_command`` stamped t_k, applies it and steps
   the physics by h. Commands with other stamps or bad content are rejected and counted. No
-  answer within ``lockstep_timeout`` ends the node with a clear error (exit code 3).
+  answer within ``lockstep_timeout`` ends the node with a clear error (exit code 3; so do
+  peers that do not appear within ``startup_timeout``).
 * ``realtime``: the plant steps on the wall clock at 1 kHz. Each step applies the newest
   valid command; once the newest command is older than ``watchdog_timeout`` the plant
   applies zero torque and counts a watchdog trip (once per outage).
@@ -21,9 +22,12 @@ torque from then on, an ERROR on ``/diagnostics`` and in the log.
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
 import sys
 import time
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
@@ -39,10 +43,10 @@ from delta_common.cdr_layout import (
     joint_state_layout,
     point_stamped_layout,
 )
-from delta_common.config import load_robot, load_scenarios
+from delta_common.config import ConfigError, load_robot, load_scenarios
 from delta_common.diagnostics import LEVEL_ERROR, REJECTED, WATCHDOG_TRIPS, LoopDiagnostics
 from delta_common.messages import JOINT_NAMES, effort_command_problem, header_stamp_ns
-from delta_common.ros_params import ParamSpec, declare_parameters
+from delta_common.ros_params import ParameterValidationError, ParamSpec, declare_parameters
 from delta_common.spin import (
     FastLoop,
     RosSession,
@@ -52,7 +56,6 @@ from delta_common.spin import (
     wait_for_subscribers,
 )
 from delta_common.timebase import step_stamp_ns
-from delta_sim.plant import DeltaPlant
 from delta_traj.kinematics import DeltaGeometry
 from delta_traj.trajectory import path_start_joints
 
@@ -114,6 +117,28 @@ def decode_effort_command(raw: bytes) -> tuple[int, tuple[float, ...] | None, st
     return header_stamp_ns(msg), None if reason else tuple(msg.effort), reason
 
 
+def load_config(loader: Callable[[str | None], dict], name: str, path: str) -> dict:
+    """``loader(path)``; a missing or malformed file is a bad parameter (one line)."""
+    try:
+        return loader(path or None)
+    except ConfigError as exc:
+        raise ParameterValidationError(f"parameter '{name}': {exc}", name) from None
+
+
+@contextlib.contextmanager
+def _quiet_stderr() -> Iterator[None]:
+    """File descriptor 2 to /dev/null for the block (C libraries that print on import)."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "wb") as devnull:
+            os.dup2(devnull.fileno(), 2)
+            yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
 class CommandGate:
     """Validation and watchdog of effort commands (ROS-free logic of both modes)."""
 
@@ -161,11 +186,13 @@ class SimulatorNode:
         self.node = node
         self.log = node.get_logger()
         self.p = declare_parameters(node, SIMULATOR_PARAMS)
-        robot_cfg = load_robot(self.p.robot_config or None)
-        scenarios_cfg = load_scenarios(self.p.scenarios_config or None)
+        robot_cfg = load_config(load_robot, "robot_config", self.p.robot_config)
+        scenarios_cfg = load_config(load_scenarios, "scenarios_config", self.p.scenarios_config)
         self.period_ns = round(float(robot_cfg["sampling_period"]) * 1e9)
         self.geometry = DeltaGeometry.from_config(robot_cfg)
         self.q0 = path_start_joints(self.geometry, scenarios_cfg)
+        with _quiet_stderr():  # pybullet prints its build time on stderr when imported
+            from delta_sim.plant import DeltaPlant
         self.plant = DeltaPlant(robot_cfg, seed=self.p.seed)
         session.on_close(self.plant.close)
         depth = self.p.qos_depth
@@ -343,6 +370,10 @@ class SimulatorNode:
         except StopRequested:
             self.log.info("stopped")
             return 0
+        except TimeoutError as exc:  # the peers did not appear within startup_timeout
+            self.log.error(f"start-up: {exc}")
+            print(f"{NODE_NAME}: {exc}", file=sys.stderr, flush=True)
+            return EXIT_LOCKSTEP_TIMEOUT
 
 
 def _body(session: RosSession) -> int:
