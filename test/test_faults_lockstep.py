@@ -25,7 +25,15 @@ import time
 import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
-from faults_helpers import MS, ROGUE_FRAME, GraphProbe, joint_state, wait_for_report, wait_until
+from faults_helpers import (
+    MS,
+    ROGUE_FRAME,
+    GraphProbe,
+    joint_state,
+    run_cli,
+    wait_for_report,
+    wait_until,
+)
 from graph_helpers import node_argv
 from rclpy.serialization import serialize_message
 from sensor_msgs.msg import JointState
@@ -219,6 +227,17 @@ def test_dead_controller_stops_lockstep_simulator(rogue_run) -> None:
     assert len(lines) == 1, lines
     assert "no /effort_command for step" in lines[0] and f"{LOCKSTEP_TIMEOUT_S}" in lines[0]
     assert "Traceback" not in rogue_run["sim_log"]
+
+
+def test_simulator_without_controller_stops_at_startup() -> None:
+    """A controller that never came up: the simulator gives up after startup_timeout."""
+    with lease_domain_id(range(80, 100)) as domain:
+        code, out, err = run_cli(node_argv("delta_sim.node", "startup_timeout:=2.0"), domain)
+    assert code == 3, (code, err[-2000:])
+    lines = [line for line in err.splitlines() if line.startswith("delta_simulator: ")]
+    assert lines == ["delta_simulator: no peers within 2.0 s on: /joint_states, "
+                     "/effort_command"], err
+    assert "Traceback" not in out + err
 
 
 # -- item 5 ---------------------------------------------------------------------------------
