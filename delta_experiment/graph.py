@@ -17,6 +17,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from delta_bag.fastdds import ENV_VAR as FASTDDS_PROFILE_ENV
+from delta_bag.fastdds import write_profile
 from delta_common.config import load_robot, load_scenarios
 from delta_common.processes import ProcessSet, lease_domain_id
 from delta_traj.trajectory import PickAndPlaceTrajectory
@@ -80,9 +82,10 @@ class ProgressTail:
                 print(f"{self.prefix} {line.split('progress:', 1)[1].strip()}", flush=True)
 
 
-def run_one(domain: int, spec: RunSpec, prefix: str, extra_params: list[str]) -> float:
+def run_one(domain: int, spec: RunSpec, prefix: str, extra_params: list[str],
+            env: dict[str, str] | None = None) -> float:
     """Run one (scenario, law) over the graph; the wall seconds of the stepping."""
-    with ProcessSet(domain, spec.logs) as procs:
+    with ProcessSet(domain, spec.logs, extra_env=env) as procs:
         procs.start("recorder", node_argv(
             "delta_bag.recorder_node", f"bag_path:={spec.bag}", f"scenario:={spec.scenario}",
             f"law:={spec.law}"))
@@ -130,6 +133,10 @@ def run_graph(args: argparse.Namespace) -> int:
     from delta_experiment.results import new_run_dir
 
     run_dir = new_run_dir(args.out, "graph")
+    # Larger Fast DDS shared-memory buffers for every node (docs/rosbags.md, "Loss under
+    # overload"): without them a starved reader can lose a block of 1 kHz messages.
+    profile = write_profile(run_dir / "fastdds_profile.xml")
+    env = {FASTDDS_PROFILE_ENV: str(profile.resolve())}
     pairs = [(s, law) for s in args.scenarios for law in args.laws]
     bags: list[Path] = []
     print(f"delta_experiment: {len(pairs)} runs over the ROS 2 graph (lockstep), "
@@ -145,7 +152,7 @@ def run_graph(args: argparse.Namespace) -> int:
                                run_dir / "logs" / name)
                 prefix = f"[{i}/{len(pairs)}] {scenario} {law}:"
                 print(f"{prefix} starting {steps} steps", flush=True)
-                wall = run_one(domain, spec, prefix, [])
+                wall = run_one(domain, spec, prefix, [], env)
                 print(f"{prefix} done, {steps / 1000:.2f} s simulated in {wall:.1f} s wall "
                       f"({steps / 1000 / wall:.2f}x real time incl. start-up)", flush=True)
                 bags.append(spec.bag)
