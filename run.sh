@@ -18,10 +18,15 @@ setup() {
     [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
     want="$(cat requirements.txt setup.py | sha256sum | cut -d' ' -f1)"
     if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
-        echo "run.sh: installing pinned requirements into .venv" >&2
-        "$venv/bin/python" -m pip install -q --upgrade pip >/dev/null
-        "$venv/bin/python" -m pip install -q -r requirements.txt
-        "$venv/bin/python" -m pip install -q --no-deps -e .
+        echo "run.sh: installing pinned requirements into .venv (log: .venv/pip.log)" >&2
+        if ! { "$venv/bin/python" -m pip install --upgrade pip \
+               && "$venv/bin/python" -m pip install -r requirements.txt \
+               && "$venv/bin/python" -m pip install --no-deps -e . ; } > "$venv/pip.log" 2>&1
+        then
+            tail -n 30 "$venv/pip.log" >&2
+            echo "run.sh: installation failed, see $venv/pip.log" >&2
+            exit 1
+        fi
         echo "$want" > "$stamp"
     fi
 }
