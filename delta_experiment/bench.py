@@ -16,8 +16,9 @@ Sections (``--only`` picks some; all are measured in the same run, in this order
     (``--graph-variants``) try Fast DDS settings and graph settings (see
     :data:`GRAPH_VARIANTS`).
 ``realtime``
-    The realtime graph (simulator and controller ``mode:=realtime``, trajectory, recorder)
-    at 1 kHz for ``--realtime-seconds`` (default 60). A listener in this process takes
+    The realtime graph (simulator and controller ``mode:=realtime``, trajectory with
+    ``lookahead:=20`` as in the realtime fault test, recorder) at 1 kHz for
+    ``--realtime-seconds`` (default 60). A listener in this process takes
     ``/joint_states`` and ``/effort_command`` with their DDS sample info: the plant's period
     jitter is the spread of the states' *source timestamps* (the simulator's publish
     instants, so the listener's own scheduling does not enter); the state-to-command latency
@@ -124,6 +125,26 @@ def proc_cpu_s(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def machine_busy_s() -> tuple[float, float]:
+    """``(busy, steal)`` CPU seconds of the whole machine since boot, all cores
+    (``/proc/stat``: busy = user + nice + system + irq + softirq)."""
+    try:
+        fields = Path("/proc/stat").read_text().splitlines()[0].split()[1:]
+    except OSError:
+        return math.nan, math.nan
+    user, nice, system, _idle, _iowait, irq, softirq, steal = (int(f) for f in fields[:8])
+    tick = os.sysconf("SC_CLK_TCK")
+    return (user + nice + system + irq + softirq) / tick, steal / tick
+
+
+def other_cores(first: Mark, last: Mark) -> float:
+    """Cores used by processes other than those of the marks between two marks: the load
+    the shared machine put on the benchmark (the load average also counts the benchmark)."""
+    wall = last.log_s - first.log_s
+    mine = sum(v for v in cpu_between(first, last).values() if v == v)
+    return (last.machine_s - first.machine_s - mine) / wall if wall > 0 else math.nan
+
+
 def pct(samples: Sequence[float] | np.ndarray) -> dict[str, float]:
     """p50, p99 and max of ``samples`` (NaN when empty)."""
     a = np.asarray(samples, dtype=float)
@@ -205,22 +226,28 @@ def bench_controller(args: argparse.Namespace, figures: dict[str, Any]) -> dict[
     out: dict[str, Any] = {}
     memories = (100, 1000, 10000)
     for law in ("tdcfos", "tdcios", "tdc"):
-        costs: dict[int, float] = {}
+        # Interleaved rounds, best of each memory: a burst of load on the shared machine
+        # then hits one round of every memory rather than all rounds of one.
+        costs = dict.fromkeys(memories, math.inf)
+        load = load_average()
+        for _ in range(args.repeats):
+            for memory in memories:
+                us = benchmark_step(law, memory, steps=args.controller_steps, repeats=1)
+                costs[memory] = min(costs[memory], us)
         for memory in memories:
-            load = load_average()
-            us = benchmark_step(law, memory, steps=args.controller_steps, repeats=args.repeats)
-            costs[memory] = us
-            out[f"{law}_{memory}"] = {"law": law, "memory": memory, "us_per_step": us,
-                                      "load_average": load}
-            print(f"controller {law:7s} memory {memory:6d}: {us:6.1f} us/step, load {load}",
-                  flush=True)
+            out[f"{law}_{memory}"] = {"law": law, "memory": memory,
+                                      "us_per_step": costs[memory], "load_average": load}
+            print(f"controller {law:7s} memory {memory:6d}: {costs[memory]:6.1f} us/step, "
+                  f"load {load}", flush=True)
         lin = linearity(costs)
         out[f"{law}_linearity"] = lin
-        print(f"controller {law:7s} increments {lin['increments_us'][0]:+.2f} us "
-              f"(100->1000), {lin['increments_us'][1]:+.2f} us (1000->10000): ratio "
-              f"{lin['increment_ratio']:.1f} (linear: {lin['linear_ratio']:.0f}); grows no "
-              f"faster than linearly: {'yes' if lin['no_faster_than_linear'] else 'NO'}",
-              flush=True)
+        first, second = lin["increments_us"]
+        ratio = (f"ratio {lin['increment_ratio']:.1f} (linear: {lin['linear_ratio']:.0f})"
+                 if first >= 0.5 else "first increment below the 0.5 us noise floor: "
+                 f"c(10000)/c(1000) = {costs[10000] / costs[1000]:.2f} (linear: at most 10)")
+        print(f"controller {law:7s} increments {first:+.2f} us (100->1000), {second:+.2f} us "
+              f"(1000->10000): {ratio}; grows no faster than linearly: "
+              f"{'yes' if lin['no_faster_than_linear'] else 'NO'}", flush=True)
     return out
 
 
@@ -257,8 +284,12 @@ class GraphVariant:
     controller: tuple[str, ...] = ("use_sim_time:=true",)
     trajectory: tuple[str, ...] = ("use_sim_time:=true",)
     large_shm_profile: bool = False
+    #: A script run instead of ``python -m delta_bag.recorder_node`` (same parameters).
+    recorder_script: str | None = None
 
 
+#: The repository's scripts/ folder (benchmark variants that wrap a node live there).
+SCRIPTS = Path(__file__).resolve().parent.parent / "scripts"
 #: ``default`` is the graph exactly as ``delta_experiment`` starts it (delta_experiment.graph).
 GRAPH_VARIANTS: dict[str, GraphVariant] = {
     "default": GraphVariant("as delta_experiment runs it (Fast DDS defaults)"),
@@ -277,6 +308,9 @@ GRAPH_VARIANTS: dict[str, GraphVariant] = {
                              "wall time): 3 deliveries fewer per step",
                              simulator=("publish_clock:=false",), controller=(),
                              trajectory=()),
+    "polling_recorder": GraphVariant("recorder polls every 10 ms instead of waking on each "
+                                     "message (scripts/bench_polling_recorder.py)",
+                                     recorder_script="bench_polling_recorder.py"),
 }
 
 
@@ -287,6 +321,7 @@ class Mark:
     step: int
     log_s: float
     cpu_s: dict[str, float | None]
+    machine_s: float = math.nan  # busy CPU seconds of the whole machine (machine_busy_s)
 
 
 @dataclass
@@ -319,8 +354,9 @@ def watch_simulator(procs: Any, sim: Any, pids: dict[str, int], timeout_s: float
             elif "lockstep: done" in msg:
                 watch.done_s = log_s
             elif (progress := _PROGRESS.search(msg)) is not None:
-                watch.marks.append(Mark(int(progress.group(1)), log_s,
-                                        {n: proc_cpu_s(pid) for n, pid in pids.items()}))
+                cpu = {n: proc_cpu_s(pid) for n, pid in pids.items()}
+                watch.marks.append(Mark(int(progress.group(1)), log_s, cpu,
+                                        machine_busy_s()[0]))
         if not alive:
             return watch
         for proc in procs.exited():
@@ -352,14 +388,20 @@ def run_lockstep_once(domain: int, out_dir: Path, steps: int, recorder: bool,
     if variant.large_shm_profile:
         from delta_bag.fastdds import ENV_VAR, write_profile
 
+        out_dir.mkdir(parents=True, exist_ok=True)
         env[ENV_VAR] = str(write_profile(out_dir / "fastdds_profile.xml"))
     logs = out_dir / "logs"
     load_before = load_average()
     with ProcessSet(domain, logs, extra_env=env) as procs:
         if recorder:
-            procs.start("recorder", _node_argv(
-                "delta_bag.recorder_node", f"bag_path:={out_dir / 'bag'}",
-                "scenario:=scenario1", "law:=tdcfos"))
+            argv = _node_argv("delta_bag.recorder_node", f"bag_path:={out_dir / 'bag'}",
+                              "scenario:=scenario1", "law:=tdcfos")
+            if variant.recorder_script:
+                script = SCRIPTS / variant.recorder_script
+                if not script.is_file():
+                    raise BenchError(f"variant needs {script} (a source checkout)")
+                argv[1:3] = [str(script)]
+            procs.start("recorder", argv)
         procs.start("controller", _node_argv("delta_control.node", "law:=tdcfos",
                                              *variant.controller))
         procs.start("trajectory", _node_argv("delta_traj.node", "scenario:=scenario1",
@@ -396,6 +438,7 @@ def run_lockstep_once(domain: int, out_dir: Path, steps: int, recorder: bool,
         "cpu_us_per_step": cpu_us,
         "cpu_us_per_step_total": total_cpu,
         "cpu_cores_busy": total_cpu * n / 1e6 / wall,
+        "other_cores": other_cores(first, last),
         "load_average": [load_before, load_average()],
         "bag": str(out_dir / "bag") if recorder else None,
         "progress": [[m.step, m.log_s] for m in marks],
@@ -436,7 +479,8 @@ def bench_graph(args: argparse.Namespace, figures: dict[str, Any]) -> dict[str, 
                     cpu = ", ".join(f"{k} {v:.0f}" for k, v in run["cpu_us_per_step"].items())
                     print(f"graph {key:22s} run {repeat + 1}: {run['steady_rtf']:.3f} sim s/"
                           f"wall s steady ({run['start_to_done_rtf']:.3f} start to done); "
-                          f"CPU us/step {cpu}; load {run['load_average']}", flush=True)
+                          f"CPU us/step {cpu}; load {run['load_average']}, other processes "
+                          f"{run['other_cores']:.2f} cores", flush=True)
     out: dict[str, Any] = {"headless_steps_per_second": headless, "simulated_seconds": steps /
                            1000.0, "variants": {}}
     rows = []
@@ -453,6 +497,7 @@ def bench_graph(args: argparse.Namespace, figures: dict[str, Any]) -> dict[str, 
             "cpu_us_per_step_total_median": _median([r["cpu_us_per_step_total"]
                                                      for r in group]),
             "load_average": [r["load_average"] for r in group],
+            "other_cores": [r["other_cores"] for r in group],
         }
         out["variants"][key] = summary
         rows.append([key, summary["steady_rtf_median"], f"{min(rtf):.3f}-{max(rtf):.3f}",
@@ -460,12 +505,13 @@ def bench_graph(args: argparse.Namespace, figures: dict[str, Any]) -> dict[str, 
                      *(f"{cpu.get(n, math.nan):.0f}" for n in
                        ("simulator", "controller", "trajectory", "recorder")),
                      f"{summary['cpu_us_per_step_total_median']:.0f}",
-                     " / ".join(f"{r['load_average'][0]:.1f}" for r in group)])
+                     " / ".join(f"{r['load_average'][0]:.1f}" for r in group),
+                     " / ".join(f"{r['other_cores']:.2f}" for r in group)])
     print_table(f"graph (lockstep, {steps / 1000:.0f} s simulated, steady window from step "
                 f"{WARMUP_STEPS}; headless {headless:.0f} steps/s)",
                 ["variant", "sim s / wall s (median)", "range", "start to done",
                  "ratio to headless", "CPU us/step sim", "ctl", "traj", "rec", "total",
-                 "load avg at start"], rows)
+                 "load avg at start", "other processes [cores]"], rows)
     return out
 
 
@@ -604,12 +650,14 @@ def bench_realtime(args: argparse.Namespace, figures: dict[str, Any]) -> dict[st
                         "scenario:=scenario1", "law:=tdcfos"))
                 procs.start("controller", _node_argv("delta_control.node", "law:=tdcfos",
                                                      "mode:=realtime"))
-                procs.start("trajectory", _node_argv("delta_traj.node", "scenario:=scenario1"))
+                procs.start("trajectory", _node_argv("delta_traj.node", "scenario:=scenario1",
+                                                     f"lookahead:={args.realtime_lookahead}"))
                 readers = 3 + int(recorder)  # controller, trajectory, this listener, recorder
                 sim = procs.start("simulator", _node_argv(
                     "delta_sim.node", "mode:=realtime", f"steps:={steps}",
                     f"expected_subscribers:={readers}"))
                 pids = {p.name: p.pid for p in procs}
+                pids["bench listener"] = os.getpid()
                 watch = watch_simulator(procs, sim, pids, 120.0 + 3.0 * steps / 1000.0)
                 if sim.returncode != 0:
                     raise BenchError(f"simulator exited with status {sim.returncode}; log: "
@@ -634,6 +682,7 @@ def bench_realtime(args: argparse.Namespace, figures: dict[str, Any]) -> dict[st
     missed = _diag_number(last, "missed cycles")
     fig.update({
         "seconds": args.realtime_seconds, "recorder": recorder,
+        "trajectory_lookahead": args.realtime_lookahead,
         "simulator_steps_reported": sim_steps,
         "missed_cycles": missed,
         "missed_cycles_per_10000": missed / sim_steps * 1e4 if sim_steps else math.nan,
@@ -647,6 +696,7 @@ def bench_realtime(args: argparse.Namespace, figures: dict[str, Any]) -> dict[st
             "p99_worst_window": max((_diag_number(r, "latency p99 [us]")
                                      for r in ctl_reports), default=math.nan)},
         "cpu_share": cpu_share,
+        "other_cores": other_cores(first, last_mark),
         "load_average": [load_before, load_average()],
         "bag": str(out_dir / "bag") if recorder else None,
     })
@@ -661,7 +711,8 @@ def bench_realtime(args: argparse.Namespace, figures: dict[str, Any]) -> dict[st
           f"({fig['missed_cycles_per_10000']:.1f} per 10,000), watchdog trips "
           f"{fig['watchdog_trips']:.0f}, latency over 1 ms {fig['latency_over_period']}, "
           f"states without command {fig['states_without_command']}; CPU share "
-          + ", ".join(f"{n} {v:.2f}" for n, v in fig["cpu_share"].items()), flush=True)
+          + ", ".join(f"{n} {v:.2f}" for n, v in fig["cpu_share"].items())
+          + f"; other processes {fig['other_cores']:.2f} cores", flush=True)
     return fig
 
 
@@ -735,14 +786,25 @@ def bag_stamps(bag: Path) -> dict[str, np.ndarray]:
     return {t: np.array(v, dtype=np.int64) for t, v in out.items()}
 
 
-def run_recorder_once(domain: int, out_dir: Path, topics: int, seconds: float) -> dict[str, Any]:
-    """The recorder against ``topics`` JointState topics at 1 kHz; loss and CPU share."""
+def run_recorder_once(domain: int, out_dir: Path, topics: int, seconds: float,
+                      large_shm: bool = False) -> dict[str, Any]:
+    """The recorder against ``topics`` JointState topics at 1 kHz; loss and CPU share.
+
+    ``large_shm``: both processes get :mod:`delta_bag.fastdds`'s profile (16 MB shared
+    memory segment), which docs/rosbags.md found to remove loss under overload.
+    """
     from delta_common.processes import ProcessSet
 
     names = [f"/bench/topic_{i}" for i in range(topics)]
     bag = out_dir / "bag"
+    env: dict[str, str] = {}
+    if large_shm:
+        from delta_bag.fastdds import ENV_VAR, write_profile
+
+        out_dir.mkdir(parents=True, exist_ok=True)
+        env[ENV_VAR] = str(write_profile(out_dir / "fastdds_profile.xml"))
     load_before = load_average()
-    with ProcessSet(domain, out_dir / "logs") as procs:
+    with ProcessSet(domain, out_dir / "logs", extra_env=env) as procs:
         rec = procs.start("recorder", _node_argv(
             "delta_bag.recorder_node", f"bag_path:={bag}",
             # Types come from the graph (the recorder polls it): -p topic_types:=[...] is
@@ -752,6 +814,7 @@ def run_recorder_once(domain: int, out_dir: Path, topics: int, seconds: float) -
                                         PUBLISHER_CHILD, str(topics), "1000", str(seconds)])
         tail = LogTail(pub.log_path)
         cpu0 = cpu1 = pcpu0 = pcpu1 = None
+        mark0 = mark1 = None
         wall0 = wall1 = math.nan
         report: dict[str, Any] | None = None
         deadline = time.monotonic() + 90.0 + 5.0 * seconds
@@ -760,9 +823,11 @@ def run_recorder_once(domain: int, out_dir: Path, topics: int, seconds: float) -
                 if line.startswith("started"):
                     cpu0, wall0 = proc_cpu_s(rec.pid), time.monotonic()
                     pcpu0 = proc_cpu_s(pub.pid)
+                    mark0 = Mark(0, wall0, {"rec": cpu0, "pub": pcpu0}, machine_busy_s()[0])
                 elif line.startswith("{"):
                     cpu1, wall1 = proc_cpu_s(rec.pid), time.monotonic()
                     pcpu1 = proc_cpu_s(pub.pid)
+                    mark1 = Mark(0, wall1, {"rec": cpu1, "pub": pcpu1}, machine_busy_s()[0])
                     report = json.loads(line)
             if report is None:
                 if not pub.running() or not rec.running() or time.monotonic() > deadline:
@@ -780,7 +845,8 @@ def run_recorder_once(domain: int, out_dir: Path, topics: int, seconds: float) -
     lost = {t: published - int(np.unique(stamps.get(t, np.zeros(0))).size) for t in names}
     wall = wall1 - wall0
     return {
-        "topics": topics, "published_per_topic": published,
+        "topics": topics, "profile": "large_shm" if large_shm else "default",
+        "published_per_topic": published,
         "offered_msgs_per_s": topics * 1000.0,
         "achieved_msgs_per_s": topics * published / report["elapsed_s"],
         "lost": sum(lost.values()), "lost_per_topic": lost,
@@ -789,6 +855,7 @@ def run_recorder_once(domain: int, out_dir: Path, topics: int, seconds: float) -
         "publisher_cpu_share": (pcpu1 - pcpu0) / wall if None not in (pcpu0, pcpu1)
         else math.nan,
         "load_average": [load_before, load_average()],
+        "other_cores": other_cores(mark0, mark1) if mark0 and mark1 else math.nan,
     }
 
 
@@ -797,27 +864,38 @@ def bench_recorder(args: argparse.Namespace, figures: dict[str, Any]) -> dict[st
     from delta_common.processes import lease_domain_id
 
     levels: list[dict[str, Any]] = []
+    profiles = {"default": [False], "large_shm": [True], "both": [False, True]}
     with lease_domain_id(BENCH_DOMAINS) as domain:
         for topics in args.recorder_topics:
-            run = run_recorder_once(domain, Path(args.workdir) / f"recorder_{topics}",
-                                    topics, args.recorder_seconds)
-            levels.append(run)
-            print(f"recorder {topics:3d} topics: {run['achieved_msgs_per_s']:8.0f} msg/s, lost "
-                  f"{run['lost']}, recorder CPU share {run['recorder_cpu_share']:.2f}, "
-                  f"publisher {run['publisher_cpu_share']:.2f}, load {run['load_average']}",
-                  flush=True)
-    lossless = [r for r in levels if r["lost"] == 0]
-    best = max(lossless, key=lambda r: r["achieved_msgs_per_s"]) if lossless else None
+            for large_shm in profiles[args.recorder_profile]:  # interleaved
+                tag = f"{topics}_{'large_shm' if large_shm else 'default'}"
+                run = run_recorder_once(domain, Path(args.workdir) / f"recorder_{tag}",
+                                        topics, args.recorder_seconds, large_shm)
+                levels.append(run)
+                print(f"recorder {topics:3d} topics ({run['profile']:9s}): "
+                      f"{run['achieved_msgs_per_s']:8.0f} msg/s, lost {run['lost']}, recorder "
+                      f"CPU share {run['recorder_cpu_share']:.2f}, publisher "
+                      f"{run['publisher_cpu_share']:.2f}, load {run['load_average']}, other "
+                      f"processes {run['other_cores']:.2f} cores", flush=True)
     print_table(f"recorder ({args.recorder_seconds:.0f} s per level, JointState, reliable "
                 "keep-last 100)",
-                ["topics", "offered msg/s", "achieved msg/s", "lost", "recorder CPU share",
-                 "publisher CPU share", "load avg"],
-                [[r["topics"], r["offered_msgs_per_s"], r["achieved_msgs_per_s"], r["lost"],
-                  r["recorder_cpu_share"], r["publisher_cpu_share"],
-                  f"{r['load_average'][0]} -> {r['load_average'][1]}"] for r in levels])
-    return {"levels": levels,
-            "max_lossless_msgs_per_s": best["achieved_msgs_per_s"] if best else 0.0,
-            "cpu_share_at_max": best["recorder_cpu_share"] if best else math.nan}
+                ["topics", "Fast DDS profile", "offered msg/s", "achieved msg/s", "lost",
+                 "recorder CPU share", "publisher CPU share", "load avg",
+                 "other processes [cores]"],
+                [[r["topics"], r["profile"], r["offered_msgs_per_s"], r["achieved_msgs_per_s"],
+                  r["lost"], r["recorder_cpu_share"], r["publisher_cpu_share"],
+                  f"{r['load_average'][0]} -> {r['load_average'][1]}", r["other_cores"]]
+                 for r in levels])
+    out: dict[str, Any] = {"levels": levels}
+    for profile in ("default", "large_shm"):
+        lossless = [r for r in levels if r["lost"] == 0 and r["profile"] == profile]
+        if any(r["profile"] == profile for r in levels):
+            best = max(lossless, key=lambda r: r["achieved_msgs_per_s"]) if lossless else None
+            out[f"max_lossless_msgs_per_s_{profile}"] = (best["achieved_msgs_per_s"] if best
+                                                         else 0.0)
+            out[f"recorder_cpu_share_at_max_{profile}"] = (best["recorder_cpu_share"] if best
+                                                           else math.nan)
+    return out
 
 
 # -- the analysis ---------------------------------------------------------------------------
@@ -909,9 +987,14 @@ def build_parser() -> argparse.ArgumentParser:
                         help="comma-separated, of: " + ", ".join(GRAPH_VARIANTS))
     parser.add_argument("--realtime-seconds", type=float, default=60.0)
     parser.add_argument("--realtime-no-recorder", action="store_true")
+    parser.add_argument("--realtime-lookahead", type=int, default=20,
+                        help="trajectory lookahead (steps) in the realtime run: the realtime "
+                        "controller answers a state only once its reference is there")
     parser.add_argument("--recorder-topics", type=int, nargs="+", default=[4, 8, 16],
                         help="levels: topics at 1 kHz each")
     parser.add_argument("--recorder-seconds", type=float, default=10.0)
+    parser.add_argument("--recorder-profile", choices=("default", "large_shm", "both"),
+                        default="both", help="Fast DDS settings of the recorder runs")
     parser.add_argument("--analysis-seconds", type=float, default=60.0)
     parser.add_argument("--workdir", default=None,
                         help="logs and bags of the runs (default: a temporary folder)")

@@ -13,6 +13,7 @@ from delta_experiment.bench import (
     cpu_between,
     linearity,
     main,
+    other_cores,
     realtime_figures,
 )
 
@@ -75,3 +76,9 @@ def test_cpu_between_marks_a_vanished_process_as_nan() -> None:
     b = Mark(2000, 2.0, {"sim": 1.5, "ctl": None})
     got = cpu_between(a, b)
     assert got["sim"] == pytest.approx(0.5) and math.isnan(got["ctl"])
+
+
+def test_other_cores_is_machine_cpu_minus_the_benchmarked_processes() -> None:
+    a = Mark(0, 10.0, {"sim": 1.0, "ctl": 1.0}, machine_s=100.0)
+    b = Mark(0, 12.0, {"sim": 2.0, "ctl": 1.5}, machine_s=104.0)  # 4 s busy, 1.5 s ours
+    assert other_cores(a, b) == pytest.approx(1.25)
