@@ -416,11 +416,13 @@ def run_lockstep_once(domain: int, out_dir: Path, steps: int, recorder: bool,
         if sim.returncode != 0:
             raise BenchError(f"simulator exited with status {sim.returncode}; log: "
                              f"{sim.log_path}")
+        bag_counts: dict[str, int] = {}
         if recorder:
             result = procs["recorder"].stop()
             if not result.clean:
                 raise BenchError(f"recorder did not stop cleanly ({result}); log: "
                                  f"{procs['recorder'].log_path}")
+            bag_counts = recorder_counts(procs["recorder"].read_log())
     window = [m for m in marks if WARMUP_STEPS <= m.step < steps]
     if len(window) < 2:
         raise BenchError(f"lockstep run of {steps} steps too short for a steady window "
@@ -441,9 +443,31 @@ def run_lockstep_once(domain: int, out_dir: Path, steps: int, recorder: bool,
         "other_cores": other_cores(first, last),
         "load_average": [load_before, load_average()],
         "bag": str(out_dir / "bag") if recorder else None,
+        "bag_counts": bag_counts,
+        # Steps whose sample is missing from the bag, over the 1 kHz data topics (a variant
+        # must not look faster by losing data); /clock is keep-last 10 and counted apart.
+        "bag_missing": {t: max(0, steps - n) for t, n in bag_counts.items()
+                        if t not in ("/diagnostics",)} if recorder else {},
         "progress": [[m.step, m.log_s] for m in marks],
         "pids": pids,
     }
+
+
+_CLOSED = re.compile(r"closed .* messages \((?P<counts>[^)]*)\)")
+
+
+def recorder_counts(log: str) -> dict[str, int]:
+    """Messages per topic from the recorder's closing log line (empty if absent)."""
+    matches = list(_CLOSED.finditer(log))
+    if not matches:
+        return {}
+    match = matches[-1]
+    out = {}
+    for item in match["counts"].split(", "):
+        topic, _, count = item.rpartition("=")
+        if count.isdigit():
+            out[topic] = int(count)
+    return out
 
 
 def _headless_ceiling(args: argparse.Namespace, figures: dict[str, Any]) -> float:
@@ -480,7 +504,8 @@ def bench_graph(args: argparse.Namespace, figures: dict[str, Any]) -> dict[str, 
                     print(f"graph {key:22s} run {repeat + 1}: {run['steady_rtf']:.3f} sim s/"
                           f"wall s steady ({run['start_to_done_rtf']:.3f} start to done); "
                           f"CPU us/step {cpu}; load {run['load_average']}, other processes "
-                          f"{run['other_cores']:.2f} cores", flush=True)
+                          f"{run['other_cores']:.2f} cores; missing in bag "
+                          f"{run['bag_missing']}", flush=True)
     out: dict[str, Any] = {"headless_steps_per_second": headless, "simulated_seconds": steps /
                            1000.0, "variants": {}}
     rows = []
@@ -498,6 +523,10 @@ def bench_graph(args: argparse.Namespace, figures: dict[str, Any]) -> dict[str, 
                                                      for r in group]),
             "load_average": [r["load_average"] for r in group],
             "other_cores": [r["other_cores"] for r in group],
+            "bag_missing_data_max": max((sum(v for t, v in r["bag_missing"].items()
+                                             if t != "/clock") for r in group), default=0),
+            "bag_missing_clock_max": max((r["bag_missing"].get("/clock", 0) for r in group),
+                                         default=0),
         }
         out["variants"][key] = summary
         rows.append([key, summary["steady_rtf_median"], f"{min(rtf):.3f}-{max(rtf):.3f}",
@@ -506,12 +535,15 @@ def bench_graph(args: argparse.Namespace, figures: dict[str, Any]) -> dict[str, 
                        ("simulator", "controller", "trajectory", "recorder")),
                      f"{summary['cpu_us_per_step_total_median']:.0f}",
                      " / ".join(f"{r['load_average'][0]:.1f}" for r in group),
-                     " / ".join(f"{r['other_cores']:.2f}" for r in group)])
+                     " / ".join(f"{r['other_cores']:.2f}" for r in group),
+                     f"{summary['bag_missing_data_max']} / {summary['bag_missing_clock_max']}"
+                     if key.count("/no_recorder") == 0 else "-"])
     print_table(f"graph (lockstep, {steps / 1000:.0f} s simulated, steady window from step "
                 f"{WARMUP_STEPS}; headless {headless:.0f} steps/s)",
                 ["variant", "sim s / wall s (median)", "range", "start to done",
                  "ratio to headless", "CPU us/step sim", "ctl", "traj", "rec", "total",
-                 "load avg at start", "other processes [cores]"], rows)
+                 "load avg at start", "other processes [cores]",
+                 "missing in bag: data / clock (worst run)"], rows)
     return out
 
 

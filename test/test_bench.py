@@ -15,6 +15,7 @@ from delta_experiment.bench import (
     main,
     other_cores,
     realtime_figures,
+    recorder_counts,
 )
 
 
@@ -82,3 +83,11 @@ def test_other_cores_is_machine_cpu_minus_the_benchmarked_processes() -> None:
     a = Mark(0, 10.0, {"sim": 1.0, "ctl": 1.0}, machine_s=100.0)
     b = Mark(0, 12.0, {"sim": 2.0, "ctl": 1.5}, machine_s=104.0)  # 4 s busy, 1.5 s ours
     assert other_cores(a, b) == pytest.approx(1.25)
+
+
+def test_recorder_counts_from_the_closing_log_line() -> None:
+    log = ("[INFO] [1.0] [delta_recorder]: recording into /tmp/b (mcap)\n"
+           "delta_recorder: closed /tmp/b on signal 2: 7 messages (/clock=3, "
+           "/joint_states=4); largest burst taken at once: 2\n")
+    assert recorder_counts(log) == {"/clock": 3, "/joint_states": 4}
+    assert recorder_counts("no closing line") == {}
