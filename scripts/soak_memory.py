@@ -3,7 +3,9 @@
 
 Runs simulator and controller in ``mode:=realtime``, the trajectory node (scenario 1
 repeated for the whole run) and, when ``delta_bag.recorder_node`` exists, the recorder,
-each its own process in a leased ROS domain, for ``--minutes`` (default 10). Every
+each its own process in a leased ROS domain with the graph runner's Fast DDS profile
+(``delta_bag.fastdds``; ``--fastdds-defaults`` to run without), for ``--minutes``
+(default 10). Every
 ``--interval`` seconds it samples the resident memory (``VmRSS`` of /proc/<pid>/status) of
 every node process and prints a line. At the end it prints the table, the plant's state
 (faults, watchdog trips from the simulator's log) and the recorder's losses (gaps in the
@@ -96,6 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-recorder", action="store_true")
     parser.add_argument("--strict-recorder", action="store_true",
                         help="also fail if the recorder lost /joint_states samples")
+    parser.add_argument("--fastdds-defaults", action="store_true",
+                        help="run without delta_bag.fastdds's profile (the runner uses it)")
     parser.add_argument("--out", type=Path, default=None, help="folder for logs and the bag")
     args = parser.parse_args(argv)
     if args.minutes <= args.baseline or args.interval <= 0 or not 0 < args.tolerance < 1:
@@ -111,7 +115,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"soak: {args.minutes:g} min realtime graph ({', '.join(names)}), RSS every "
           f"{args.interval:g} s; logs in {out}", flush=True)
     print("   t [s]  " + "  ".join(f"{n:>10}" for n in names) + "   (RSS, MiB)", flush=True)
-    with lease_domain_id(SOAK_DOMAINS) as domain, ProcessSet(domain, out) as procs:
+    env = {}
+    if not args.fastdds_defaults:
+        from delta_bag.fastdds import ENV_VAR, write_profile
+
+        env[ENV_VAR] = str(write_profile(out / "fastdds_profile.xml"))
+    with lease_domain_id(SOAK_DOMAINS) as domain, \
+            ProcessSet(domain, out, extra_env=env) as procs:
         readers = 2
         if recorder:
             procs.start("recorder", node_argv("delta_bag.recorder_node", f"bag_path:={bag}",

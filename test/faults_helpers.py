@@ -100,6 +100,7 @@ class GraphProbe:
                                                     qos.data_qos())
         self._answer = answer
         self.answered = 0
+        self.errors: list[str] = []  # exceptions raised in the spin thread
         if answer is not None:
             self.node.create_subscription(JointState, qos.JOINT_STATES, self._on_state,
                                           qos.data_qos(1000))
@@ -119,8 +120,11 @@ class GraphProbe:
 
     def _spin(self) -> None:
         while not self._stop.is_set() and self.context.ok():
-            with contextlib.suppress(Exception):
+            try:
                 self.executor.spin_once(timeout_sec=0.05)
+            except Exception as exc:  # kept for the test to see (a bug in a callback)
+                if self.context.ok() and not self._stop.is_set():
+                    self.errors.append(f"{type(exc).__name__}: {exc}")
 
     def close(self) -> None:
         self._stop.set()

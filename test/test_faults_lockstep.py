@@ -175,6 +175,7 @@ def rogue_run(tmp_path_factory):
                 run["results"] = procs.stop_all()
         finally:
             probe.close()
+    assert not probe.errors, probe.errors
     return run
 
 
@@ -221,6 +222,7 @@ def test_rogue_traffic_changed_nothing(rogue_run) -> None:
 
 def test_dead_controller_stops_lockstep_simulator(rogue_run) -> None:
     assert rogue_run["sim_code"] == 3, rogue_run["sim_log"][-2000:]
+    print(f"simulator exited {rogue_run['sim_exit_after_s']:.2f} s after the kill")
     assert LOCKSTEP_TIMEOUT_S - 0.5 < rogue_run["sim_exit_after_s"] < LOCKSTEP_TIMEOUT_S + 20
     lines = [line for line in rogue_run["sim_log"].splitlines()
              if line.startswith("delta_simulator: ")]
@@ -284,6 +286,7 @@ def rogue_controller_run(tmp_path_factory):
                 run["sim_log"] = procs["simulator"].read_log()
         finally:
             probe.close()
+    assert not probe.errors, probe.errors
     return run
 
 

@@ -25,6 +25,7 @@ from faults_helpers import MS, GraphProbe, wait_until
 from graph_helpers import node_argv
 from sensor_msgs.msg import JointState
 
+from delta_bag.fastdds import ENV_VAR, write_profile
 from delta_common import qos
 from delta_common.config import load_robot, load_scenarios
 from delta_common.processes import ProcessSet, lease_domain_id
@@ -79,11 +80,14 @@ def realtime_run(tmp_path_factory):
               (qos.DIAGNOSTICS, DiagnosticArray))
     run: dict = {"bag": bag if HAVE_RECORDER else None}
     robot, scenarios = fault_test_configs(logs)
+    # The graph runner's Fast DDS profile (large shared-memory buffers, docs/rosbags.md):
+    # without it, a recorder starved of CPU on a loaded machine loses blocks of samples.
+    env = {ENV_VAR: str(write_profile(logs / "fastdds_profile.xml"))}
     with lease_domain_id(range(80, 100)) as domain:
         probe = GraphProbe(domain, record)
         run["probe"] = probe
         try:
-            with ProcessSet(domain, logs) as procs:
+            with ProcessSet(domain, logs, extra_env=env) as procs:
                 readers = 3  # controller, trajectory, probe
                 if HAVE_RECORDER:
                     procs.start("recorder", node_argv("delta_bag.recorder_node",
@@ -117,6 +121,7 @@ def realtime_run(tmp_path_factory):
                 run["sim_log"] = procs["simulator"].read_log()
         finally:
             probe.close()
+    assert not probe.errors, probe.errors
     return run
 
 
