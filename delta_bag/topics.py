@@ -6,14 +6,19 @@ republishes whatever a bag holds. No rclpy import here.
 
 from __future__ import annotations
 
-JOINT_STATES = "/joint_states"
-REFERENCE = "/reference"
-EFFORT_COMMAND = "/effort_command"
-CONTROLLER_STATE = "/controller/state"
-PLATFORM_POSE = "/platform_pose"
-REFERENCE_POSE = "/reference_pose"
-DIAGNOSTICS = "/diagnostics"
-CLOCK = "/clock"
+from delta_common.topic_names import (
+    CLOCK,
+    CONTROLLER_STATE,
+    DIAGNOSTICS,
+    EFFORT_COMMAND,
+    JOINT_STATES,
+    PLATFORM_POSE,
+    REFERENCE,
+    REFERENCE_POSE,
+)
+
+__all__ = ["CLOCK", "CONTROLLER_STATE", "DIAGNOSTICS", "EFFORT_COMMAND", "JOINT_STATES",
+           "PLATFORM_POSE", "REFERENCE", "REFERENCE_POSE"]
 
 JOINT_STATE_TYPE = "sensor_msgs/msg/JointState"
 TRAJECTORY_TYPE = "trajectory_msgs/msg/JointTrajectory"
@@ -23,7 +28,8 @@ DIAGNOSTIC_ARRAY_TYPE = "diagnostic_msgs/msg/DiagnosticArray"
 CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
 
 #: Topic -> message type of every topic of ARCHITECTURE.md ("Interfaces").
-#: ``/controller/state`` is a Float64MultiArray with data = s[3], n_hat[3], u[3].
+#: ``/controller/state`` is a Float64MultiArray with data = stamp_s, s[3], n_hat[3], u[3]
+#: (delta_control.node).
 GRAPH_TOPICS: dict[str, str] = {
     JOINT_STATES: JOINT_STATE_TYPE,
     REFERENCE: TRAJECTORY_TYPE,
@@ -39,7 +45,7 @@ GRAPH_TOPICS: dict[str, str] = {
 JOINT_NAMES: tuple[str, ...] = ("joint_1", "joint_2", "joint_3")
 N_JOINTS = len(JOINT_NAMES)
 
-#: Layout of ``/controller/state`` data: three blocks of N_JOINTS values.
+#: Layout of ``/controller/state`` data after its leading stamp: three blocks of N_JOINTS.
 CONTROLLER_STATE_LAYOUT: tuple[str, ...] = ("s", "n_hat", "u")
 
 #: ``custom_data`` keys the recorder writes into the bag metadata.

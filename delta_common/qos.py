@@ -24,20 +24,22 @@ from rclpy.qos import (
 )
 
 from delta_common.ros_params import ParamSpec
+from delta_common.topic_names import (  # re-exported: qos.JOINT_STATES etc.
+    CLOCK,
+    CONTROLLER_STATE,
+    DIAGNOSTICS,
+    EFFORT_COMMAND,
+    JOINT_STATES,
+    PLATFORM_POSE,
+    REFERENCE,
+    REFERENCE_POSE,
+)
 
 #: Keep last 100 (100 ms at 1 kHz): ARCHITECTURE.md's "keep last 10 (configurable)" raised so
 #: that a reader that lags by a few milliseconds (the recorder writing a chunk, a test
 #: listener) loses nothing: a reliable keep-last writer drops what its history overwrites.
 DEFAULT_DATA_DEPTH = 100
 
-JOINT_STATES = "/joint_states"
-REFERENCE = "/reference"
-EFFORT_COMMAND = "/effort_command"
-CONTROLLER_STATE = "/controller/state"
-PLATFORM_POSE = "/platform_pose"
-REFERENCE_POSE = "/reference_pose"
-DIAGNOSTICS = "/diagnostics"
-CLOCK = "/clock"
 
 #: The data topics (reliable, keep last ``depth``), as in ARCHITECTURE.md.
 DATA_TOPICS = (
