@@ -69,6 +69,7 @@ def namespaces():
             _ip("-n", ns, "link", "set", "lo", "up")
         yield {"sim": sim_ns, "ctl": ctl_ns, "sim_if": sim_if}
     finally:
+        _ip("link", "del", sim_if, check=False)  # still here only if setup failed early
         for ns in (sim_ns, ctl_ns):  # deleting a namespace deletes its end of the veth
             _ip("netns", "del", ns, check=False)
         left = [ns for ns in (sim_ns, ctl_ns) if ns in _ip("netns", "list").stdout.split()]
