@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import struct
 import sys
+import time
 from collections.abc import Callable
 
 from geometry_msgs.msg import PointStamped
@@ -41,8 +42,12 @@ from delta_traj.trajectory import JointReference, PickAndPlaceTrajectory, scenar
 
 NODE_NAME = "delta_trajectory"
 _STAMP = struct.Struct("<iI")  # header.stamp right after the 4-byte CDR encapsulation
-#: A state stamped further ahead of the next reference to publish is rejected (a plant's
-#: stamps advance one period at a time; a stall that long ends the reference stream).
+#: A state stamped further ahead of the next reference to publish than this, plus twice
+#: the wall time since the last state accepted, is rejected: plant time cannot run that far
+#: ahead (a realtime plant follows the wall clock, a lockstep one waits for the
+#: references), so it is a rogue or corrupt stamp, and following it would mean publishing
+#: every point up to it. A genuine stall of this node (states dropped from its queue)
+#: gives a jump that its own stall time covers.
 MAX_STAMP_JUMP_NS = 1_000_000_000
 
 TRAJECTORY_PARAMS = (
@@ -110,6 +115,7 @@ class TrajectoryNode:
         self.diag.set_value("duration [s]", f"{self.trajectory.duration:.4f}")
         self.origin_ns: int | None = None
         self.next_ns: int | None = None  # next reference stamp to publish
+        self.taken_wall_ns = time.monotonic_ns()  # when the last state was accepted
 
     def publish_point(self, stamp_ns: int) -> None:
         t = stamp_to_seconds(stamp_ns - self.origin_ns)
@@ -137,13 +143,15 @@ class TrajectoryNode:
             self.log.warning(f"rejected /joint_states stamp {stamp_ns} ns before the origin",
                              throttle_duration_sec=1.0)
             return
-        elif stamp_ns > self.next_ns + MAX_STAMP_JUMP_NS:
+        elif stamp_ns > self.next_ns + MAX_STAMP_JUMP_NS + \
+                2 * (time.monotonic_ns() - self.taken_wall_ns):
             # A rogue or corrupt stamp: following it would publish every point up to it.
             self.diag.count(REJECTED)
-            self.log.warning(f"rejected /joint_states stamp {stamp_ns} ns: more than "
-                             f"{MAX_STAMP_JUMP_NS / 1e9:g} s ahead of the next reference "
-                             f"({self.next_ns} ns)", throttle_duration_sec=1.0)
+            self.log.warning(f"rejected /joint_states stamp {stamp_ns} ns: too far ahead of "
+                             f"the next reference ({self.next_ns} ns)",
+                             throttle_duration_sec=1.0)
             return
+        self.taken_wall_ns = time.monotonic_ns()
         horizon = stamp_ns + self.p.lookahead * self.period_ns
         while self.next_ns <= horizon:
             self.publish_point(self.next_ns)
