@@ -131,8 +131,10 @@ def _stamp(msg) -> int:
 
 def _outage(run) -> tuple[dict, int, int, int]:
     """``(states, last_cmd, zero_from, end)``: states by stamp, the stamp of the killed
-    controller's last command, and the outage: the first run of zero-effort states after
-    it that lasts at least the dead time, ``zero_from <= stamp < end``.
+    controller's last command (as the probe saw it), and the outage: the first run of
+    zero-effort states after it that lasts at least the dead time, ``zero_from <= stamp <
+    end``. The run may have begun before that command: a command that reaches the plant
+    when it is already older than the watchdog time is never applied.
 
     The outage is found in the states, not from the restarted controller's first command:
     the probe discovers that new publisher on its own schedule and may miss its first
@@ -150,6 +152,9 @@ def _outage(run) -> tuple[dict, int, int, int]:
             zero_from = s if zero_from is None else zero_from
         elif zero_from is not None:
             if s - zero_from >= OUTAGE_MIN_NS:
+                before = [t for t in sorted(states) if t < zero_from]
+                while before and np.all(np.asarray(states[before[-1]].effort) == 0.0):
+                    zero_from = before.pop()
                 return states, last_cmd, zero_from, s
             zero_from = None  # a short watchdog trip of the live controller: not the outage
     raise AssertionError(f"no zero-torque outage of {OUTAGE_MIN_NS / 1e9} s after the last "
@@ -183,10 +188,10 @@ def test_zero_torque_within_watchdog(realtime_run) -> None:
     k = (zero_from - PERIOD_NS) // PERIOD_NS
     trips = _trips(realtime_run["sim_log"])
     assert k in trips, f"no watchdog trip logged at step {k}"
-    # The last command the simulator had (the probe may miss the last ones of a killed
-    # writer: it is a slower reader than the simulator).
+    # The last command the simulator had when it tripped (the probe may miss the last
+    # ones of a killed writer, being a slower reader; and a command that arrived later,
+    # already older than 5 ms, was never applied: the states after it carry zero torque).
     plant_last = trips[k]
-    assert plant_last >= last_cmd
     latency_ns = k * PERIOD_NS - plant_last
     print(f"watchdog: last command stamped {plant_last / 1e6:.0f} ms (probe: "
           f"{last_cmd / 1e6:.0f} ms), zero torque applied from step {k}: {latency_ns / 1e6:.1f}"
@@ -197,10 +202,10 @@ def test_zero_torque_within_watchdog(realtime_run) -> None:
 
 
 def test_trip_reported_on_diagnostics(realtime_run) -> None:
-    _, last_cmd, zero_from, end = _outage(realtime_run)
+    _, _, zero_from, end = _outage(realtime_run)
     reports = realtime_run["probe"].reports("delta_simulator")
     # Placed by plant time ('steps' = plant steps so far), not by arrival.
-    before = [r for r in reports if r.count("steps") * PERIOD_NS < last_cmd]
+    before = [r for r in reports if r.count("steps") * PERIOD_NS < zero_from - PERIOD_NS]
     during = [r for r in reports if zero_from <= r.count("steps") * PERIOD_NS < end]
     assert before and during, (len(before), len(during))
     first = during[0]  # its window holds the trip
