@@ -179,6 +179,11 @@ def _node_argv(module: str, *params: str) -> list[str]:
     return node_argv(module, *params)
 
 
+def _chrt(priority: int, argv: list[str]) -> list[str]:
+    """``argv`` under ``chrt -f priority`` (exec: same pid; threads inherit the policy)."""
+    return ["chrt", "-f", str(priority), *argv] if priority else argv
+
+
 # -- headless and controller ----------------------------------------------------------------
 def bench_headless(args: argparse.Namespace, figures: dict[str, Any]) -> dict[str, Any]:
     """Steps per second of the headless loop (PyBullet plant + law), per law."""
@@ -286,6 +291,10 @@ class GraphVariant:
     large_shm_profile: bool = False
     #: A script run instead of ``python -m delta_bag.recorder_node`` (same parameters).
     recorder_script: str | None = None
+    #: SCHED_FIFO priority of simulator, controller, trajectory (0: normal scheduling).
+    fifo_priority: int = 0
+    #: Only the recorder differs from another variant: no run without the recorder.
+    recorder_only: bool = False
 
 
 #: The repository's scripts/ folder (benchmark variants that wrap a node live there).
@@ -308,9 +317,15 @@ GRAPH_VARIANTS: dict[str, GraphVariant] = {
                              "wall time): 3 deliveries fewer per step",
                              simulator=("publish_clock:=false",), controller=(),
                              trajectory=()),
+    "lean": GraphVariant("no_clock and polling_recorder together",
+                         simulator=("publish_clock:=false",), controller=(), trajectory=(),
+                         recorder_script="bench_polling_recorder.py", recorder_only=True),
+    "fifo": GraphVariant("simulator, controller, trajectory under chrt -f 50 (SCHED_FIFO)",
+                         fifo_priority=50),
     "polling_recorder": GraphVariant("recorder polls every 10 ms instead of waking on each "
                                      "message (scripts/bench_polling_recorder.py)",
-                                     recorder_script="bench_polling_recorder.py"),
+                                     recorder_script="bench_polling_recorder.py",
+                                     recorder_only=True),
 }
 
 
@@ -402,14 +417,14 @@ def run_lockstep_once(domain: int, out_dir: Path, steps: int, recorder: bool,
                     raise BenchError(f"variant needs {script} (a source checkout)")
                 argv[1:3] = [str(script)]
             procs.start("recorder", argv)
-        procs.start("controller", _node_argv("delta_control.node", "law:=tdcfos",
-                                             *variant.controller))
-        procs.start("trajectory", _node_argv("delta_traj.node", "scenario:=scenario1",
-                                             *variant.trajectory))
-        sim = procs.start("simulator", _node_argv(
+        procs.start("controller", _chrt(variant.fifo_priority, _node_argv(
+            "delta_control.node", "law:=tdcfos", *variant.controller)))
+        procs.start("trajectory", _chrt(variant.fifo_priority, _node_argv(
+            "delta_traj.node", "scenario:=scenario1", *variant.trajectory)))
+        sim = procs.start("simulator", _chrt(variant.fifo_priority, _node_argv(
             "delta_sim.node", "mode:=lockstep", f"steps:={steps}",
             f"expected_subscribers:={3 if recorder else 2}", "lockstep_timeout:=30.0",
-            *variant.simulator))
+            *variant.simulator)))
         pids = {p.name: p.pid for p in procs}
         watch = watch_simulator(procs, sim, pids, 120.0 + 30.0 * steps / 1000.0, on_started)
         marks, started_s, done_s = watch.marks, watch.started_s, watch.done_s
@@ -496,6 +511,8 @@ def bench_graph(args: argparse.Namespace, figures: dict[str, Any]) -> dict[str, 
         for repeat in range(args.graph_repeats):
             for name in variants:
                 for recorder in (True, False):
+                    if not recorder and GRAPH_VARIANTS[name].recorder_only:
+                        continue
                     key = f"{name}{'' if recorder else '/no_recorder'}"
                     run = run_lockstep_once(domain, root / f"{name}_{recorder:d}_{repeat}",
                                             steps, recorder, GRAPH_VARIANTS[name])
@@ -554,9 +571,15 @@ class SampleListener:
 
     Stores, per stamp, the source timestamp (the writer's publish instant) and reception
     timestamp (the DDS receive thread's instant) of each sample, both CLOCK_REALTIME ns.
+
+    The reception timestamp is taken by Fast DDS's receive thread of this process. So that
+    this instrument is not the one starved on a loaded machine, its DDS threads are created
+    under SCHED_FIFO ``fifo_priority`` (threads inherit the creating thread's policy; the
+    calling thread goes back to normal scheduling right after; needs root, else normal).
+    ``state_transit_to_listener_us`` in the figures checks it: state publish -> reception.
     """
 
-    def __init__(self, domain: int) -> None:
+    def __init__(self, domain: int, fifo_priority: int = 60) -> None:
         os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
         os.environ.pop("ROS_LOCALHOST_ONLY", None)
         import rclpy
@@ -567,16 +590,27 @@ class SampleListener:
         from delta_common.spin import FastLoop
 
         self._rclpy = rclpy
-        self.context = rclpy.Context()
-        rclpy.init(args=["delta_bench"], context=self.context, domain_id=domain)
-        self.node = rclpy.create_node("delta_bench_listener", context=self.context)
-        self.loop = FastLoop(self.node, housekeeping_period_s=None)
-        self.state_sub = self.loop.create_subscription(JointState, qos.JOINT_STATES,
-                                                       qos.data_qos(1000), raw=True)
-        self.cmd_sub = self.loop.create_subscription(JointState, qos.EFFORT_COMMAND,
-                                                     qos.data_qos(1000), raw=True)
-        self.diag_sub = self.loop.create_subscription(DiagnosticArray, qos.DIAGNOSTICS,
-                                                      qos.diagnostics_qos())
+        self.fifo = False
+        if fifo_priority:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))
+                self.fifo = True
+            except (PermissionError, OSError):
+                pass
+        try:
+            self.context = rclpy.Context()
+            rclpy.init(args=["delta_bench"], context=self.context, domain_id=domain)
+            self.node = rclpy.create_node("delta_bench_listener", context=self.context)
+            self.loop = FastLoop(self.node, housekeeping_period_s=None)
+            self.state_sub = self.loop.create_subscription(JointState, qos.JOINT_STATES,
+                                                           qos.data_qos(1000), raw=True)
+            self.cmd_sub = self.loop.create_subscription(JointState, qos.EFFORT_COMMAND,
+                                                         qos.data_qos(1000), raw=True)
+            self.diag_sub = self.loop.create_subscription(DiagnosticArray, qos.DIAGNOSTICS,
+                                                          qos.diagnostics_qos())
+        finally:
+            if self.fifo:
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         self.states: list[tuple[int, int, int]] = []  # (stamp, source ns, received ns)
         self.commands: list[tuple[int, int, int]] = []
         self.diagnostics: dict[str, list[dict[str, str]]] = {}
@@ -664,41 +698,46 @@ def _diag_number(values: dict[str, str], key: str) -> float:
         return math.nan
 
 
-def bench_realtime(args: argparse.Namespace, figures: dict[str, Any]) -> dict[str, Any]:
-    """The realtime graph at 1 kHz: jitter, latency, missed cycles, watchdog trips."""
-    from delta_common.processes import ProcessSet, lease_domain_id
+#: Realtime variants: SCHED_FIFO priority of the simulator, controller and trajectory
+#: (0: normal scheduling); the recorder and this process keep normal scheduling.
+REALTIME_VARIANTS: dict[str, int] = {"plain": 0, "fifo": 50}
+
+
+def run_realtime_once(domain: int, out_dir: Path, args: argparse.Namespace,
+                      priority: int) -> dict[str, Any]:
+    """One realtime run of the graph with the listener; its figures (see the module doc)."""
+    from delta_common.processes import ProcessSet
 
     steps = round(args.realtime_seconds * 1000)
-    out_dir = Path(args.workdir) / "realtime"
     recorder = not args.realtime_no_recorder
     load_before = load_average()
-    with lease_domain_id(BENCH_DOMAINS) as domain:
-        listener = SampleListener(domain)
-        try:
-            with ProcessSet(domain, out_dir / "logs") as procs:
-                if recorder:
-                    procs.start("recorder", _node_argv(
-                        "delta_bag.recorder_node", f"bag_path:={out_dir / 'bag'}",
-                        "scenario:=scenario1", "law:=tdcfos"))
-                procs.start("controller", _node_argv("delta_control.node", "law:=tdcfos",
-                                                     "mode:=realtime"))
-                procs.start("trajectory", _node_argv("delta_traj.node", "scenario:=scenario1",
-                                                     f"lookahead:={args.realtime_lookahead}"))
-                readers = 3 + int(recorder)  # controller, trajectory, this listener, recorder
-                sim = procs.start("simulator", _node_argv(
-                    "delta_sim.node", "mode:=realtime", f"steps:={steps}",
-                    f"expected_subscribers:={readers}"))
-                pids = {p.name: p.pid for p in procs}
-                pids["bench listener"] = os.getpid()
-                watch = watch_simulator(procs, sim, pids, 120.0 + 3.0 * steps / 1000.0)
-                if sim.returncode != 0:
-                    raise BenchError(f"simulator exited with status {sim.returncode}; log: "
-                                     f"{sim.log_path}")
-                time.sleep(0.3)  # the last commands reach the listener
-                if recorder:
-                    procs["recorder"].stop()
-        finally:
-            listener.close()
+    listener = SampleListener(domain)
+    try:
+        with ProcessSet(domain, out_dir / "logs") as procs:
+            if recorder:
+                procs.start("recorder", _node_argv(
+                    "delta_bag.recorder_node", f"bag_path:={out_dir / 'bag'}",
+                    "scenario:=scenario1", "law:=tdcfos"))
+            procs.start("controller", _chrt(priority, _node_argv(
+                "delta_control.node", "law:=tdcfos", "mode:=realtime")))
+            procs.start("trajectory", _chrt(priority, _node_argv(
+                "delta_traj.node", "scenario:=scenario1",
+                f"lookahead:={args.realtime_lookahead}")))
+            readers = 3 + int(recorder)  # controller, trajectory, this listener, recorder
+            sim = procs.start("simulator", _chrt(priority, _node_argv(
+                "delta_sim.node", "mode:=realtime", f"steps:={steps}",
+                f"expected_subscribers:={readers}")))
+            pids = {p.name: p.pid for p in procs}
+            pids["bench listener"] = os.getpid()
+            watch = watch_simulator(procs, sim, pids, 120.0 + 3.0 * steps / 1000.0)
+            if sim.returncode != 0:
+                raise BenchError(f"simulator exited with status {sim.returncode}; log: "
+                                 f"{sim.log_path}")
+            time.sleep(0.3)  # the last commands reach the listener
+            if recorder:
+                procs["recorder"].stop()
+    finally:
+        listener.close()
     fig = realtime_figures(listener.states, listener.commands)
     if len(watch.marks) < 2:
         raise BenchError(f"realtime run too short (no two progress lines); log: {sim.log_path}")
@@ -712,14 +751,17 @@ def bench_realtime(args: argparse.Namespace, figures: dict[str, Any]) -> dict[st
     last = sim_reports[-1]
     sim_steps = _diag_number(last, "steps")
     missed = _diag_number(last, "missed cycles")
+    faulted = "safe state" in sim.read_log()
     fig.update({
-        "seconds": args.realtime_seconds, "recorder": recorder,
+        "seconds": args.realtime_seconds, "recorder": recorder, "fifo_priority": priority,
+        "listener_dds_threads_fifo": listener.fifo,
         "trajectory_lookahead": args.realtime_lookahead,
         "simulator_steps_reported": sim_steps,
         "missed_cycles": missed,
         "missed_cycles_per_10000": missed / sim_steps * 1e4 if sim_steps else math.nan,
         "watchdog_trips": _diag_number(last, "watchdog trips"),
         "rejected_commands": _diag_number(last, "rejected messages"),
+        "plant_fault": faulted,
         "simulator_jitter_max_us_worst_window": max(
             (_diag_number(r, "jitter max [us]") for r in sim_reports), default=math.nan),
         "controller_take_to_publish_us": {
@@ -732,20 +774,43 @@ def bench_realtime(args: argparse.Namespace, figures: dict[str, Any]) -> dict[st
         "load_average": [load_before, load_average()],
         "bag": str(out_dir / "bag") if recorder else None,
     })
-    j, lat = fig["jitter_us"], fig["latency_us"]
-    print_table(f"realtime graph, 1 kHz, {args.realtime_seconds:.0f} s "
-                f"({'with' if recorder else 'without'} the recorder; load avg "
-                f"{fig['load_average'][0]} -> {fig['load_average'][1]})",
-                ["figure", "p50", "p99", "max"],
-                [["plant period jitter [us]", j["p50"], j["p99"], j["max"]],
-                 ["state stamp -> command arrival [us]", lat["p50"], lat["p99"], lat["max"]]])
-    print(f"realtime: missed cycles {missed:.0f} of {sim_steps:.0f} "
-          f"({fig['missed_cycles_per_10000']:.1f} per 10,000), watchdog trips "
-          f"{fig['watchdog_trips']:.0f}, latency over 1 ms {fig['latency_over_period']}, "
-          f"states without command {fig['states_without_command']}; CPU share "
-          + ", ".join(f"{n} {v:.2f}" for n, v in fig["cpu_share"].items())
-          + f"; other processes {fig['other_cores']:.2f} cores", flush=True)
     return fig
+
+
+def bench_realtime(args: argparse.Namespace, figures: dict[str, Any]) -> dict[str, Any]:
+    """The realtime graph at 1 kHz per variant: jitter, latency, missed cycles, trips."""
+    from delta_common.processes import lease_domain_id
+
+    unknown = [v for v in args.realtime_variants if v not in REALTIME_VARIANTS]
+    if unknown:
+        raise BenchError(f"unknown realtime variants {unknown}; known: "
+                         f"{sorted(REALTIME_VARIANTS)}")
+    out: dict[str, Any] = {"variants": {}}
+    rows = []
+    with lease_domain_id(BENCH_DOMAINS) as domain:
+        for name in args.realtime_variants:
+            fig = run_realtime_once(domain, Path(args.workdir) / f"realtime_{name}", args,
+                                    REALTIME_VARIANTS[name])
+            out["variants"][name] = fig
+            out.setdefault("bag", fig["bag"])
+            j, lat = fig["jitter_us"], fig["latency_us"]
+            print(f"realtime {name}: missed cycles {fig['missed_cycles']:.0f} of "
+                  f"{fig['simulator_steps_reported']:.0f} ({fig['missed_cycles_per_10000']:.1f}"
+                  f" per 10,000), watchdog trips {fig['watchdog_trips']:.0f}, plant fault "
+                  f"{fig['plant_fault']}, latency over 1 ms {fig['latency_over_period']}, "
+                  f"states without command {fig['states_without_command']}; CPU share "
+                  + ", ".join(f"{n} {v:.2f}" for n, v in fig["cpu_share"].items())
+                  + f"; other processes {fig['other_cores']:.2f} cores", flush=True)
+            rows.append([name, j["p50"], j["p99"], j["max"], lat["p50"], lat["p99"],
+                         lat["max"], fig["missed_cycles_per_10000"], fig["watchdog_trips"],
+                         f"{fig['load_average'][0]} -> {fig['load_average'][1]}",
+                         fig["other_cores"]])
+    print_table(f"realtime graph, 1 kHz, {args.realtime_seconds:.0f} s per run "
+                f"({'without' if args.realtime_no_recorder else 'with'} the recorder)",
+                ["variant", "jitter p50 [us]", "p99", "max", "state -> command p50 [us]",
+                 "p99", "max", "missed per 10,000", "watchdog trips", "load avg",
+                 "other processes [cores]"], rows)
+    return out
 
 
 # -- the recorder ---------------------------------------------------------------------------
@@ -1019,6 +1084,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="comma-separated, of: " + ", ".join(GRAPH_VARIANTS))
     parser.add_argument("--realtime-seconds", type=float, default=60.0)
     parser.add_argument("--realtime-no-recorder", action="store_true")
+    parser.add_argument("--realtime-variants", type=lambda v: v.split(","),
+                        default=list(REALTIME_VARIANTS),
+                        help="comma-separated: plain, fifo (simulator, controller and "
+                        "trajectory under chrt -f 50)")
     parser.add_argument("--realtime-lookahead", type=int, default=20,
                         help="trajectory lookahead (steps) in the realtime run: the realtime "
                         "controller answers a state only once its reference is there")
