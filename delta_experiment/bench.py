@@ -801,15 +801,20 @@ def bench_realtime(args: argparse.Namespace, figures: dict[str, Any]) -> dict[st
                   f"states without command {fig['states_without_command']}; CPU share "
                   + ", ".join(f"{n} {v:.2f}" for n, v in fig["cpu_share"].items())
                   + f"; other processes {fig['other_cores']:.2f} cores", flush=True)
+            pub, transit = fig["latency_to_command_publish_us"], fig[
+                "state_transit_to_listener_us"]
             rows.append([name, j["p50"], j["p99"], j["max"], lat["p50"], lat["p99"],
-                         lat["max"], fig["missed_cycles_per_10000"], fig["watchdog_trips"],
+                         lat["max"], f"{pub['p50']:.0f} / {pub['p99']:.0f}",
+                         f"{transit['p50']:.0f} / {transit['p99']:.0f}",
+                         fig["missed_cycles_per_10000"], fig["watchdog_trips"],
                          f"{fig['load_average'][0]} -> {fig['load_average'][1]}",
                          fig["other_cores"]])
     print_table(f"realtime graph, 1 kHz, {args.realtime_seconds:.0f} s per run "
                 f"({'without' if args.realtime_no_recorder else 'with'} the recorder)",
-                ["variant", "jitter p50 [us]", "p99", "max", "state -> command p50 [us]",
-                 "p99", "max", "missed per 10,000", "watchdog trips", "load avg",
-                 "other processes [cores]"], rows)
+                ["variant", "jitter p50 [us]", "p99", "max", "state -> command arrival p50 "
+                 "[us]", "p99", "max", "state -> command publish p50 / p99 [us]",
+                 "check: state -> listener p50 / p99 [us]", "missed per 10,000",
+                 "watchdog trips", "load avg", "other processes [cores]"], rows)
     return out
 
 
