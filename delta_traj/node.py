@@ -56,7 +56,7 @@ TRAJECTORY_PARAMS = (
     ParamSpec("robot_config", "", "robot YAML (empty: config/robot.yaml)", read_only=True),
     ParamSpec("scenarios_config", "", "scenarios YAML (empty: config/scenarios.yaml)",
               read_only=True),
-    ParamSpec("lookahead", 2, "publish the point this many steps ahead of the plant",
+    ParamSpec("lookahead", 20, "publish the point this many steps ahead of the plant",
               range=(0, 100), read_only=True),
     ParamSpec("recorders", 0, "extra readers (recorders) every output topic must have before "
               "its first message", range=(0, 10), read_only=True),
