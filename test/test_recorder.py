@@ -306,16 +306,21 @@ def test_node_lockstep_sim_time_sqlite_best_effort(tmp_path, domain, dds_env):
     assert np.all(np.diff(stamps) >= 0)
 
 
+#: Issue 8 item 4 asks for at least 20 stops (SIGINT and SIGTERM alternating).
+STOPS_AT_RANDOM_MOMENTS = 20
+
+
 @pytest.mark.nodes
 def test_node_sigint_sigterm_at_random_moments_leave_gap_free_bags(tmp_path, domain, dds_env):
     rng = random.Random(5)
+    recorded = 0
     with ProcessSet(domain, tmp_path / "logs", extra_env=dds_env) as procs:
-        traffic = procs.start("traffic", traffic_argv("--duration", "30",
+        traffic = procs.start("traffic", traffic_argv("--duration", "300",
                                                       "--wait-subscribers", "30"))
-        for i in range(3):
+        for i in range(STOPS_AT_RANDOM_MOMENTS):
             bag = tmp_path / f"stop{i}"
             rec = procs.start(f"recorder{i}", recorder_argv(bag))
-            time.sleep(rng.uniform(0.0, 1.6))  # includes moments during start-up
+            time.sleep(rng.uniform(0.0, 3.0))  # includes moments during start-up
             rec.send_signal(signal.SIGINT if i % 2 else signal.SIGTERM)
             code = rec.wait(15)
             if not bag.exists():
@@ -323,10 +328,13 @@ def test_node_sigint_sigterm_at_random_moments_leave_gap_free_bags(tmp_path, dom
             assert code == 0, rec.read_log()
             assert (bag / "metadata.yaml").exists()
             counts = bag_counts(bag)
+            recorded += bool(counts.get(graph.JOINT_STATES))
             for topic in (graph.JOINT_STATES, graph.CLOCK):
                 if counts.get(topic):
                     assert_gap_free(steps_of(bag, topic))
         traffic.send_signal(signal.SIGINT)
+    # Most stops must have hit a recorder that was recording (not only start-ups).
+    assert recorded >= STOPS_AT_RANDOM_MOMENTS // 4, recorded
 
 
 @pytest.mark.nodes
