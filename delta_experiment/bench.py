@@ -125,24 +125,30 @@ def proc_cpu_s(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def machine_busy_s() -> tuple[float, float]:
-    """``(busy, steal)`` CPU seconds of the whole machine since boot, all cores
-    (``/proc/stat``: busy = user + nice + system + irq + softirq)."""
-    try:
-        fields = Path("/proc/stat").read_text().splitlines()[0].split()[1:]
-    except OSError:
-        return math.nan, math.nan
-    user, nice, system, _idle, _iowait, irq, softirq, steal = (int(f) for f in fields[:8])
-    tick = os.sysconf("SC_CLK_TCK")
-    return (user + nice + system + irq + softirq) / tick, steal / tick
+def all_process_cpu() -> dict[int, float]:
+    """CPU seconds of every live process of the machine (precise per-task times; the
+    tick-sampled totals of /proc/stat alias with a 1 kHz loop and can come out below the
+    benchmarked processes' own times)."""
+    out: dict[int, float] = {}
+    for entry in os.scandir("/proc"):
+        if entry.name.isdigit():
+            cpu = proc_cpu_s(int(entry.name))
+            if cpu is not None:
+                out[int(entry.name)] = cpu
+    return out
 
 
 def other_cores(first: Mark, last: Mark) -> float:
-    """Cores used by processes other than those of the marks between two marks: the load
-    the shared machine put on the benchmark (the load average also counts the benchmark)."""
+    """Cores used between two marks by the processes not in the marks' ``cpu_s``: the load
+    the shared machine put on the benchmark (the load average also counts the benchmark).
+    Processes started in between count from zero; processes gone by ``last`` are missed."""
     wall = last.log_s - first.log_s
-    mine = sum(v for v in cpu_between(first, last).values() if v == v)
-    return (last.machine_s - first.machine_s - mine) / wall if wall > 0 else math.nan
+    if wall <= 0 or not first.machine or not last.machine:
+        return math.nan
+    mine = set(first.pids)
+    other = sum(cpu - first.machine.get(pid, 0.0) for pid, cpu in last.machine.items()
+                if pid not in mine and pid != os.getpid())
+    return other / wall
 
 
 def pct(samples: Sequence[float] | np.ndarray) -> dict[str, float]:
@@ -293,6 +299,8 @@ class GraphVariant:
     recorder_script: str | None = None
     #: SCHED_FIFO priority of simulator, controller, trajectory (0: normal scheduling).
     fifo_priority: int = 0
+    #: SCHED_FIFO priority of the recorder (0: normal scheduling).
+    recorder_fifo_priority: int = 0
     #: Only the recorder differs from another variant: no run without the recorder.
     recorder_only: bool = False
 
@@ -322,6 +330,10 @@ GRAPH_VARIANTS: dict[str, GraphVariant] = {
                          recorder_script="bench_polling_recorder.py", recorder_only=True),
     "fifo": GraphVariant("simulator, controller, trajectory under chrt -f 50 (SCHED_FIFO)",
                          fifo_priority=50),
+    "fifo_polling": GraphVariant("fifo, plus the polling recorder under chrt -f 40 (so that "
+                                 "the loop nodes cannot starve it)", fifo_priority=50,
+                                 recorder_script="bench_polling_recorder.py",
+                                 recorder_fifo_priority=40, recorder_only=True),
     "polling_recorder": GraphVariant("recorder polls every 10 ms instead of waking on each "
                                      "message (scripts/bench_polling_recorder.py)",
                                      recorder_script="bench_polling_recorder.py",
@@ -336,7 +348,10 @@ class Mark:
     step: int
     log_s: float
     cpu_s: dict[str, float | None]
-    machine_s: float = math.nan  # busy CPU seconds of the whole machine (machine_busy_s)
+    #: CPU seconds of every process of the machine (:func:`all_process_cpu`).
+    machine: dict[int, float] = field(default_factory=dict)
+    #: The benchmarked processes' pids (excluded from :func:`other_cores`).
+    pids: tuple[int, ...] = ()
 
 
 @dataclass
@@ -371,7 +386,7 @@ def watch_simulator(procs: Any, sim: Any, pids: dict[str, int], timeout_s: float
             elif (progress := _PROGRESS.search(msg)) is not None:
                 cpu = {n: proc_cpu_s(pid) for n, pid in pids.items()}
                 watch.marks.append(Mark(int(progress.group(1)), log_s, cpu,
-                                        machine_busy_s()[0]))
+                                        all_process_cpu(), tuple(pids.values())))
         if not alive:
             return watch
         for proc in procs.exited():
@@ -416,7 +431,7 @@ def run_lockstep_once(domain: int, out_dir: Path, steps: int, recorder: bool,
                 if not script.is_file():
                     raise BenchError(f"variant needs {script} (a source checkout)")
                 argv[1:3] = [str(script)]
-            procs.start("recorder", argv)
+            procs.start("recorder", _chrt(variant.recorder_fifo_priority, argv))
         procs.start("controller", _chrt(variant.fifo_priority, _node_argv(
             "delta_control.node", "law:=tdcfos", *variant.controller)))
         procs.start("trajectory", _chrt(variant.fifo_priority, _node_argv(
@@ -462,7 +477,8 @@ def run_lockstep_once(domain: int, out_dir: Path, steps: int, recorder: bool,
         # Steps whose sample is missing from the bag, over the 1 kHz data topics (a variant
         # must not look faster by losing data); /clock is keep-last 10 and counted apart.
         "bag_missing": {t: max(0, steps - n) for t, n in bag_counts.items()
-                        if t not in ("/diagnostics",)} if recorder else {},
+                        if t != "/diagnostics" and not (t == "/clock" and not n)}
+        if recorder else {},
         "progress": [[m.step, m.log_s] for m in marks],
         "pids": pids,
     }
@@ -925,11 +941,13 @@ def run_recorder_once(domain: int, out_dir: Path, topics: int, seconds: float,
                 if line.startswith("started"):
                     cpu0, wall0 = proc_cpu_s(rec.pid), time.monotonic()
                     pcpu0 = proc_cpu_s(pub.pid)
-                    mark0 = Mark(0, wall0, {"rec": cpu0, "pub": pcpu0}, machine_busy_s()[0])
+                    mark0 = Mark(0, wall0, {"rec": cpu0, "pub": pcpu0}, all_process_cpu(),
+                                 (rec.pid, pub.pid))
                 elif line.startswith("{"):
                     cpu1, wall1 = proc_cpu_s(rec.pid), time.monotonic()
                     pcpu1 = proc_cpu_s(pub.pid)
-                    mark1 = Mark(0, wall1, {"rec": cpu1, "pub": pcpu1}, machine_busy_s()[0])
+                    mark1 = Mark(0, wall1, {"rec": cpu1, "pub": pcpu1}, all_process_cpu(),
+                                 (rec.pid, pub.pid))
                     report = json.loads(line)
             if report is None:
                 if not pub.running() or not rec.running() or time.monotonic() > deadline:

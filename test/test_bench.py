@@ -79,10 +79,11 @@ def test_cpu_between_marks_a_vanished_process_as_nan() -> None:
     assert got["sim"] == pytest.approx(0.5) and math.isnan(got["ctl"])
 
 
-def test_other_cores_is_machine_cpu_minus_the_benchmarked_processes() -> None:
-    a = Mark(0, 10.0, {"sim": 1.0, "ctl": 1.0}, machine_s=100.0)
-    b = Mark(0, 12.0, {"sim": 2.0, "ctl": 1.5}, machine_s=104.0)  # 4 s busy, 1.5 s ours
-    assert other_cores(a, b) == pytest.approx(1.25)
+def test_other_cores_counts_the_cpu_of_every_other_process() -> None:
+    # pids 1, 2 benchmarked; 3 another process (+2 s), 4 started in between (1 s so far).
+    a = Mark(0, 10.0, {"sim": 1.0, "ctl": 1.0}, {1: 1.0, 2: 1.0, 3: 5.0}, (1, 2))
+    b = Mark(0, 12.0, {"sim": 2.0, "ctl": 1.5}, {1: 2.0, 2: 1.5, 3: 7.0, 4: 1.0}, (1, 2))
+    assert other_cores(a, b) == pytest.approx(1.5)
 
 
 def test_recorder_counts_from_the_closing_log_line() -> None:
