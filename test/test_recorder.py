@@ -320,7 +320,11 @@ def test_node_sigint_sigterm_at_random_moments_leave_gap_free_bags(tmp_path, dom
         for i in range(STOPS_AT_RANDOM_MOMENTS):
             bag = tmp_path / f"stop{i}"
             rec = procs.start(f"recorder{i}", recorder_argv(bag))
-            time.sleep(rng.uniform(0.0, 3.0))  # includes moments during start-up
+            if i % 4 == 3:  # a quarter of the stops at any moment, start-up included
+                time.sleep(rng.uniform(0.0, 3.0))
+            else:  # the others at a random moment of the recording itself
+                wait_for(lambda rec=rec: "recording into" in rec.read_log(), 60)
+                time.sleep(rng.uniform(0.3, 1.5))
             rec.send_signal(signal.SIGINT if i % 2 else signal.SIGTERM)
             code = rec.wait(15)
             if not bag.exists():
@@ -333,7 +337,9 @@ def test_node_sigint_sigterm_at_random_moments_leave_gap_free_bags(tmp_path, dom
                 if counts.get(topic):
                     assert_gap_free(steps_of(bag, topic))
         traffic.send_signal(signal.SIGINT)
-    # Most stops must have hit a recorder that was recording (not only start-ups).
+    # Enough stops found a bag with messages (not only start-ups or a recorder that had not
+    # matched the traffic yet) for the gap-free checks to mean something.
+    print(f"{recorded} of {STOPS_AT_RANDOM_MOMENTS} stops hit a recording bag")
     assert recorded >= STOPS_AT_RANDOM_MOMENTS // 4, recorded
 
 
