@@ -294,7 +294,8 @@ class GraphVariant:
     simulator: tuple[str, ...] = ()
     controller: tuple[str, ...] = ("use_sim_time:=true",)
     trajectory: tuple[str, ...] = ("use_sim_time:=true",)
-    large_shm_profile: bool = False
+    #: delta_bag.fastdds's large-shared-memory profile for every node, as the runner does.
+    large_shm_profile: bool = True
     #: A script run instead of ``python -m delta_bag.recorder_node`` (same parameters).
     recorder_script: str | None = None
     #: SCHED_FIFO priority of simulator, controller, trajectory (0: normal scheduling).
@@ -307,20 +308,23 @@ class GraphVariant:
 
 #: The repository's scripts/ folder (benchmark variants that wrap a node live there).
 SCRIPTS = Path(__file__).resolve().parent.parent / "scripts"
-#: ``default`` is the graph exactly as ``delta_experiment`` starts it (delta_experiment.graph).
+#: ``default`` is the graph as ``delta_experiment`` starts it (delta_experiment.graph: the
+#: large-SHM Fast DDS profile, ``recorders:=1`` with the recorder); the transport variants
+#: use Fast DDS's builtin transports instead of the profile.
 GRAPH_VARIANTS: dict[str, GraphVariant] = {
-    "default": GraphVariant("as delta_experiment runs it (Fast DDS defaults)"),
-    "shm": GraphVariant("FASTDDS_BUILTIN_TRANSPORTS=SHM", {"FASTDDS_BUILTIN_TRANSPORTS": "SHM"}),
+    "default": GraphVariant("as delta_experiment runs it (large-SHM Fast DDS profile)"),
+    "fastdds_defaults": GraphVariant("Fast DDS defaults (no profile)", large_shm_profile=False),
+    "shm": GraphVariant("FASTDDS_BUILTIN_TRANSPORTS=SHM", {"FASTDDS_BUILTIN_TRANSPORTS": "SHM"},
+                        large_shm_profile=False),
     "udp": GraphVariant("FASTDDS_BUILTIN_TRANSPORTS=UDPv4",
-                        {"FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"}),
+                        {"FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"}, large_shm_profile=False),
     "large_data": GraphVariant("FASTDDS_BUILTIN_TRANSPORTS=LARGE_DATA",
-                               {"FASTDDS_BUILTIN_TRANSPORTS": "LARGE_DATA"}),
+                               {"FASTDDS_BUILTIN_TRANSPORTS": "LARGE_DATA"},
+                               large_shm_profile=False),
     "sync": GraphVariant("RMW_FASTRTPS_PUBLICATION_MODE=SYNCHRONOUS",
                          {"RMW_FASTRTPS_PUBLICATION_MODE": "SYNCHRONOUS"}),
     "async": GraphVariant("RMW_FASTRTPS_PUBLICATION_MODE=ASYNCHRONOUS",
                           {"RMW_FASTRTPS_PUBLICATION_MODE": "ASYNCHRONOUS"}),
-    "large_shm": GraphVariant("delta_bag.fastdds profile (16 MB SHM segment)",
-                              large_shm_profile=True),
     "no_clock": GraphVariant("no /clock (publish_clock:=false, controller and trajectory on "
                              "wall time): 3 deliveries fewer per step",
                              simulator=("publish_clock:=false",), controller=(),
@@ -432,14 +436,15 @@ def run_lockstep_once(domain: int, out_dir: Path, steps: int, recorder: bool,
                     raise BenchError(f"variant needs {script} (a source checkout)")
                 argv[1:3] = [str(script)]
             procs.start("recorder", _chrt(variant.recorder_fifo_priority, argv))
+        recorders = (f"recorders:={int(recorder)}",)  # outputs wait for the recorder's readers
         procs.start("controller", _chrt(variant.fifo_priority, _node_argv(
-            "delta_control.node", "law:=tdcfos", *variant.controller)))
+            "delta_control.node", "law:=tdcfos", *recorders, *variant.controller)))
         procs.start("trajectory", _chrt(variant.fifo_priority, _node_argv(
-            "delta_traj.node", "scenario:=scenario1", *variant.trajectory)))
+            "delta_traj.node", "scenario:=scenario1", *recorders, *variant.trajectory)))
         sim = procs.start("simulator", _chrt(variant.fifo_priority, _node_argv(
             "delta_sim.node", "mode:=lockstep", f"steps:={steps}",
             f"expected_subscribers:={3 if recorder else 2}", "lockstep_timeout:=30.0",
-            *variant.simulator)))
+            *recorders, *variant.simulator)))
         pids = {p.name: p.pid for p in procs}
         watch = watch_simulator(procs, sim, pids, 120.0 + 30.0 * steps / 1000.0, on_started)
         marks, started_s, done_s = watch.marks, watch.started_s, watch.done_s
@@ -448,6 +453,9 @@ def run_lockstep_once(domain: int, out_dir: Path, steps: int, recorder: bool,
                              f"{sim.log_path}")
         bag_counts: dict[str, int] = {}
         if recorder:
+            from delta_experiment.graph import RECORDER_CATCH_UP_S
+
+            time.sleep(RECORDER_CATCH_UP_S)  # as the runner: the recorder takes what is left
             result = procs["recorder"].stop()
             if not result.clean:
                 raise BenchError(f"recorder did not stop cleanly ({result}); log: "
@@ -595,9 +603,12 @@ class SampleListener:
     ``state_transit_to_listener_us`` in the figures checks it: state publish -> reception.
     """
 
-    def __init__(self, domain: int, fifo_priority: int = 60) -> None:
+    def __init__(self, domain: int, fifo_priority: int = 60,
+                 env: dict[str, str] | None = None) -> None:
         os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
         os.environ.pop("ROS_LOCALHOST_ONLY", None)
+        saved = {k: os.environ.get(k) for k in (env or {})}
+        os.environ.update(env or {})  # read by Fast DDS when the participant is created
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from sensor_msgs.msg import JointState
@@ -627,6 +638,11 @@ class SampleListener:
         finally:
             if self.fifo:
                 os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            for key, value in saved.items():  # later sections' processes: not inherited
+                if value is None:
+                    os.environ.pop(key, None)
+                else:
+                    os.environ[key] = value
         self.states: list[tuple[int, int, int]] = []  # (stamp, source ns, received ns)
         self.commands: list[tuple[int, int, int]] = []
         self.diagnostics: dict[str, list[dict[str, str]]] = {}
@@ -726,10 +742,16 @@ def run_realtime_once(domain: int, out_dir: Path, args: argparse.Namespace,
 
     steps = round(args.realtime_seconds * 1000)
     recorder = not args.realtime_no_recorder
+    env: dict[str, str] = {}
+    if not args.realtime_fastdds_defaults:
+        from delta_bag.fastdds import ENV_VAR, write_profile
+
+        out_dir.mkdir(parents=True, exist_ok=True)
+        env[ENV_VAR] = str(write_profile(out_dir / "fastdds_profile.xml"))
     load_before = load_average()
-    listener = SampleListener(domain)
+    listener = SampleListener(domain, env=env)
     try:
-        with ProcessSet(domain, out_dir / "logs") as procs:
+        with ProcessSet(domain, out_dir / "logs", extra_env=env) as procs:
             if recorder:
                 procs.start("recorder", _node_argv(
                     "delta_bag.recorder_node", f"bag_path:={out_dir / 'bag'}",
@@ -770,6 +792,7 @@ def run_realtime_once(domain: int, out_dir: Path, args: argparse.Namespace,
     faulted = "safe state" in sim.read_log()
     fig.update({
         "seconds": args.realtime_seconds, "recorder": recorder, "fifo_priority": priority,
+        "large_shm_profile": bool(env),
         "listener_dds_threads_fifo": listener.fifo,
         "trajectory_lookahead": args.realtime_lookahead,
         "simulator_steps_reported": sim_steps,
@@ -1111,10 +1134,12 @@ def build_parser() -> argparse.ArgumentParser:
                         default=list(REALTIME_VARIANTS),
                         help="comma-separated: plain, fifo (simulator, controller and "
                         "trajectory under chrt -f 50)")
+    parser.add_argument("--realtime-fastdds-defaults", action="store_true",
+                        help="realtime nodes without the runner's large-SHM profile")
     parser.add_argument("--realtime-lookahead", type=int, default=20,
                         help="trajectory lookahead (steps) in the realtime run: the realtime "
                         "controller answers a state only once its reference is there")
-    parser.add_argument("--recorder-topics", type=int, nargs="+", default=[4, 8, 16],
+    parser.add_argument("--recorder-topics", type=int, nargs="+", default=[8, 16, 32],
                         help="levels: topics at 1 kHz each")
     parser.add_argument("--recorder-seconds", type=float, default=10.0)
     parser.add_argument("--recorder-profile", choices=("default", "large_shm", "both"),
