@@ -16,18 +16,11 @@ from sensor_msgs.msg import JointState
 
 from delta_common import qos
 from delta_common.messages import header_stamp_ns
+from delta_experiment.graph import node_argv
+
+__all__ = ["PY", "STATE_TOPICS", "TopicListener", "node_argv"]
 
 PY = sys.executable
-
-
-def node_argv(module: str, *params: str) -> list[str]:
-    """``python -m module --ros-args -p a:=b ...``."""
-    argv = [PY, "-m", module]
-    if params:
-        argv.append("--ros-args")
-        for p in params:
-            argv += ["-p", p]
-    return argv
 
 
 class TopicListener:
