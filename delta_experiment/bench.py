@@ -185,6 +185,15 @@ def _node_argv(module: str, *params: str) -> list[str]:
     return node_argv(module, *params)
 
 
+def fifo_available() -> bool:
+    """Whether this user may start processes under SCHED_FIFO (root or CAP_SYS_NICE)."""
+    try:
+        return subprocess.run(["chrt", "-f", "1", "true"], capture_output=True,
+                              timeout=10).returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+
+
 def _chrt(priority: int, argv: list[str]) -> list[str]:
     """``argv`` under ``chrt -f priority`` (exec: same pid; threads inherit the policy)."""
     return ["chrt", "-f", str(priority), *argv] if priority else argv
@@ -527,6 +536,12 @@ def bench_graph(args: argparse.Namespace, figures: dict[str, Any]) -> dict[str, 
     unknown = [v for v in variants if v not in GRAPH_VARIANTS]
     if unknown:
         raise BenchError(f"unknown graph variants {unknown}; known: {sorted(GRAPH_VARIANTS)}")
+    if not fifo_available():
+        skipped = [v for v in variants if GRAPH_VARIANTS[v].fifo_priority
+                   or GRAPH_VARIANTS[v].recorder_fifo_priority]
+        if skipped:
+            print(f"graph: skipping {skipped}: SCHED_FIFO not permitted (chrt -f)", flush=True)
+        variants = [v for v in variants if v not in skipped]
     steps = round(args.graph_seconds * 1000)
     headless = _headless_ceiling(args, figures)
     root = Path(args.workdir) / "graph"
@@ -826,8 +841,12 @@ def bench_realtime(args: argparse.Namespace, figures: dict[str, Any]) -> dict[st
                          f"{sorted(REALTIME_VARIANTS)}")
     out: dict[str, Any] = {"variants": {}}
     rows = []
+    names = list(args.realtime_variants)
+    if not fifo_available() and any(REALTIME_VARIANTS[n] for n in names):
+        print("realtime: skipping the SCHED_FIFO variants: not permitted (chrt -f)", flush=True)
+        names = [n for n in names if not REALTIME_VARIANTS[n]]
     with lease_domain_id(BENCH_DOMAINS) as domain:
-        for name in args.realtime_variants:
+        for name in names:
             fig = run_realtime_once(domain, Path(args.workdir) / f"realtime_{name}", args,
                                     REALTIME_VARIANTS[name])
             out["variants"][name] = fig
