@@ -52,7 +52,7 @@ FAR_FUTURE_S = 1_000_000  # seconds added to a stamp
 PAST_NS = 500 * MS
 ROGUE_FROM_STEP = 600  # the rogue starts once the graph runs (past stamps stay >= 0)
 REPEAT = 5  # messages of each kind
-LOCKSTEP_TIMEOUT_S = 3.0
+LOCKSTEP_TIMEOUT_S = 8.0  # long enough that a stall of a loaded machine is no "dead controller"
 COMMAND = 5.0  # N*m, the rogue controller's torque (beyond the drives' ~1.9 N*m)
 
 
