@@ -19,6 +19,12 @@ Parameters (read-only; ``--ros-args -p name:=value``):
     Seconds between two flushes; bounds what a SIGKILL can lose (docs/rosbags.md).
 ``queue_depth``
     History depth of each subscription (keep last): how far the loop may fall behind.
+``poll_period``
+    Seconds between two takes (default 0.01): the loop sleeps, then takes every waiting
+    message at once; 0 wakes it for each message (2-3x the CPU, docs/benchmarks.md).
+``realtime_priority``
+    SCHED_FIFO priority of the process (0, the default: normal scheduling); see
+    docs/executor.md.
 ``graph_poll_period``
     Seconds between two looks at the graph (types of topics not known yet; best-effort
     publishers, which need a best-effort subscription).

@@ -3,16 +3,25 @@
 A thin rclpy shell around :class:`delta_bag.recorder.BagRecorder`. One raw subscription
 per topic (the loop takes the serialized CDR bytes, which go to the bag untouched), taken
 by a :class:`delta_common.spin.FastLoop` (one wait set, no executor: the cheapest way to
-take ~7000 messages/s in Python). Bag timestamp = receive time: the system clock, or with
-``use_sim_time:=true`` the latest ``/clock`` time taken (``/clock`` is taken first at
-every wake-up, so a step's messages carry that step's time). The offered QoS of each
-topic's publishers goes into the bag metadata.
+take ~7000 messages/s in Python). The loop does not wake for each message: it sleeps
+``poll_period`` (10 ms) and then takes everything DDS holds, in batches of ~10 messages per
+topic at 1 kHz. Waking per message cost the recorder 430-480 µs of CPU per lockstep step,
+polling 100-200 µs, with the same bag (docs/benchmarks.md); ``poll_period:=0`` restores
+waking per message. The subscriptions' history (``queue_depth``, 10 s at 1 kHz) holds far
+more than one poll period.
+
+Bag timestamp = receive time: the DDS reception timestamp of each sample (system clock),
+or with ``use_sim_time:=true`` the ``/clock`` time that was current when the sample
+arrived (the latest ``/clock`` sample received before it, by reception timestamps; so the
+batching does not blur a step's messages into one time). The offered QoS of each topic's
+publishers goes into the bag metadata.
 
 Parameters and exit statuses: see :mod:`delta_bag.recorder_node`.
 """
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import struct
 import sys
@@ -44,9 +53,11 @@ from delta_common.ros_params import (
     declare_parameters,
 )
 from delta_common.spin import (
+    REALTIME_PRIORITY_PARAM,
     FastLoop,
     RosSession,
     StopRequested,
+    apply_realtime_priority,
     install_stop_signals,
     request_stop,
     stop_requested,
@@ -58,6 +69,8 @@ NODE_NAME = "delta_recorder"
 DIAGNOSTICS_PERIOD_S = 1.0
 #: Longest wait of the loop, seconds (graph polls and diagnostics are served between).
 LOOP_WAIT_S = 0.05
+#: Default seconds between two takes (docs/benchmarks.md, "polling_recorder").
+DEFAULT_POLL_PERIOD_S = 0.01
 _CLOCK_FIELDS = struct.Struct("<iI")  # builtin_interfaces/Time after the 4-byte CDR header
 
 
@@ -81,6 +94,7 @@ def _check_topic_types(entries: list[str]) -> str | None:
 
 
 RECORDER_PARAMS = (
+    REALTIME_PRIORITY_PARAM,
     ParamSpec("bag_path", "", "bag folder to create (never overwritten); '' = "
               "delta_bag_<UTC date-time>", read_only=True),
     ParamSpec("storage", "mcap", "rosbag2 storage plugin", choices=tuple(STORAGE_PLUGINS),
@@ -94,6 +108,9 @@ RECORDER_PARAMS = (
     ParamSpec("queue_depth", 10000, "history depth of each subscription (10 s at 1 kHz)",
               range=(1, 100_000),
               read_only=True),
+    ParamSpec("poll_period", DEFAULT_POLL_PERIOD_S, "seconds between two takes of every "
+              "waiting message (0: wake for each message; more CPU)", range=(0.0, 0.5),
+              unit="s", read_only=True),
     ParamSpec("graph_poll_period", 0.5, "seconds between two graph polls",
               range=(0.05, 60.0), unit="s", read_only=True),
     ParamSpec("scenario", "", "scenario name written into the bag metadata", read_only=True),
@@ -124,6 +141,7 @@ class Recorder:
     def __init__(self, session: RosSession) -> None:
         self.node = session.create_node(NODE_NAME)
         params = declare_parameters(self.node, RECORDER_PARAMS)
+        apply_realtime_priority(self.node, params.realtime_priority)
         overrides = parse_topic_types(params.topic_types)
         wanted = [self.node.resolve_topic_name(t) for t in params.topics]
         if not wanted:
@@ -137,6 +155,11 @@ class Recorder:
             clock_tap.record = False
             self.taps[graph.CLOCK] = clock_tap
         self.sim_time_ns = 0
+        #: This batch's /clock samples: reception timestamps and their sim times (ns).
+        self._clock_received: list[int] = []
+        self._clock_sim: list[int] = []
+        self._batch_start_sim_ns = 0
+        self.take_period_s = float(params.poll_period)
         self.queue_depth = int(params.queue_depth)
         self.poll_period_s = float(params.graph_poll_period)
         custom = {graph.META_ROBOT: graph.ROBOT_ID}
@@ -202,25 +225,44 @@ class Recorder:
         self.recorder.add_topic(tap.name, tap.msgtype, offered)
         tap.added = True
 
+    def _sim_time_at(self, received_ns: int) -> int:
+        """The ``/clock`` time current at ``received_ns``: that of the latest ``/clock``
+        sample of this batch received no later, else the last one of earlier batches."""
+        i = bisect.bisect_right(self._clock_received, received_ns)
+        return self._clock_sim[i - 1] if i else self._batch_start_sim_ns
+
     def take_all(self, order: list[tuple[TopicTap, Any]]) -> int:
         """Take every waiting message of every subscription; ``/clock`` comes first."""
         taken = 0
-        take = self.loop.take
+        take = self.loop.take_with_info
         write = self.recorder.write
+        sim = self.use_sim_time
+        self._batch_start_sim_ns = self.sim_time_ns
+        clock_received, clock_sim = self._clock_received, self._clock_sim
+        clock_received.clear()
+        clock_sim.clear()
         for tap, sub in order:
+            is_clock = tap.name == graph.CLOCK
             while True:
-                data = take(sub)
-                if data is None:
+                got = take(sub)
+                if got is None:
                     break
+                data, info = got
                 taken += 1
-                if tap.name == graph.CLOCK and self.use_sim_time and len(data) >= 12:
+                received = info["received_timestamp"] or time.time_ns()
+                if is_clock and sim and len(data) >= 12:
                     sec, nanosec = _CLOCK_FIELDS.unpack_from(data, 4)
                     self.sim_time_ns = join_stamp(sec, nanosec)
+                    if clock_received and received < clock_received[-1]:
+                        received = clock_received[-1]  # keep the list sorted
+                    clock_received.append(received)
+                    clock_sim.append(self.sim_time_ns)
                 if not tap.record:
                     continue
                 if not tap.added:
                     self._add(tap)
-                stamp = self.sim_time_ns if self.use_sim_time else time.time_ns()
+                stamp = (self.sim_time_ns if is_clock else self._sim_time_at(received)) \
+                    if sim else received
                 write(tap.name, stamp, data)
         return taken
 
@@ -240,7 +282,11 @@ class Recorder:
                         key=lambda pair: pair[0].name != graph.CLOCK,
                     )
                     subs_seen = len(subs)
-                self.loop.wait(LOOP_WAIT_S)
+                if self.take_period_s > 0.0:
+                    time.sleep(self.take_period_s)  # a stop signal ends the loop after it
+                    self.loop.wait(0.0)  # raises StopRequested after a stop signal
+                else:
+                    self.loop.wait(LOOP_WAIT_S)
                 taken = self.take_all(self.order)
                 if taken > self.max_burst:
                     self.max_burst = taken

@@ -45,6 +45,7 @@ A node's console script::
 from __future__ import annotations
 
 import contextlib
+import gc
 import os
 import re
 import signal
@@ -63,7 +64,8 @@ from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.signals import SignalHandlerGuardCondition, SignalHandlerOptions
 
 from delta_common.messages import header_stamp_ns
-from delta_common.ros_params import ParameterValidationError, check_params_files
+from delta_common.realtime import MAX_PRIORITY, RealtimeError, current_policy, set_fifo_priority
+from delta_common.ros_params import ParameterValidationError, ParamSpec, check_params_files
 
 #: Exit codes of :func:`run_node`.
 EXIT_OK = 0
@@ -533,6 +535,40 @@ def wait_for_subscribers(required: Sequence[tuple[Any, int]], *, timeout_s: floa
             raise DiscoveryTimeoutError(
                 f"too few readers within {timeout_s:.1f} s on: {', '.join(short)}")
         time.sleep(poll_s)
+
+
+def freeze_heap() -> None:
+    """Before a hot loop: collect, then move every object alive to the garbage collector's
+    permanent generation (``gc.freeze``). The loop allocates little, but a full collection
+    would otherwise walk every module, message type and PyBullet object of the process
+    (milliseconds, in the middle of a 1 ms cycle); frozen objects are never scanned."""
+    gc.collect()
+    gc.freeze()
+
+
+#: The ``realtime_priority`` parameter of every node with a 1 kHz loop (docs/executor.md).
+REALTIME_PRIORITY_PARAM = ParamSpec(
+    "realtime_priority", 0, "SCHED_FIFO priority of every thread of the node's process "
+    "(0 = normal scheduling); needs root, CAP_SYS_NICE or 'ulimit -r', else a warning and "
+    "normal scheduling", range=(0, MAX_PRIORITY), read_only=True)
+
+
+def apply_realtime_priority(node: Any, priority: int) -> bool:
+    """Move the node's process to SCHED_FIFO ``priority`` (0: leave it); True if it is.
+
+    Refused by the kernel: a warning, and the node goes on under normal scheduling (as
+    ``ros2_control``'s ``controller_manager`` does with its ``thread_priority``).
+    """
+    if priority <= 0:
+        return False
+    log = node.get_logger()
+    try:
+        result = set_fifo_priority(int(priority))
+    except RealtimeError as exc:
+        log.warning(f"{exc.strerror or exc}; running with normal scheduling")
+        return False
+    log.info(f"real-time scheduling: {current_policy()} on {result.threads} threads")
+    return True
 
 
 def spin_callbacks(node: Any, *, period_s: float = 0.5) -> None:

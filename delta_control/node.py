@@ -43,9 +43,12 @@ from delta_common.messages import (
 )
 from delta_common.ros_params import ParameterValidationError, ParamSpec, declare_parameters
 from delta_common.spin import (
+    REALTIME_PRIORITY_PARAM,
     FastLoop,
     RosSession,
     StopRequested,
+    apply_realtime_priority,
+    freeze_heap,
     run_node,
     wait_for_matched,
     wait_for_subscribers,
@@ -123,6 +126,7 @@ def controller_param_specs(defaults: ControllerParams | None = None) -> tuple[Pa
     d = (defaults or ControllerParams()).to_ros_parameters()
     positive = (1e-12, 1e9)
     return (
+        REALTIME_PRIORITY_PARAM,
         ParamSpec("law", d["law"], "control law", choices=tuple(LAW_NAMES), read_only=True),
         ParamSpec("k_d", d["k_d"], "surface gain k_d per joint [paper Table 2]", length=3,
                   range=positive, unit="1/s", read_only=True),
@@ -158,6 +162,7 @@ class ControllerNode:
         self.node = node
         self.log = node.get_logger()
         self.p = declare_parameters(node, controller_param_specs())
+        apply_realtime_priority(node, self.p.realtime_priority)
         try:
             params = ControllerParams(**{k: self.p[k] for k in ControllerParams.FIELD_NAMES})
             self.law = make_law(self.p.law, params)
@@ -276,6 +281,7 @@ class ControllerNode:
     def run(self) -> int:
         try:
             self.open_outputs()
+            freeze_heap()
             while True:
                 if not self.loop.wait(1.0):
                     continue

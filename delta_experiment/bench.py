@@ -187,16 +187,16 @@ def _node_argv(module: str, *params: str) -> list[str]:
 
 def fifo_available() -> bool:
     """Whether this user may start processes under SCHED_FIFO (root or CAP_SYS_NICE)."""
-    try:
-        return subprocess.run(["chrt", "-f", "1", "true"], capture_output=True,
-                              timeout=10).returncode == 0
-    except (OSError, subprocess.TimeoutExpired):
-        return False
+    from delta_common.realtime import fifo_permitted
+
+    return fifo_permitted()
 
 
-def _chrt(priority: int, argv: list[str]) -> list[str]:
-    """``argv`` under ``chrt -f priority`` (exec: same pid; threads inherit the policy)."""
-    return ["chrt", "-f", str(priority), *argv] if priority else argv
+def _priorities(setting: str, mode: str) -> dict[str, str]:
+    """``realtime_priority:=N`` per node, as the runner sets them for ``setting``."""
+    from delta_experiment.graph import node_priorities
+
+    return {n: f"realtime_priority:={p}" for n, p in node_priorities(setting, mode).items()}
 
 
 # -- headless and controller ----------------------------------------------------------------
@@ -301,22 +301,20 @@ class GraphVariant:
     description: str
     env: dict[str, str] = field(default_factory=dict)
     simulator: tuple[str, ...] = ()
-    controller: tuple[str, ...] = ("use_sim_time:=true",)
-    trajectory: tuple[str, ...] = ("use_sim_time:=true",)
+    controller: tuple[str, ...] = ()
+    trajectory: tuple[str, ...] = ()
     #: delta_bag.fastdds's large-shared-memory profile for every node, as the runner does.
     large_shm_profile: bool = True
-    #: A script run instead of ``python -m delta_bag.recorder_node`` (same parameters).
-    recorder_script: str | None = None
-    #: SCHED_FIFO priority of simulator, controller, trajectory (0: normal scheduling).
-    fifo_priority: int = 0
-    #: SCHED_FIFO priority of the recorder (0: normal scheduling).
-    recorder_fifo_priority: int = 0
+    #: ``--realtime-priority`` of the runner: ``auto`` (as delta_experiment), ``off``, N.
+    priorities: str = "auto"
+    #: Extra recorder parameters.
+    recorder: tuple[str, ...] = ()
     #: Only the recorder differs from another variant: no run without the recorder.
     recorder_only: bool = False
+    #: Node start order (None: the runner's, delta_experiment.graph.START_ORDER).
+    start_order: tuple[str, ...] | None = None
 
 
-#: The repository's scripts/ folder (benchmark variants that wrap a node live there).
-SCRIPTS = Path(__file__).resolve().parent.parent / "scripts"
 #: ``default`` is the graph as ``delta_experiment`` starts it (delta_experiment.graph: the
 #: large-SHM Fast DDS profile, ``recorders:=1`` with the recorder); the transport variants
 #: use Fast DDS's builtin transports instead of the profile.
@@ -334,23 +332,23 @@ GRAPH_VARIANTS: dict[str, GraphVariant] = {
                          {"RMW_FASTRTPS_PUBLICATION_MODE": "SYNCHRONOUS"}),
     "async": GraphVariant("RMW_FASTRTPS_PUBLICATION_MODE=ASYNCHRONOUS",
                           {"RMW_FASTRTPS_PUBLICATION_MODE": "ASYNCHRONOUS"}),
-    "no_clock": GraphVariant("no /clock (publish_clock:=false, controller and trajectory on "
-                             "wall time): 3 deliveries fewer per step",
-                             simulator=("publish_clock:=false",), controller=(),
-                             trajectory=()),
-    "lean": GraphVariant("no_clock and polling_recorder together",
-                         simulator=("publish_clock:=false",), controller=(), trajectory=(),
-                         recorder_script="bench_polling_recorder.py", recorder_only=True),
-    "fifo": GraphVariant("simulator, controller, trajectory under chrt -f 50 (SCHED_FIFO)",
-                         fifo_priority=50),
-    "fifo_polling": GraphVariant("fifo, plus the polling recorder under chrt -f 40 (so that "
-                                 "the loop nodes cannot starve it)", fifo_priority=50,
-                                 recorder_script="bench_polling_recorder.py",
-                                 recorder_fifo_priority=40, recorder_only=True),
-    "polling_recorder": GraphVariant("recorder polls every 10 ms instead of waking on each "
-                                     "message (scripts/bench_polling_recorder.py)",
-                                     recorder_script="bench_polling_recorder.py",
-                                     recorder_only=True),
+    "no_clock": GraphVariant("no /clock (publish_clock:=false): 1 delivery fewer per step",
+                             simulator=("publish_clock:=false",)),
+    "recorder_first": GraphVariant("nodes started recorder, controller, trajectory, "
+                                   "simulator (the runner's order before issue 7)",
+                                   start_order=("recorder", "controller", "trajectory",
+                                                "simulator")),
+    "sim_time": GraphVariant("controller and trajectory with use_sim_time:=true (rclpy's "
+                             "/clock reader in each): 2 deliveries more per step",
+                             controller=("use_sim_time:=true",),
+                             trajectory=("use_sim_time:=true",)),
+    "normal_scheduling": GraphVariant("no SCHED_FIFO (--realtime-priority off)",
+                                      priorities="off"),
+    "wake_recorder": GraphVariant("recorder wakes for each message (poll_period:=0)",
+                                  recorder=("poll_period:=0.0",), recorder_only=True),
+    "wake_recorder_normal": GraphVariant("wake_recorder under normal scheduling (the runner "
+                                         "before SCHED_FIFO and polling)", priorities="off",
+                                         recorder=("poll_period:=0.0",), recorder_only=True),
 }
 
 
@@ -435,25 +433,26 @@ def run_lockstep_once(domain: int, out_dir: Path, steps: int, recorder: bool,
         env[ENV_VAR] = str(write_profile(out_dir / "fastdds_profile.xml"))
     logs = out_dir / "logs"
     load_before = load_average()
+    prio = _priorities(variant.priorities, "lockstep")
+    from delta_experiment.graph import START_ORDER, start_in_order
+
     with ProcessSet(domain, logs, extra_env=env) as procs:
-        if recorder:
-            argv = _node_argv("delta_bag.recorder_node", f"bag_path:={out_dir / 'bag'}",
-                              "scenario:=scenario1", "law:=tdcfos")
-            if variant.recorder_script:
-                script = SCRIPTS / variant.recorder_script
-                if not script.is_file():
-                    raise BenchError(f"variant needs {script} (a source checkout)")
-                argv[1:3] = [str(script)]
-            procs.start("recorder", _chrt(variant.recorder_fifo_priority, argv))
         recorders = (f"recorders:={int(recorder)}",)  # outputs wait for the recorder's readers
-        procs.start("controller", _chrt(variant.fifo_priority, _node_argv(
-            "delta_control.node", "law:=tdcfos", *recorders, *variant.controller)))
-        procs.start("trajectory", _chrt(variant.fifo_priority, _node_argv(
-            "delta_traj.node", "scenario:=scenario1", *recorders, *variant.trajectory)))
-        sim = procs.start("simulator", _chrt(variant.fifo_priority, _node_argv(
-            "delta_sim.node", "mode:=lockstep", f"steps:={steps}",
-            f"expected_subscribers:={3 if recorder else 2}", "lockstep_timeout:=30.0",
-            *recorders, *variant.simulator)))
+        argvs = {
+            "controller": _node_argv("delta_control.node", "law:=tdcfos", *recorders,
+                                     prio["controller"], *variant.controller),
+            "trajectory": _node_argv("delta_traj.node", "scenario:=scenario1", *recorders,
+                                     prio["trajectory"], *variant.trajectory),
+            "simulator": _node_argv(
+                "delta_sim.node", "mode:=lockstep", f"steps:={steps}",
+                f"expected_subscribers:={3 if recorder else 2}", "lockstep_timeout:=30.0",
+                *recorders, prio["simulator"], *variant.simulator),
+        }
+        if recorder:
+            argvs["recorder"] = _node_argv(
+                "delta_bag.recorder_node", f"bag_path:={out_dir / 'bag'}",
+                "scenario:=scenario1", "law:=tdcfos", prio["recorder"], *variant.recorder)
+        sim = start_in_order(procs, argvs, variant.start_order or START_ORDER)["simulator"]
         pids = {p.name: p.pid for p in procs}
         watch = watch_simulator(procs, sim, pids, 120.0 + 30.0 * steps / 1000.0, on_started)
         marks, started_s, done_s = watch.marks, watch.started_s, watch.done_s
@@ -537,11 +536,8 @@ def bench_graph(args: argparse.Namespace, figures: dict[str, Any]) -> dict[str, 
     if unknown:
         raise BenchError(f"unknown graph variants {unknown}; known: {sorted(GRAPH_VARIANTS)}")
     if not fifo_available():
-        skipped = [v for v in variants if GRAPH_VARIANTS[v].fifo_priority
-                   or GRAPH_VARIANTS[v].recorder_fifo_priority]
-        if skipped:
-            print(f"graph: skipping {skipped}: SCHED_FIFO not permitted (chrt -f)", flush=True)
-        variants = [v for v in variants if v not in skipped]
+        print("graph: SCHED_FIFO is not permitted here: every variant runs under normal "
+              "scheduling", flush=True)
     steps = round(args.graph_seconds * 1000)
     headless = _headless_ceiling(args, figures)
     root = Path(args.workdir) / "graph"
@@ -747,11 +743,12 @@ def _diag_number(values: dict[str, str], key: str) -> float:
 
 #: Realtime variants: SCHED_FIFO priority of the simulator, controller and trajectory
 #: (0: normal scheduling); the recorder and this process keep normal scheduling.
-REALTIME_VARIANTS: dict[str, int] = {"plain": 0, "fifo": 50}
+#: Realtime variants: the runner's ``--realtime-priority`` setting of each.
+REALTIME_VARIANTS: dict[str, str] = {"plain": "off", "fifo": "50"}
 
 
 def run_realtime_once(domain: int, out_dir: Path, args: argparse.Namespace,
-                      priority: int) -> dict[str, Any]:
+                      priority: str) -> dict[str, Any]:
     """One realtime run of the graph with the listener; its figures (see the module doc)."""
     from delta_common.processes import ProcessSet
 
@@ -764,22 +761,31 @@ def run_realtime_once(domain: int, out_dir: Path, args: argparse.Namespace,
         out_dir.mkdir(parents=True, exist_ok=True)
         env[ENV_VAR] = str(write_profile(out_dir / "fastdds_profile.xml"))
     load_before = load_average()
-    listener = SampleListener(domain, env=env)
+    from delta_experiment.graph import start_in_order
+
+    listener: SampleListener | None = None
     try:
         with ProcessSet(domain, out_dir / "logs", extra_env=env) as procs:
-            if recorder:
-                procs.start("recorder", _node_argv(
-                    "delta_bag.recorder_node", f"bag_path:={out_dir / 'bag'}",
-                    "scenario:=scenario1", "law:=tdcfos"))
-            procs.start("controller", _chrt(priority, _node_argv(
-                "delta_control.node", "law:=tdcfos", "mode:=realtime")))
-            procs.start("trajectory", _chrt(priority, _node_argv(
-                "delta_traj.node", "scenario:=scenario1",
-                f"lookahead:={args.realtime_lookahead}")))
+            prio = _priorities(priority, "realtime")
             readers = 3 + int(recorder)  # controller, trajectory, this listener, recorder
-            sim = procs.start("simulator", _chrt(priority, _node_argv(
-                "delta_sim.node", "mode:=realtime", f"steps:={steps}",
-                f"expected_subscribers:={readers}")))
+            argvs = {
+                "controller": _node_argv("delta_control.node", "law:=tdcfos",
+                                         "mode:=realtime", prio["controller"]),
+                "trajectory": _node_argv("delta_traj.node", "scenario:=scenario1",
+                                         f"lookahead:={args.realtime_lookahead}",
+                                         prio["trajectory"]),
+                "simulator": _node_argv("delta_sim.node", "mode:=realtime",
+                                        f"steps:={steps}", f"expected_subscribers:={readers}",
+                                        prio["simulator"]),
+            }
+            if recorder:
+                argvs["recorder"] = _node_argv(
+                    "delta_bag.recorder_node", f"bag_path:={out_dir / 'bag'}",
+                    "scenario:=scenario1", "law:=tdcfos", prio["recorder"])
+            # The runner's order, and the listener last: DDS delivers to the readers in
+            # the order they were matched, so the instrument does not delay the loop.
+            sim = start_in_order(procs, argvs)["simulator"]
+            listener = SampleListener(domain, env=env)
             pids = {p.name: p.pid for p in procs}
             pids["bench listener"] = os.getpid()
             watch = watch_simulator(procs, sim, pids, 120.0 + 3.0 * steps / 1000.0)
@@ -790,7 +796,9 @@ def run_realtime_once(domain: int, out_dir: Path, args: argparse.Namespace,
             if recorder:
                 procs["recorder"].stop()
     finally:
-        listener.close()
+        if listener is not None:
+            listener.close()
+    assert listener is not None
     fig = realtime_figures(listener.states, listener.commands)
     if len(watch.marks) < 2:
         raise BenchError(f"realtime run too short (no two progress lines); log: {sim.log_path}")
@@ -842,9 +850,9 @@ def bench_realtime(args: argparse.Namespace, figures: dict[str, Any]) -> dict[st
     out: dict[str, Any] = {"variants": {}}
     rows = []
     names = list(args.realtime_variants)
-    if not fifo_available() and any(REALTIME_VARIANTS[n] for n in names):
-        print("realtime: skipping the SCHED_FIFO variants: not permitted (chrt -f)", flush=True)
-        names = [n for n in names if not REALTIME_VARIANTS[n]]
+    if not fifo_available() and any(REALTIME_VARIANTS[n] != "off" for n in names):
+        print("realtime: skipping the SCHED_FIFO variants: not permitted here", flush=True)
+        names = [n for n in names if REALTIME_VARIANTS[n] == "off"]
     with lease_domain_id(BENCH_DOMAINS) as domain:
         for name in names:
             fig = run_realtime_once(domain, Path(args.workdir) / f"realtime_{name}", args,
@@ -1145,14 +1153,16 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--graph-seconds", type=float, default=15.0,
                         help="simulated seconds per lockstep run (>= 5)")
     parser.add_argument("--graph-repeats", type=int, default=2)
-    parser.add_argument("--graph-variants", type=lambda s: s.split(","), default=["default"],
+    parser.add_argument("--graph-variants", type=lambda s: s.split(","),
+                        default=["default", "normal_scheduling"],
                         help="comma-separated, of: " + ", ".join(GRAPH_VARIANTS))
     parser.add_argument("--realtime-seconds", type=float, default=60.0)
     parser.add_argument("--realtime-no-recorder", action="store_true")
     parser.add_argument("--realtime-variants", type=lambda v: v.split(","),
                         default=list(REALTIME_VARIANTS),
-                        help="comma-separated: plain, fifo (simulator, controller and "
-                        "trajectory under chrt -f 50)")
+                        help="comma-separated: plain (normal scheduling), fifo (the "
+                        "runner's layout: simulator and controller SCHED_FIFO 50, trajectory "
+                        "49, recorder 40)")
     parser.add_argument("--realtime-fastdds-defaults", action="store_true",
                         help="realtime nodes without the runner's large-SHM profile")
     parser.add_argument("--realtime-lookahead", type=int, default=20,

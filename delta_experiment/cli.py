@@ -29,6 +29,11 @@ def build_parser() -> argparse.ArgumentParser:
                         help="seconds of rest recorded after the path ends")
     parser.add_argument("--max-steps", type=int, default=None,
                         help="stop each run after this many 1 ms steps (quick checks)")
+    parser.add_argument("--realtime-priority", default="auto", metavar="auto|off|N",
+                        help="SCHED_FIFO for the graph's nodes: simulator and controller at "
+                        "N, trajectory N-1, recorder N+1 (it sleeps between takes); auto "
+                        "(default) = 50 where the kernel permits it (root, CAP_SYS_NICE, "
+                        "ulimit -r), else off")
     return parser
 
 

@@ -21,6 +21,7 @@ from delta_bag.fastdds import ENV_VAR as FASTDDS_PROFILE_ENV
 from delta_bag.fastdds import write_profile
 from delta_common.config import load_robot, load_scenarios
 from delta_common.processes import ProcessSet, lease_domain_id
+from delta_common.realtime import DEFAULT_LOOP_PRIORITY, MAX_PRIORITY, fifo_permitted
 from delta_traj.trajectory import PickAndPlaceTrajectory
 
 #: Domain IDs the runner leases from (tests use 40-99).
@@ -30,6 +31,65 @@ STARTUP_BUDGET_S = 120.0
 WALL_PER_SIM_S = 30.0
 #: Seconds the recorder gets after the last step before it is stopped.
 RECORDER_CATCH_UP_S = 1.5
+#: The graph's nodes.
+NODES = ("recorder", "controller", "trajectory", "simulator")
+#: Start order: the critical path first, the others ``START_STAGGER_S`` later. A Fast DDS
+#: writer delivers to its readers one by one, in the order they were matched, ~35 µs of
+#: publisher CPU each (docs/benchmarks.md): started first, the controller's /joint_states
+#: reader and the simulator's /effort_command reader come first in those lists, and the
+#: recorder's last. The recorder misses nothing: the nodes' outputs wait for its readers
+#: (``recorders:=1``) and the simulator waits for every /joint_states reader.
+START_ORDER = ("controller", "simulator", "trajectory", "recorder")
+START_STAGGER_S = 1.0
+
+
+def start_in_order(procs: ProcessSet, argvs: dict[str, list[str]],
+                   order: tuple[str, ...] = START_ORDER,
+                   stagger_s: float = START_STAGGER_S) -> dict[str, object]:
+    """Start the nodes of ``argvs`` in ``order`` (the first two, then ``stagger_s`` later the
+    rest); the started processes by name."""
+    started: dict[str, object] = {}
+    for i, name in enumerate(n for n in order if n in argvs):
+        if i == 2 and stagger_s > 0:
+            time.sleep(stagger_s)
+        started[name] = procs.start(name, argvs[name])
+    return started
+
+
+def node_priorities(setting: str | int, mode: str = "lockstep") -> dict[str, int]:
+    """SCHED_FIFO priority of each node (0: normal scheduling) for ``--realtime-priority``.
+
+    ``"off"``: none. ``N``: the simulator and the controller (the critical path) at N, the
+    trajectory (it publishes ahead, off that path) at N-1. The recorder: in ``lockstep``
+    at N+1, above the loop: the loop runs as fast as the cores allow and would starve a
+    recorder below it (its bag then lost whole blocks); the recorder sleeps 10 ms between
+    takes, so it preempts the loop only briefly. In ``realtime`` at N-10: the 1 kHz loop
+    leaves it CPU enough, and must not wait for it. ``"auto"``: N = 50 if the kernel
+    permits it here, else ``"off"`` (docs/executor.md).
+    """
+    if setting == "off":
+        return dict.fromkeys(NODES, 0)
+    if setting == "auto":
+        if not fifo_permitted(DEFAULT_LOOP_PRIORITY):
+            return dict.fromkeys(NODES, 0)
+        setting = DEFAULT_LOOP_PRIORITY
+    try:
+        top = int(setting)
+    except ValueError:
+        raise ValueError(f"--realtime-priority: 'auto', 'off' or an integer, not "
+                         f"{setting!r}") from None
+    if not 11 <= top <= MAX_PRIORITY - 1:
+        raise ValueError(f"--realtime-priority {top}: must be in 11..{MAX_PRIORITY - 1}")
+    recorder = top + 1 if mode == "lockstep" else top - 10
+    return {"simulator": top, "controller": top, "trajectory": top - 1,
+            "recorder": recorder}
+
+
+def describe_priorities(priorities: dict[str, int]) -> str:
+    """One line for the runner's log: who runs under SCHED_FIFO."""
+    if not any(priorities.values()):
+        return "normal scheduling (SCHED_FIFO off or not permitted here)"
+    return "SCHED_FIFO " + ", ".join(f"{n} {p}" for n, p in priorities.items())
 
 
 class GraphRunError(RuntimeError):
@@ -83,21 +143,31 @@ class ProgressTail:
 
 
 def run_one(domain: int, spec: RunSpec, prefix: str, extra_params: list[str],
-            env: dict[str, str] | None = None) -> float:
+            env: dict[str, str] | None = None,
+            priorities: dict[str, int] | None = None) -> float:
     """Run one (scenario, law) over the graph; the wall seconds of the stepping."""
+    prio = {n: f"realtime_priority:={(priorities or {}).get(n, 0)}" for n in NODES}
     with ProcessSet(domain, spec.logs, extra_env=env) as procs:
-        procs.start("recorder", node_argv(
-            "delta_bag.recorder_node", f"bag_path:={spec.bag}", f"scenario:={spec.scenario}",
-            f"law:={spec.law}"))
-        procs.start("controller", node_argv(
-            "delta_control.node", f"law:={spec.law}", "use_sim_time:=true", "recorders:=1",
-            *extra_params))
-        procs.start("trajectory", node_argv(
-            "delta_traj.node", f"scenario:={spec.scenario}", "use_sim_time:=true",
-            "recorders:=1"))
-        sim = procs.start("simulator", node_argv(
-            "delta_sim.node", "mode:=lockstep", f"steps:={spec.steps}",
-            "expected_subscribers:=3", "recorders:=1", "lockstep_timeout:=30.0"))
+        # No use_sim_time for controller and trajectory: their time is the stamps of the
+        # messages they take, and rclpy's /clock reader would cost the simulator two
+        # deliveries per step (docs/benchmarks.md, variant sim_time). /clock is still
+        # published and recorded.
+        started = start_in_order(procs, {
+            "recorder": node_argv(
+                "delta_bag.recorder_node", f"bag_path:={spec.bag}",
+                f"scenario:={spec.scenario}", f"law:={spec.law}", prio["recorder"]),
+            "controller": node_argv(
+                "delta_control.node", f"law:={spec.law}", "recorders:=1",
+                prio["controller"], *extra_params),
+            "trajectory": node_argv(
+                "delta_traj.node", f"scenario:={spec.scenario}", "recorders:=1",
+                prio["trajectory"]),
+            "simulator": node_argv(
+                "delta_sim.node", "mode:=lockstep", f"steps:={spec.steps}",
+                "expected_subscribers:=3", "recorders:=1", "lockstep_timeout:=30.0",
+                prio["simulator"]),
+        })
+        sim = started["simulator"]
         tail = ProgressTail(spec.logs / "simulator.log", prefix)
         started = time.monotonic()
         deadline = started + STARTUP_BUDGET_S + WALL_PER_SIM_S * spec.steps / 1000.0
@@ -132,6 +202,11 @@ def run_graph(args: argparse.Namespace) -> int:
     """``delta_experiment`` (default mode): the paper's experiment over the graph."""
     from delta_experiment.results import new_run_dir
 
+    try:
+        priorities = node_priorities(args.realtime_priority)
+    except ValueError as exc:
+        print(f"delta_experiment: {exc}", file=sys.stderr, flush=True)
+        return 2
     run_dir = new_run_dir(args.out, "graph")
     # Larger Fast DDS shared-memory buffers for every node (docs/rosbags.md, "Loss under
     # overload"): without them a starved reader can lose a block of 1 kHz messages.
@@ -141,6 +216,7 @@ def run_graph(args: argparse.Namespace) -> int:
     bags: list[Path] = []
     print(f"delta_experiment: {len(pairs)} runs over the ROS 2 graph (lockstep), "
           f"output in {run_dir}", flush=True)
+    print(f"delta_experiment: {describe_priorities(priorities)}", flush=True)
     try:
         with lease_domain_id(RUNNER_DOMAINS) as domain:
             print(f"delta_experiment: ROS domain {domain}, discovery on localhost only",
@@ -152,7 +228,7 @@ def run_graph(args: argparse.Namespace) -> int:
                                run_dir / "logs" / name)
                 prefix = f"[{i}/{len(pairs)}] {scenario} {law}:"
                 print(f"{prefix} starting {steps} steps", flush=True)
-                wall = run_one(domain, spec, prefix, [], env)
+                wall = run_one(domain, spec, prefix, [], env, priorities)
                 print(f"{prefix} done, {steps / 1000:.2f} s simulated in {wall:.1f} s wall "
                       f"({steps / 1000 / wall:.2f}x real time incl. start-up)", flush=True)
                 bags.append(spec.bag)

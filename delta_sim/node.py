@@ -48,9 +48,12 @@ from delta_common.diagnostics import LEVEL_ERROR, REJECTED, WATCHDOG_TRIPS, Loop
 from delta_common.messages import JOINT_NAMES, effort_command_problem, header_stamp_ns
 from delta_common.ros_params import ParameterValidationError, ParamSpec, declare_parameters
 from delta_common.spin import (
+    REALTIME_PRIORITY_PARAM,
     FastLoop,
     RosSession,
     StopRequested,
+    apply_realtime_priority,
+    freeze_heap,
     run_node,
     wait_for_matched,
     wait_for_subscribers,
@@ -66,6 +69,7 @@ PLANT_FAULTS = "plant faults"
 PROGRESS_EVERY_STEPS = 1000
 
 SIMULATOR_PARAMS = (
+    REALTIME_PRIORITY_PARAM,
     ParamSpec("mode", "lockstep", "timing mode", choices=("lockstep", "realtime"),
               read_only=True),
     ParamSpec("steps", 0, "1 ms steps to run, then exit (0: until stopped)",
@@ -186,6 +190,7 @@ class SimulatorNode:
         self.node = node
         self.log = node.get_logger()
         self.p = declare_parameters(node, SIMULATOR_PARAMS)
+        apply_realtime_priority(node, self.p.realtime_priority)
         robot_cfg = load_config(load_robot, "robot_config", self.p.robot_config)
         scenarios_cfg = load_config(load_scenarios, "scenarios_config", self.p.scenarios_config)
         self.period_ns = round(float(robot_cfg["sampling_period"]) * 1e9)
@@ -366,6 +371,7 @@ class SimulatorNode:
 
     def run(self) -> int:
         try:
+            freeze_heap()
             return self.run_lockstep() if self.p.mode == "lockstep" else self.run_realtime()
         except StopRequested:
             self.log.info("stopped")

@@ -30,9 +30,12 @@ from delta_common.diagnostics import REJECTED, LoopDiagnostics
 from delta_common.messages import JOINT_NAMES
 from delta_common.ros_params import ParameterValidationError, ParamSpec, declare_parameters
 from delta_common.spin import (
+    REALTIME_PRIORITY_PARAM,
     FastLoop,
     RosSession,
     StopRequested,
+    apply_realtime_priority,
+    freeze_heap,
     run_node,
     wait_for_subscribers,
 )
@@ -51,6 +54,7 @@ _STAMP = struct.Struct("<iI")  # header.stamp right after the 4-byte CDR encapsu
 MAX_STAMP_JUMP_NS = 1_000_000_000
 
 TRAJECTORY_PARAMS = (
+    REALTIME_PRIORITY_PARAM,
     ParamSpec("scenario", "scenario1", "scenario of scenarios.yaml to play",
               choices=("scenario1", "scenario2"), read_only=True),
     ParamSpec("robot_config", "", "robot YAML (empty: config/robot.yaml)", read_only=True),
@@ -88,6 +92,7 @@ class TrajectoryNode:
         self.node = node
         self.log = node.get_logger()
         self.p = declare_parameters(node, TRAJECTORY_PARAMS)
+        apply_realtime_priority(node, self.p.realtime_priority)
         robot_cfg = load_config(load_robot, "robot_config", self.p.robot_config)
         scenarios_cfg = load_config(load_scenarios, "scenarios_config", self.p.scenarios_config)
         if self.p.scenario not in scenario_names(scenarios_cfg):
@@ -159,6 +164,7 @@ class TrajectoryNode:
         self.diag.tick()
 
     def run(self) -> int:
+        freeze_heap()
         try:
             while True:
                 if not self.loop.wait(1.0):

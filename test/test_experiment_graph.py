@@ -7,7 +7,9 @@ import json
 import pytest
 from rosbags.highlevel import AnyReader
 
+from delta_common.realtime import fifo_permitted
 from delta_experiment.cli import main
+from delta_experiment.graph import node_priorities
 
 pytestmark = [pytest.mark.nodes, pytest.mark.slow]
 STEPS = 400
@@ -34,3 +36,19 @@ def test_graph_experiment_records_bags_and_prints_tables(tmp_path, capsys) -> No
         assert counts["/effort_command"] >= STEPS
         assert counts["/reference"] >= STEPS
     assert (run_dir / "analysis" / "tracking_error_scenario1.png").stat().st_size > 10_000
+    # --realtime-priority auto: every node under SCHED_FIFO where the kernel permits it
+    # (each logs its policy), else normal scheduling, said once by the runner.
+    logs = run_dir / "logs" / "scenario1_tdcfos"
+    if fifo_permitted():
+        for node, priority in node_priorities(50, "lockstep").items():
+            log = (logs / f"{node}.log").read_text()
+            assert f"real-time scheduling: SCHED_FIFO {priority} on" in log, (node, log)
+    else:
+        assert "normal scheduling (SCHED_FIFO off or not permitted here)" in printed
+
+
+def test_bad_realtime_priority_is_refused_before_any_node_starts(tmp_path, capsys) -> None:
+    assert main(["--realtime-priority", "fast", "--max-steps", "10",
+                 "--out", str(tmp_path)]) == 2
+    assert "--realtime-priority: 'auto', 'off' or an integer" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())  # no run folder either

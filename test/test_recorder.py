@@ -304,6 +304,14 @@ def test_node_lockstep_sim_time_sqlite_best_effort(tmp_path, domain, dds_env):
     # Bag time is sim time (/clock), not the wall clock: within the 2 s of the run.
     assert stamps.min() >= 0 and stamps.max() <= 2_000_000_000
     assert np.all(np.diff(stamps) >= 0)
+    # The recorder takes in 10 ms batches, yet each sample keeps the /clock time current
+    # when it arrived: /clock t_k is published just before /joint_states t_k, so the bag
+    # time of state k is t_k (with the newest clock of the batch it would be up to ~10
+    # steps later). The two topics' readers stamp their receptions apart, so a state may
+    # come in just before its clock (seen: 8 of 2000): then it carries t_(k-1).
+    lag = steps_of(bag, graph.JOINT_STATES) * 1_000_000 - stamps
+    assert set(np.unique(lag)) <= {0, 1_000_000}, np.unique(lag)
+    assert np.count_nonzero(lag) <= 0.02 * lag.size, np.count_nonzero(lag)
 
 
 #: Issue 8 item 4 asks for at least 20 stops (SIGINT and SIGTERM alternating).

@@ -1,0 +1,107 @@
+"""Real-time scheduling of a node's process (SCHED_FIFO), and what is allowed here. No rclpy.
+
+A 1 kHz loop in Python shares the machine's cores with the other nodes of the graph and
+with everything else. Under the default policy (SCHED_OTHER) a wake-up of the loop waits
+behind the time slices of the others: on the 2-core benchmark machine the plant's period
+jitter p99 was 2.7-4.3 ms and the realtime graph missed half its cycles
+(docs/benchmarks.md). Under SCHED_FIFO a runnable loop thread preempts every normal thread
+at once. This is the lever ``ros2_control``'s ``controller_manager`` uses too (its
+``thread_priority`` parameter, default 50).
+
+:func:`set_fifo_priority` moves *every thread* of the calling process to SCHED_FIFO: the
+Python thread and the middleware's threads (Fast DDS receive and event threads, which are
+on the wake-up path of every message), and threads created later inherit it from their
+creator. It needs root, ``CAP_SYS_NICE`` or an ``RLIMIT_RTPRIO`` (``ulimit -r``) at least the
+priority. The kernel's real-time throttling (``/proc/sys/kernel/sched_rt_runtime_us``,
+default 95 %) still leaves normal processes a share of every core.
+
+:func:`fifo_permitted` asks the kernel (in a throwaway child process) whether the policy
+may be set, so that a runner can choose before it starts any node.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import resource
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+#: Highest priority a node may ask for (99 is left to the kernel's own threads).
+MAX_PRIORITY = 98
+#: The runner's default for the loop nodes (ros2_control's controller_manager uses 50 too).
+DEFAULT_LOOP_PRIORITY = 50
+
+
+class RealtimeError(OSError):
+    """SCHED_FIFO could not be set (no permission, no such policy); the message says why."""
+
+
+@dataclass(frozen=True)
+class FifoResult:
+    """What :func:`set_fifo_priority` did: the priority and the threads it moved."""
+
+    priority: int
+    threads: int
+
+
+def _thread_ids() -> list[int]:
+    try:
+        return sorted(int(name) for name in os.listdir("/proc/self/task"))
+    except OSError:  # no /proc: the calling thread only
+        return [0]
+
+
+def set_fifo_priority(priority: int) -> FifoResult:
+    """Put every thread of this process under SCHED_FIFO ``priority`` (1 to 98).
+
+    Raises :class:`ValueError` for a priority out of range and :class:`RealtimeError`
+    (with the reason and the remedy) when the kernel refuses.
+    """
+    if not isinstance(priority, int) or not 1 <= priority <= MAX_PRIORITY:
+        raise ValueError(f"SCHED_FIFO priority must be an integer in 1..{MAX_PRIORITY}, "
+                         f"got {priority!r}")
+    if not hasattr(os, "SCHED_FIFO"):
+        raise RealtimeError(errno.ENOSYS, "SCHED_FIFO is not available on this system")
+    param = os.sched_param(priority)
+    moved = 0
+    for tid in _thread_ids():
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, param)
+        except ProcessLookupError:  # the thread ended meanwhile
+            continue
+        except PermissionError as exc:
+            limit = resource.getrlimit(resource.RLIMIT_RTPRIO)[0]
+            raise RealtimeError(
+                exc.errno, f"SCHED_FIFO priority {priority} not permitted (needs root, "
+                f"CAP_SYS_NICE or 'ulimit -r' >= {priority}; it is {limit})") from None
+        moved += 1
+    return FifoResult(priority, moved)
+
+
+def current_policy() -> str:
+    """``"SCHED_FIFO 50"``, ``"SCHED_OTHER"``, ... for the calling thread."""
+    policy = os.sched_getscheduler(0)
+    names = {getattr(os, n): n for n in ("SCHED_OTHER", "SCHED_FIFO", "SCHED_RR",
+                                         "SCHED_BATCH", "SCHED_IDLE") if hasattr(os, n)}
+    name = names.get(policy, str(policy))
+    if policy in (getattr(os, "SCHED_FIFO", -1), getattr(os, "SCHED_RR", -1)):
+        return f"{name} {os.sched_getparam(0).sched_priority}"
+    return name
+
+
+def fifo_permitted(priority: int = DEFAULT_LOOP_PRIORITY) -> bool:
+    """Whether this process's children may use SCHED_FIFO ``priority`` (asked of the kernel
+    in a child process, so the caller's own policy does not change)."""
+    if not hasattr(os, "SCHED_FIFO") or not Path("/proc/self").exists():
+        return False
+    probe = ("import os; os.sched_setscheduler(0, os.SCHED_FIFO, "
+             f"os.sched_param({int(priority)}))")
+    try:
+        done = subprocess.run([sys.executable, "-c", probe], capture_output=True,
+                              timeout=30, check=False)
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return done.returncode == 0
