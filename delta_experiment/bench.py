@@ -761,6 +761,7 @@ def run_realtime_once(domain: int, out_dir: Path, args: argparse.Namespace,
         out_dir.mkdir(parents=True, exist_ok=True)
         env[ENV_VAR] = str(write_profile(out_dir / "fastdds_profile.xml"))
     load_before = load_average()
+    steal_before = steal_ms()
     from delta_experiment.graph import start_in_order
 
     listener: SampleListener | None = None
@@ -834,13 +835,75 @@ def run_realtime_once(domain: int, out_dir: Path, args: argparse.Namespace,
         "cpu_share": cpu_share,
         "other_cores": other_cores(first, last_mark),
         "load_average": [load_before, load_average()],
+        "steal_ms": steal_ms() - steal_before,
         "bag": str(out_dir / "bag") if recorder else None,
     })
     return fig
 
 
+FLOOR_CHILD = "_floor"
+
+
+def steal_ms() -> float:
+    """Milliseconds the hypervisor kept this VM's vCPUs from running (``/proc/stat``
+    steal, all CPUs, since boot); nan where unknown."""
+    try:
+        fields = Path("/proc/stat").read_text().splitlines()[0].split()
+        return int(fields[8]) * 1000.0 / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return math.nan
+
+
+def floor_child(argv: Sequence[str]) -> int:
+    """Child of the realtime section: a bare 1 kHz timer loop (sleep to each tick, no DDS,
+    no work) under SCHED_FIFO ``priority`` for ``seconds``; prints one JSON line with the
+    lateness of each wake-up. This is the floor of any 1 kHz loop on this machine."""
+    seconds, priority = float(argv[0]), int(argv[1])
+    fifo = False
+    if priority:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            fifo = True
+        except OSError:
+            pass
+    n = round(seconds * 1000)
+    late = np.empty(n)
+    steal_before = steal_ms()
+    tick = time.perf_counter_ns()
+    for k in range(n):
+        tick += PERIOD_NS
+        while (remaining := tick - time.perf_counter_ns()) > 0:
+            time.sleep(remaining / 1e9)
+        late[k] = (time.perf_counter_ns() - tick) / 1000.0
+    print(json.dumps({
+        "fifo": fifo, "cycles": n, "steal_ms": steal_ms() - steal_before,
+        "late_us": {"p50": float(np.percentile(late, 50)),
+                    "p99": float(np.percentile(late, 99)),
+                    "p99.9": float(np.percentile(late, 99.9)), "max": float(late.max())},
+        "late_over_300us_per_10000": float(np.count_nonzero(late > 300) / n * 1e4),
+        "late_over_700us_per_10000": float(np.count_nonzero(late > 700) / n * 1e4),
+    }), flush=True)
+    return 0
+
+
+def platform_floor(seconds: float, priority: int) -> dict[str, Any]:
+    """:func:`floor_child` in a new process; its figures and the load around it."""
+    load = load_average()
+    done = subprocess.run([sys.executable, "-m", "delta_experiment.bench", FLOOR_CHILD,
+                           str(seconds), str(priority)], capture_output=True, text=True,
+                          timeout=seconds * 3 + 60, check=False)
+    if done.returncode != 0:
+        raise BenchError(f"platform floor probe failed: {done.stderr.strip()[-300:]}")
+    fig = json.loads(done.stdout.strip().splitlines()[-1])
+    fig["load_average"] = [load, load_average()]
+    return fig
+
+
 def bench_realtime(args: argparse.Namespace, figures: dict[str, Any]) -> dict[str, Any]:
-    """The realtime graph at 1 kHz per variant: jitter, latency, missed cycles, trips."""
+    """The realtime graph at 1 kHz per variant: jitter, latency, missed cycles, trips.
+
+    First the platform's floor: a bare 1 kHz timer loop under SCHED_FIFO (no DDS, no
+    work) for ``--realtime-floor-seconds``; no graph can miss fewer cycles than it."""
     from delta_common.processes import lease_domain_id
 
     unknown = [v for v in args.realtime_variants if v not in REALTIME_VARIANTS]
@@ -848,6 +911,17 @@ def bench_realtime(args: argparse.Namespace, figures: dict[str, Any]) -> dict[st
         raise BenchError(f"unknown realtime variants {unknown}; known: "
                          f"{sorted(REALTIME_VARIANTS)}")
     out: dict[str, Any] = {"variants": {}}
+    if args.realtime_floor_seconds > 0:
+        floor = platform_floor(args.realtime_floor_seconds, 50 if fifo_available() else 0)
+        out["platform_floor"] = floor
+        late = floor["late_us"]
+        policy = "SCHED_FIFO 50" if floor["fifo"] else "normal scheduling"
+        print(f"realtime floor (bare 1 kHz timer loop, {policy}, "
+              f"{args.realtime_floor_seconds:.0f} s): wake-up late p50 {late['p50']:.0f} / p99 "
+              f"{late['p99']:.0f} / p99.9 {late['p99.9']:.0f} / max {late['max']:.0f} us; "
+              f"> 300 us: {floor['late_over_300us_per_10000']:.1f}, > 700 us: "
+              f"{floor['late_over_700us_per_10000']:.1f} per 10,000; hypervisor steal "
+              f"{floor['steal_ms']:.0f} ms", flush=True)
     rows = []
     names = list(args.realtime_variants)
     if not fifo_available() and any(REALTIME_VARIANTS[n] != "off" for n in names):
@@ -874,13 +948,14 @@ def bench_realtime(args: argparse.Namespace, figures: dict[str, Any]) -> dict[st
                          f"{transit['p50']:.0f} / {transit['p99']:.0f}",
                          fig["missed_cycles_per_10000"], fig["watchdog_trips"],
                          f"{fig['load_average'][0]} -> {fig['load_average'][1]}",
-                         fig["other_cores"]])
+                         fig["other_cores"], round(fig["steal_ms"])])
     print_table(f"realtime graph, 1 kHz, {args.realtime_seconds:.0f} s per run "
                 f"({'without' if args.realtime_no_recorder else 'with'} the recorder)",
                 ["variant", "jitter p50 [us]", "p99", "max", "state -> command arrival p50 "
                  "[us]", "p99", "max", "state -> command publish p50 / p99 [us]",
                  "check: state -> listener p50 / p99 [us]", "missed per 10,000",
-                 "watchdog trips", "load avg", "other processes [cores]"], rows)
+                 "watchdog trips", "load avg", "other processes [cores]",
+                 "hypervisor steal [ms]"], rows)
     return out
 
 
@@ -1158,6 +1233,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="comma-separated, of: " + ", ".join(GRAPH_VARIANTS))
     parser.add_argument("--realtime-seconds", type=float, default=60.0)
     parser.add_argument("--realtime-no-recorder", action="store_true")
+    parser.add_argument("--realtime-floor-seconds", type=float, default=30.0,
+                        help="seconds of the bare 1 kHz timer loop measured first (0: skip)")
     parser.add_argument("--realtime-variants", type=lambda v: v.split(","),
                         default=list(REALTIME_VARIANTS),
                         help="comma-separated: plain (normal scheduling), fifo (the "
@@ -1184,6 +1261,8 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == [PUBLISHER_CHILD]:
         return publisher_child(argv[1:])
+    if argv[:1] == [FLOOR_CHILD]:
+        return floor_child(argv[1:])
     args = build_parser().parse_args(argv)
     if args.graph_seconds * 1000 < WARMUP_STEPS + 3000:
         print(f"delta_bench: --graph-seconds must be >= {(WARMUP_STEPS + 3000) / 1000:g}",

@@ -14,6 +14,7 @@ from delta_experiment.bench import (
     linearity,
     main,
     other_cores,
+    platform_floor,
     realtime_figures,
     recorder_counts,
 )
@@ -92,3 +93,12 @@ def test_recorder_counts_from_the_closing_log_line() -> None:
            "/joint_states=4); largest burst taken at once: 2\n")
     assert recorder_counts(log) == {"/clock": 3, "/joint_states": 4}
     assert recorder_counts("no closing line") == {}
+
+
+def test_platform_floor_probe_measures_every_tick_of_a_bare_1khz_loop() -> None:
+    fig = platform_floor(0.3, 0)  # normal scheduling: runs anywhere
+    assert fig["cycles"] == 300 and fig["fifo"] is False
+    late = fig["late_us"]
+    assert 0 <= late["p50"] <= late["p99"] <= late["p99.9"] <= late["max"]
+    assert 0 <= fig["late_over_700us_per_10000"] <= fig["late_over_300us_per_10000"] <= 1e4
+    assert math.isnan(fig["steal_ms"]) or fig["steal_ms"] >= 0
