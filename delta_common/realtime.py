@@ -24,8 +24,11 @@ from __future__ import annotations
 import errno
 import os
 import resource
+import struct
 import subprocess
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,6 +36,8 @@ from pathlib import Path
 MAX_PRIORITY = 98
 #: The runner's default for the loop nodes (ros2_control's controller_manager uses 50 too).
 DEFAULT_LOOP_PRIORITY = 50
+#: The kernel's PM QoS interface: the CPU wake-up latency every process may ask a bound for.
+CPU_DMA_LATENCY = Path("/dev/cpu_dma_latency")
 
 
 class RealtimeError(OSError):
@@ -105,3 +110,26 @@ def fifo_permitted(priority: int = DEFAULT_LOOP_PRIORITY) -> bool:
     except (OSError, subprocess.TimeoutExpired):
         return False
     return done.returncode == 0
+
+
+@contextmanager
+def cpu_wakeup_latency(max_us: int = 0, device: Path = CPU_DMA_LATENCY) -> Iterator[bool]:
+    """Ask the kernel (PM QoS, ``/dev/cpu_dma_latency``) to keep every CPU out of idle
+    states that take longer than ``max_us`` to leave, for as long as the block runs;
+    yields whether the request holds (False where the device is missing or not writable).
+
+    With 0 an idle CPU polls instead of halting. On this project's VM (cpuidle driver
+    ``haltpoll`` with guest polling off) a halted vCPU must be woken through the
+    hypervisor, and every DDS message wakes one; ``cyclictest`` makes the same request by
+    default. The price: idle CPUs spin at 100 % while the request holds.
+    """
+    try:
+        fd = os.open(device, os.O_WRONLY)
+    except OSError:
+        yield False
+        return
+    try:
+        os.write(fd, struct.pack("<i", int(max_us)))
+        yield True
+    finally:
+        os.close(fd)  # the request ends with the last open file descriptor

@@ -43,6 +43,7 @@ shared). JSON: ``--json`` (default ``runs/bench.json``). ``./run.sh bench`` runs
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as dt
 import importlib.metadata
 import json
@@ -192,6 +193,19 @@ def fifo_available() -> bool:
     return fifo_permitted()
 
 
+def idle_polling(setting: str) -> contextlib.AbstractContextManager[bool]:
+    """``auto``: hold a 0 µs CPU wake-up latency request while the block runs (idle CPUs
+    poll instead of halting, :func:`delta_common.realtime.cpu_wakeup_latency`, where
+    permitted); ``off``: nothing. A lever measured here, not used by the runner: on this
+    VM the polling vCPUs drew more hypervisor steal and longer stalls (docs/benchmarks.md).
+    """
+    if setting == "off":
+        return contextlib.nullcontext(False)
+    from delta_common.realtime import cpu_wakeup_latency
+
+    return cpu_wakeup_latency(0)
+
+
 def _priorities(setting: str, mode: str) -> dict[str, str]:
     """``realtime_priority:=N`` per node, as the runner sets them for ``setting``."""
     from delta_experiment.graph import node_priorities
@@ -307,6 +321,8 @@ class GraphVariant:
     large_shm_profile: bool = True
     #: ``--realtime-priority`` of the runner: ``auto`` (as delta_experiment), ``off``, N.
     priorities: str = "auto"
+    #: :func:`idle_polling` setting: ``off`` (as delta_experiment) or ``auto``.
+    idle_poll: str = "off"
     #: Extra recorder parameters.
     recorder: tuple[str, ...] = ()
     #: Only the recorder differs from another variant: no run without the recorder.
@@ -344,10 +360,12 @@ GRAPH_VARIANTS: dict[str, GraphVariant] = {
                              trajectory=("use_sim_time:=true",)),
     "normal_scheduling": GraphVariant("no SCHED_FIFO (--realtime-priority off)",
                                       priorities="off"),
+    "idle_poll": GraphVariant("idle CPUs poll instead of halting (/dev/cpu_dma_latency = 0)",
+                              idle_poll="auto"),
     "wake_recorder": GraphVariant("recorder wakes for each message (poll_period:=0)",
                                   recorder=("poll_period:=0.0",), recorder_only=True),
     "wake_recorder_normal": GraphVariant("wake_recorder under normal scheduling (the runner "
-                                         "before SCHED_FIFO and polling)", priorities="off",
+                                         "before issue 7's levers)", priorities="off",
                                          recorder=("poll_period:=0.0",), recorder_only=True),
 }
 
@@ -436,7 +454,7 @@ def run_lockstep_once(domain: int, out_dir: Path, steps: int, recorder: bool,
     prio = _priorities(variant.priorities, "lockstep")
     from delta_experiment.graph import START_ORDER, start_in_order
 
-    with ProcessSet(domain, logs, extra_env=env) as procs:
+    with idle_polling(variant.idle_poll), ProcessSet(domain, logs, extra_env=env) as procs:
         recorders = (f"recorders:={int(recorder)}",)  # outputs wait for the recorder's readers
         argvs = {
             "controller": _node_argv("delta_control.node", "law:=tdcfos", *recorders,
@@ -744,11 +762,15 @@ def _diag_number(values: dict[str, str], key: str) -> float:
 #: Realtime variants: SCHED_FIFO priority of the simulator, controller and trajectory
 #: (0: normal scheduling); the recorder and this process keep normal scheduling.
 #: Realtime variants: the runner's ``--realtime-priority`` setting of each.
-REALTIME_VARIANTS: dict[str, str] = {"plain": "off", "fifo": "50"}
+REALTIME_VARIANTS: dict[str, tuple[str, str]] = {
+    "plain": ("off", "off"),         # normal scheduling, CPUs may halt when idle
+    "fifo": ("50", "off"),           # the runner's SCHED_FIFO layout (recorder at 40)
+    "fifo_idle_poll": ("50", "auto"),  # and idle CPUs poll (idle_polling)
+}
 
 
 def run_realtime_once(domain: int, out_dir: Path, args: argparse.Namespace,
-                      priority: str) -> dict[str, Any]:
+                      variant: tuple[str, str]) -> dict[str, Any]:
     """One realtime run of the graph with the listener; its figures (see the module doc)."""
     from delta_common.processes import ProcessSet
 
@@ -764,9 +786,11 @@ def run_realtime_once(domain: int, out_dir: Path, args: argparse.Namespace,
     steal_before = steal_ms()
     from delta_experiment.graph import start_in_order
 
+    priority, idle_poll = variant
     listener: SampleListener | None = None
     try:
-        with ProcessSet(domain, out_dir / "logs", extra_env=env) as procs:
+        with idle_polling(idle_poll) as polling, \
+                ProcessSet(domain, out_dir / "logs", extra_env=env) as procs:
             prio = _priorities(priority, "realtime")
             readers = 3 + int(recorder)  # controller, trajectory, this listener, recorder
             argvs = {
@@ -816,6 +840,7 @@ def run_realtime_once(domain: int, out_dir: Path, args: argparse.Namespace,
     faulted = "safe state" in sim.read_log()
     fig.update({
         "seconds": args.realtime_seconds, "recorder": recorder, "fifo_priority": priority,
+        "idle_cpus_poll": polling,
         "large_shm_profile": bool(env),
         "listener_dds_threads_fifo": listener.fifo,
         "trajectory_lookahead": args.realtime_lookahead,
@@ -859,6 +884,7 @@ def floor_child(argv: Sequence[str]) -> int:
     no work) under SCHED_FIFO ``priority`` for ``seconds``; prints one JSON line with the
     lateness of each wake-up. This is the floor of any 1 kHz loop on this machine."""
     seconds, priority = float(argv[0]), int(argv[1])
+    idle_poll = argv[2] if len(argv) > 2 else "off"
     fifo = False
     if priority:
         try:
@@ -868,15 +894,17 @@ def floor_child(argv: Sequence[str]) -> int:
             pass
     n = round(seconds * 1000)
     late = np.empty(n)
-    steal_before = steal_ms()
-    tick = time.perf_counter_ns()
-    for k in range(n):
-        tick += PERIOD_NS
-        while (remaining := tick - time.perf_counter_ns()) > 0:
-            time.sleep(remaining / 1e9)
-        late[k] = (time.perf_counter_ns() - tick) / 1000.0
+    with idle_polling(idle_poll) as polling:
+        steal_before = steal_ms()
+        tick = time.perf_counter_ns()
+        for k in range(n):
+            tick += PERIOD_NS
+            while (remaining := tick - time.perf_counter_ns()) > 0:
+                time.sleep(remaining / 1e9)
+            late[k] = (time.perf_counter_ns() - tick) / 1000.0
+        steal = steal_ms() - steal_before
     print(json.dumps({
-        "fifo": fifo, "cycles": n, "steal_ms": steal_ms() - steal_before,
+        "fifo": fifo, "idle_cpus_poll": polling, "cycles": n, "steal_ms": steal,
         "late_us": {"p50": float(np.percentile(late, 50)),
                     "p99": float(np.percentile(late, 99)),
                     "p99.9": float(np.percentile(late, 99.9)), "max": float(late.max())},
@@ -886,11 +914,12 @@ def floor_child(argv: Sequence[str]) -> int:
     return 0
 
 
-def platform_floor(seconds: float, priority: int) -> dict[str, Any]:
+def platform_floor(seconds: float, priority: int, idle_poll: str = "off") -> dict[str, Any]:
     """:func:`floor_child` in a new process; its figures and the load around it."""
     load = load_average()
     done = subprocess.run([sys.executable, "-m", "delta_experiment.bench", FLOOR_CHILD,
-                           str(seconds), str(priority)], capture_output=True, text=True,
+                           str(seconds), str(priority), idle_poll], capture_output=True,
+                          text=True,
                           timeout=seconds * 3 + 60, check=False)
     if done.returncode != 0:
         raise BenchError(f"platform floor probe failed: {done.stderr.strip()[-300:]}")
@@ -911,11 +940,14 @@ def bench_realtime(args: argparse.Namespace, figures: dict[str, Any]) -> dict[st
         raise BenchError(f"unknown realtime variants {unknown}; known: "
                          f"{sorted(REALTIME_VARIANTS)}")
     out: dict[str, Any] = {"variants": {}}
-    if args.realtime_floor_seconds > 0:
-        floor = platform_floor(args.realtime_floor_seconds, 50 if fifo_available() else 0)
-        out["platform_floor"] = floor
+    for idle_poll in ("off", "auto") if args.realtime_floor_seconds > 0 else ():
+        floor = platform_floor(args.realtime_floor_seconds, 50 if fifo_available() else 0,
+                               idle_poll)
+        out.setdefault("platform_floor", {})[f"idle_poll_{idle_poll}"] = floor
         late = floor["late_us"]
         policy = "SCHED_FIFO 50" if floor["fifo"] else "normal scheduling"
+        if floor["idle_cpus_poll"]:
+            policy += ", idle CPUs poll"
         print(f"realtime floor (bare 1 kHz timer loop, {policy}, "
               f"{args.realtime_floor_seconds:.0f} s): wake-up late p50 {late['p50']:.0f} / p99 "
               f"{late['p99']:.0f} / p99.9 {late['p99.9']:.0f} / max {late['max']:.0f} us; "
@@ -924,9 +956,9 @@ def bench_realtime(args: argparse.Namespace, figures: dict[str, Any]) -> dict[st
               f"{floor['steal_ms']:.0f} ms", flush=True)
     rows = []
     names = list(args.realtime_variants)
-    if not fifo_available() and any(REALTIME_VARIANTS[n] != "off" for n in names):
+    if not fifo_available() and any(REALTIME_VARIANTS[n][0] != "off" for n in names):
         print("realtime: skipping the SCHED_FIFO variants: not permitted here", flush=True)
-        names = [n for n in names if REALTIME_VARIANTS[n] == "off"]
+        names = [n for n in names if REALTIME_VARIANTS[n][0] == "off"]
     with lease_domain_id(BENCH_DOMAINS) as domain:
         for name in names:
             fig = run_realtime_once(domain, Path(args.workdir) / f"realtime_{name}", args,
@@ -1239,7 +1271,7 @@ def build_parser() -> argparse.ArgumentParser:
                         default=list(REALTIME_VARIANTS),
                         help="comma-separated: plain (normal scheduling), fifo (the "
                         "runner's layout: simulator and controller SCHED_FIFO 50, trajectory "
-                        "49, recorder 40)")
+                        "49, recorder 40), fifo_idle_poll (and idle CPUs poll)")
     parser.add_argument("--realtime-fastdds-defaults", action="store_true",
                         help="realtime nodes without the runner's large-SHM profile")
     parser.add_argument("--realtime-lookahead", type=int, default=20,

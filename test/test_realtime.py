@@ -18,6 +18,7 @@ import pytest
 
 from delta_common.realtime import (
     MAX_PRIORITY,
+    cpu_wakeup_latency,
     current_policy,
     fifo_permitted,
     set_fifo_priority,
@@ -116,3 +117,13 @@ def test_node_priorities_layout_per_mode():
     for bad in ("fast", 10, 98):
         with pytest.raises(ValueError, match="realtime-priority"):
             node_priorities(bad)
+
+
+def test_cpu_wakeup_latency_request_is_written_and_held_while_the_block_runs(tmp_path):
+    device = tmp_path / "cpu_dma_latency"  # the kernel's device takes the same 4 bytes
+    device.write_bytes(b"\xff" * 4)
+    with cpu_wakeup_latency(0, device) as held:
+        assert held
+        assert device.read_bytes() == (0).to_bytes(4, "little")
+    with cpu_wakeup_latency(0, tmp_path / "missing") as held:
+        assert held is False
