@@ -18,6 +18,15 @@ from pathlib import Path
 SEGMENT_SIZE = 16 * 1024 * 1024
 #: Descriptors a listening port can queue (default 512).
 PORT_QUEUE_CAPACITY = 16384
+#: How long a writer waits for a full port's listener to show it is alive, ms (default
+#: 1000). A port stays full when its reader's process died (SIGKILL): with the default,
+#: every write to that reader stalled the writer, and the realtime simulator fell to 0.2x
+#: real time after its controller was killed (test_faults_realtime).
+HEALTHY_CHECK_TIMEOUT_MS = 10
+#: Participant lease, s (Fast DDS default 20): a killed node's readers are dropped after
+#: this, so its writers stop sending to them; announced every LEASE_ANNOUNCEMENT_S.
+LEASE_DURATION_S = 5
+LEASE_ANNOUNCEMENT_S = 1
 
 PROFILE_XML = f"""<?xml version="1.0" encoding="UTF-8"?>
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
@@ -27,6 +36,7 @@ PROFILE_XML = f"""<?xml version="1.0" encoding="UTF-8"?>
       <type>SHM</type>
       <segment_size>{SEGMENT_SIZE}</segment_size>
       <port_queue_capacity>{PORT_QUEUE_CAPACITY}</port_queue_capacity>
+      <healthy_check_timeout_ms>{HEALTHY_CHECK_TIMEOUT_MS}</healthy_check_timeout_ms>
     </transport_descriptor>
     <transport_descriptor>
       <transport_id>delta_udp</transport_id>
@@ -35,6 +45,12 @@ PROFILE_XML = f"""<?xml version="1.0" encoding="UTF-8"?>
   </transport_descriptors>
   <participant profile_name="delta_large_shm" is_default_profile="true">
     <rtps>
+      <builtin>
+        <discovery_config>
+          <leaseDuration><sec>{LEASE_DURATION_S}</sec></leaseDuration>
+          <leaseAnnouncement><sec>{LEASE_ANNOUNCEMENT_S}</sec></leaseAnnouncement>
+        </discovery_config>
+      </builtin>
       <userTransports>
         <transport_id>delta_shm</transport_id>
         <transport_id>delta_udp</transport_id>

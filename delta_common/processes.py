@@ -103,6 +103,9 @@ class NodeProcess:
             raise ProcessError(f"process '{name}': empty command line")
         self.name = name
         self.argv = [str(a) for a in argv]
+        #: ``python -m delta_...``: one of our nodes, which dumps its stacks on SIGUSR1.
+        self._dump_stacks_on_stall = len(self.argv) > 2 and self.argv[1] == "-m" and \
+            self.argv[2].startswith("delta_")
         self.domain_id = domain_id
         self.log_path = Path(log_path) if log_path is not None else None
         self._env = ros_environment(domain_id, extra_env)
@@ -191,6 +194,11 @@ class NodeProcess:
                     (signal.SIGINT, sigint_grace_s, "SIGINT"),
                     (signal.SIGTERM, sigterm_grace_s, "SIGTERM"),
                 ):
+                    if signum == signal.SIGTERM and self._dump_stacks_on_stall:
+                        # Our nodes dump every thread's Python stack to their log on
+                        # SIGUSR1 (delta_common.spin): where the process hung, for the log.
+                        self._popen.send_signal(signal.SIGUSR1)
+                        self.wait(0.5)
                     self.send_signal(signum)
                     used = label
                     if self.wait(grace) is not None:

@@ -19,8 +19,10 @@ that cannot afford the hiccup). Nodes that are not on the hot path may simply ca
 :func:`spin_callbacks`.
 
 Start-up and stop (:func:`run_node`): stop-signal handlers are installed *before*
-``rclpy.init`` (rclpy's own handlers then chain to them and also wake every wait set),
-params files are checked first so a bad file gives a one-line reason, a
+``rclpy.init``, and rclpy's own are not (they shut the context down from the signal
+thread, under the feet of a loop that publishes: a rare SIGSEGV on Ctrl-C); a waker
+thread triggers every FastLoop's guard condition instead. Params files are checked first
+so a bad file gives a one-line reason, a
 :class:`~delta_common.ros_params.ParameterValidationError` becomes that one line on
 stderr and exit code 2, a stop signal gives exit code 0, anything else a traceback and 1.
 A second SIGINT/SIGTERM while stopping kills the process at once (default action).
@@ -45,12 +47,14 @@ A node's console script::
 from __future__ import annotations
 
 import contextlib
+import faulthandler
 import gc
 import os
 import re
 import signal
 import sys
 import tempfile
+import threading
 import time
 import traceback
 from collections.abc import Callable, Iterable, Sequence
@@ -60,8 +64,9 @@ from typing import Any
 import rclpy
 from rclpy.callback_groups import CallbackGroup
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.guard_condition import GuardCondition
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
-from rclpy.signals import SignalHandlerGuardCondition, SignalHandlerOptions
+from rclpy.signals import SignalHandlerOptions
 
 from delta_common.messages import header_stamp_ns
 from delta_common.realtime import MAX_PRIORITY, RealtimeError, current_policy, set_fifo_priority
@@ -90,6 +95,59 @@ class DiscoveryTimeoutError(TimeoutError):
 # -- stop signals -----------------------------------------------------------------------------
 _stop_state: dict[str, int | None] = {"signal": None}
 _installed = {"done": False}
+#: ``(guard condition, context)`` of the live FastLoops: the waker thread triggers the guards
+#: on a stop signal (and shuts the contexts down if the stop gets stuck).
+_stop_guards: set[tuple[Any, Any]] = set()
+_stop_guards_lock = threading.Lock()
+_waker: dict[str, Any] = {"thread": None, "deadline": None}
+#: Seconds a stop may take before the waker shuts the ROS contexts down under the node.
+STUCK_STOP_S = 2.0
+
+
+def _wake_loops_on_signals(read_fd: int) -> None:
+    """The waker thread: each byte the C signal handler writes (``signal.set_wakeup_fd``)
+    triggers every FastLoop's guard condition, so that a loop blocked in ``rcl_wait``
+    returns at once and stops in its own thread. Nothing here shuts the context down."""
+    while True:
+        try:
+            data = os.read(read_fd, 64)
+        except OSError:
+            return
+        if not data:
+            return
+        with _stop_guards_lock:
+            guards = list(_stop_guards)
+        for guard, _context in guards:
+            with contextlib.suppress(Exception):  # a loop closing meanwhile
+                guard.trigger()
+        if _waker["deadline"] is None:
+            _waker["deadline"] = threading.Timer(STUCK_STOP_S, _shut_down_stuck_contexts)
+            _waker["deadline"].daemon = True
+            _waker["deadline"].start()
+
+
+def _shut_down_stuck_contexts() -> None:
+    """Still running ``STUCK_STOP_S`` after a stop signal: the node's thread is blocked in
+    C code (a DDS write that waits on a dead reader's shared-memory port was seen). Shut
+    the contexts down, as rclpy's own handler would have at once: the blocked call then
+    returns with an error and the node ends."""
+    with _stop_guards_lock:
+        contexts = {id(c): c for _g, c in _stop_guards}
+    for context in contexts.values():
+        with contextlib.suppress(Exception):
+            context.try_shutdown()
+
+
+def _start_waker() -> None:
+    if _waker["thread"] is not None or threading.current_thread() is not threading.main_thread():
+        return
+    read_fd, write_fd = os.pipe()
+    os.set_blocking(write_fd, False)
+    signal.set_wakeup_fd(write_fd, warn_on_full_buffer=False)
+    thread = threading.Thread(target=_wake_loops_on_signals, args=(read_fd,),
+                              name="stop_signal_waker", daemon=True)
+    thread.start()
+    _waker["thread"] = thread
 
 
 def _on_stop_signal(signum: int, _frame: Any) -> None:
@@ -102,13 +160,21 @@ def _on_stop_signal(signum: int, _frame: Any) -> None:
 
 
 def install_stop_signals() -> None:
-    """SIGINT and SIGTERM set the stop flag instead of raising inside arbitrary code.
+    """SIGINT and SIGTERM set the stop flag instead of raising inside arbitrary code, and
+    wake every :class:`FastLoop` (a waker thread triggers their guard conditions).
 
-    Call before ``rclpy.init`` (``init_ros``/``run_node`` do), so that rclpy's C handlers,
-    which chain to these, also wake every wait set and shut the context down.
+    rclpy's own signal handlers are not installed (``init_ros`` passes
+    ``SignalHandlerOptions.NO``): they shut the context down from the signal thread while
+    the node's thread may be inside ``publish`` or ``take``, a race that now and then
+    crashed a node with SIGSEGV on Ctrl-C. Here the node's own thread sees the flag,
+    leaves its loop and shuts down in order.
     """
     signal.signal(signal.SIGINT, _on_stop_signal)
     signal.signal(signal.SIGTERM, _on_stop_signal)
+    _start_waker()
+    # SIGUSR1: every thread's Python stack on stderr (the node's log), also from inside C
+    # code; ProcessSet sends it to a node that did not stop on SIGINT.
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     _installed["done"] = True
 
 
@@ -159,7 +225,7 @@ def init_ros(args: Sequence[str] | None = None, *, context: Any = None) -> Any:
         failure: Exception | None = None
         try:
             rclpy.init(args=args, context=context,
-                       signal_handler_options=SignalHandlerOptions.ALL)
+                       signal_handler_options=SignalHandlerOptions.NO)
         except Exception as exc:  # RCLError, UnknownROSArgsError, ...
             failure = exc
         finally:
@@ -301,7 +367,9 @@ class FastLoop:
         self._sub_handles: list[Any] = []
         self._takers: dict[int, tuple[Callable[..., Any], Any, bool]] = {}
         self._group = DirectTakeGroup()
-        self._guard = SignalHandlerGuardCondition(self.context)
+        self._guard = GuardCondition(None, None, context=self.context)
+        with _stop_guards_lock:
+            _stop_guards.add((self._guard, self.context))
         self._wait_set: Any = None
         self._ready: list[bool] = []
         self._housekeeping_period_s = housekeeping_period_s
@@ -372,22 +440,33 @@ class FastLoop:
         if _stop_state["signal"] is not None or not self.context.ok():
             raise StopRequested()
 
-    def wait(self, timeout_s: float) -> bool:
-        """Block until a subscription has data (True) or ``timeout_s`` passes (False)."""
+    def wait(self, timeout_s: float, subscriptions: Sequence[Any] | None = None) -> bool:
+        """Block until a subscription has data (True) or ``timeout_s`` passes (False).
+
+        ``subscriptions``: wake only for these (a subset of the loop's); data arriving on
+        the others waits in DDS, without waking this thread, for the next take.
+        """
         self._check_stop()
         if self._executor is not None and time.monotonic() >= self._next_housekeeping:
             self.housekeeping()
         ws = self._wait_set
         ws.clear_entities()
-        for handle in self._sub_handles:
-            ws.add_subscription(handle)
+        if subscriptions is None:
+            indices = range(len(self._sub_handles))
+        else:
+            indices = [self._subs.index(sub) for sub in subscriptions]
+        for i in indices:
+            ws.add_subscription(self._sub_handles[i])
         ws.add_guard_condition(self._guard.handle)
         ws.wait(int(timeout_s * 1e9))
         self._check_stop()
         any_ready = False
-        for i in range(len(self._sub_handles)):
-            ready = ws.is_ready("subscription", i)
-            self._ready[i] = ready
+        ready_flags = self._ready
+        for i in range(len(ready_flags)):
+            ready_flags[i] = False
+        for slot, i in enumerate(indices):
+            ready = ws.is_ready("subscription", slot)
+            ready_flags[i] = ready
             any_ready = any_ready or ready
         return any_ready
 
@@ -469,6 +548,8 @@ class FastLoop:
         if self._closed:
             return
         self._closed = True
+        with _stop_guards_lock:
+            _stop_guards.discard((self._guard, self.context))
         self._stack.close()
         if self._executor is not None:
             with contextlib.suppress(Exception):

@@ -282,8 +282,14 @@ class ControllerNode:
         try:
             self.open_outputs()
             freeze_heap()
+            # Wake for states only: references come ahead and are taken with the next
+            # state, so a /reference arriving while this node waits does not wake it (one
+            # wake-up fewer per step, docs/benchmarks.md). Only while a state waits for its
+            # reference does the reference wake it.
+            states_only = [self.joint_sub]
+            both = [self.joint_sub, self.ref_sub]
             while True:
-                if not self.loop.wait(1.0):
+                if not self.loop.wait(1.0, both if self.states else states_only):
                     continue
                 self.take_references()
                 self.take_states()

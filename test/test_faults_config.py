@@ -85,7 +85,7 @@ CASE_IDS = [case[0] for case in _cases({k: "" for k in (
 def outcomes(tmp_path_factory):
     files = _files(tmp_path_factory.mktemp("faults_config"))
     cases = _cases(files)
-    with lease_domain_id(range(80, 100)) as domain, ThreadPoolExecutor(6) as pool:
+    with lease_domain_id(range(80, 85)) as domain, ThreadPoolExecutor(6) as pool:
         futures = {case_id: pool.submit(run_cli, [PY, "-m", MODULES[node], "--ros-args", *args],
                                         domain, 60.0)
                    for case_id, node, args, _ in cases}

@@ -135,7 +135,7 @@ def rogue_run(tmp_path_factory):
               (qos.DIAGNOSTICS, DiagnosticArray))
     rogue = Rogue()
     run: dict = {"rogue": rogue}
-    with lease_domain_id(range(80, 100)) as domain:
+    with lease_domain_id(range(85, 90)) as domain:
         probe = GraphProbe(domain, record, answer=rogue)
         run["probe"] = probe
         try:
@@ -233,7 +233,7 @@ def test_dead_controller_stops_lockstep_simulator(rogue_run) -> None:
 
 def test_simulator_without_controller_stops_at_startup() -> None:
     """A controller that never came up: the simulator gives up after startup_timeout."""
-    with lease_domain_id(range(80, 100)) as domain:
+    with lease_domain_id(range(85, 90)) as domain:
         code, out, err = run_cli(node_argv("delta_sim.node", "startup_timeout:=2.0"), domain)
     assert code == 3, (code, err[-2000:])
     lines = [line for line in err.splitlines() if line.startswith("delta_simulator: ")]
@@ -270,7 +270,7 @@ def rogue_controller_run(tmp_path_factory):
     logs = tmp_path_factory.mktemp("faults_limits")
     record = ((qos.JOINT_STATES, JointState), (qos.DIAGNOSTICS, DiagnosticArray))
     run: dict = {}
-    with lease_domain_id(range(80, 100)) as domain:
+    with lease_domain_id(range(85, 90)) as domain:
         probe = GraphProbe(domain, record, answer=_rogue_controller)
         run["probe"] = probe
         try:

@@ -83,7 +83,10 @@ def realtime_run(tmp_path_factory):
     # The graph runner's Fast DDS profile (large shared-memory buffers, docs/rosbags.md):
     # without it, a recorder starved of CPU on a loaded machine loses blocks of samples.
     env = {ENV_VAR: str(write_profile(logs / "fastdds_profile.xml"))}
-    with lease_domain_id(range(80, 100)) as domain:
+    # Its own domains (95-99): the other fault tests SIGKILL nodes in theirs, and Fast DDS
+    # leaves their shared-memory ports behind; a writer that later meets such a port number
+    # spends its publishes cleaning it up (seen: the simulator at 0.2x real time).
+    with lease_domain_id(range(95, 100)) as domain:
         probe = GraphProbe(domain, record)
         run["probe"] = probe
         try:

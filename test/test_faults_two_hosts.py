@@ -119,7 +119,7 @@ def two_host_run(namespaces, tmp_path_factory):
         return argv
 
     packets_before = _packets(namespaces["sim"], namespaces["sim_if"])
-    with lease_domain_id(range(80, 100)) as domain, ProcessSet(domain, logs) as procs:
+    with lease_domain_id(range(90, 95)) as domain, ProcessSet(domain, logs) as procs:
         procs.start("listener", in_ns(namespaces["sim"], PY, str(listener_py), str(domain),
                                       str(STEPS), str(out)), extra_env=sim_env)
         procs.start("controller", in_ns(namespaces["ctl"], *node("delta_control.node",
