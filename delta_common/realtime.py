@@ -22,6 +22,7 @@ may be set, so that a runner can choose before it starts any node.
 from __future__ import annotations
 
 import errno
+import functools
 import os
 import resource
 import struct
@@ -97,9 +98,11 @@ def current_policy() -> str:
     return name
 
 
+@functools.cache
 def fifo_permitted(priority: int = DEFAULT_LOOP_PRIORITY) -> bool:
     """Whether this process's children may use SCHED_FIFO ``priority`` (asked of the kernel
-    in a child process, so the caller's own policy does not change)."""
+    in a child process, so the caller's own policy does not change; asked once per
+    priority, the answer is kept for the life of the process)."""
     if not hasattr(os, "SCHED_FIFO") or not Path("/proc/self").exists():
         return False
     probe = ("import os; os.sched_setscheduler(0, os.SCHED_FIFO, "

@@ -422,6 +422,7 @@ class FastLoop:
         # destroys the subscription once no one uses it.
 
     def _rebuild_wait_set(self) -> None:
+        self._position = {id(sub): i for i, sub in enumerate(self._subs)}
         if self._subs:
             self._wait_set = _rclpy.WaitSet(
                 len(self._subs), 1, 0, 0, 0, 0, self.context.handle
@@ -454,7 +455,8 @@ class FastLoop:
         if subscriptions is None:
             indices = range(len(self._sub_handles))
         else:
-            indices = [self._subs.index(sub) for sub in subscriptions]
+            position = self._position
+            indices = [position[id(sub)] for sub in subscriptions]
         for i in indices:
             ws.add_subscription(self._sub_handles[i])
         ws.add_guard_condition(self._guard.handle)

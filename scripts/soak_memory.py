@@ -33,19 +33,11 @@ import yaml
 
 from delta_common.config import load_scenarios
 from delta_common.processes import ProcessSet, lease_domain_id
+from delta_experiment.graph import node_argv
 from delta_traj.trajectory import PickAndPlaceTrajectory
 
 SOAK_DOMAINS = range(200, 230)
 NODES = ("simulator", "controller", "trajectory", "recorder")
-
-
-def node_argv(module: str, *params: str) -> list[str]:
-    argv = [sys.executable, "-m", module]
-    if params:
-        argv.append("--ros-args")
-        for p in params:
-            argv += ["-p", p]
-    return argv
 
 
 def rss_kib(pid: int) -> int | None:
