@@ -12,6 +12,12 @@ delta_controller:
     lambda_order: 0.1                     # TDCFOS fractional order, 0 < lambda < 1 [paper Table 2]
     gl_memory: 1000                       # GL short memory N, past samples (1 s) [assumption]
     sampling_period: 0.001                # s, h = TDE delay L [paper section 4]
+    # How TDCIOS and TDC form edot (eq. 7); TDCFOS always differentiates the sampled e.
+    # sampled_error: backward difference of the sampled e (GL order 1), so TDCIOS is the
+    #   lambda -> 0 limit of TDCFOS (the fair comparison, docs/control.md);
+    # reference_velocity: analytic qd_d minus backward-difference qd (eq. 7 read literally,
+    #   the first wave's results; it adds a (h/2)*qd_d position bias).
+    edot_source: sampled_error            # sampled_error | reference_velocity [assumption]
     # Conventional TDC baseline (eq. 8 corrected: u = qdd_d + k_d*edot + k_p*e). The paper
     # gives no TDC gains; Table 2's k_p is a sliding (switching) gain, so TDC has its own.
     tdc_k_d: [1800.474, 1800.474, 1800.474]  # 1/s, same as Table 2 k_d [assumption]

@@ -14,8 +14,17 @@ desired acceleration ``u`` (``e = q_d - q``, READING-NOTES.md):
   (Table 2's ``k_p`` is a switching gain, not a proportional one).
 
 The controller sees only the measured (quantised) positions, its own past torques and the
-reference ``q_d, q̇_d, q̈_d``; ``ė = q̇_d - q̇`` with ``q̇`` the backward difference of the
-measured positions.
+reference ``q_d, q̇_d, q̈_d``. How TDCIOS and TDC form ``ė`` (eq. 7) is the parameter
+``edot_source`` (:data:`EDOT_SOURCES`):
+
+* ``sampled_error`` (default): ``ė_k = (e_k - e_{k-1}) / h``, the backward difference of the
+  sampled error. It is the GL operator of order 1 (eq. 24 with ``c_0 = 1, c_1 = -1``), the
+  same discrete derivative TDCFOS applies through ``D^{1∓λ}``, so TDCIOS is exactly the
+  ``λ → 0`` limit of TDCFOS and the two laws differ only in the fractional order;
+* ``reference_velocity``: eq. 7 read literally, ``ė = q̇_d - q̇`` with the analytic ``q̇_d``
+  and the backward difference ``q̇ = (q_k - q_{k-1}) / h``. That ``q̇`` lags half a sample
+  behind ``q̇_d``; through the TDE's integral action this becomes a position bias of about
+  ``(h/2) q̇_d`` (docs/control.md). The first wave's results used this form.
 
 Public API (other packages code against these names)::
 
@@ -50,6 +59,7 @@ from delta_control.tde import TimeDelayEstimator
 
 __all__ = [
     "DIAGNOSTIC_NAMES",
+    "EDOT_SOURCES",
     "JOINTS",
     "LAW_NAMES",
     "NODE_NAME",
@@ -74,6 +84,10 @@ DIAGNOSTIC_NAMES: tuple[str, ...] = tuple(
     f"{quantity}_{joint}" for quantity in ("s", "n_hat", "u") for joint in (1, 2, 3)
 )
 """Layout of :attr:`ControlLaw.diagnostics`: s_1..3, n_hat_1..3, u_1..3."""
+
+
+EDOT_SOURCES: tuple[str, ...] = ("sampled_error", "reference_velocity")
+"""Valid values of ``edot_source``: how TDCIOS and TDC form ``ė`` (see the module doc)."""
 
 
 class ControllerParameterError(ValueError):
@@ -151,6 +165,8 @@ class ControllerParams:
         sampling_period: h = L, seconds.
         tdc_k_d: derivative gain of the TDC baseline (eq. 8), 1/s.
         tdc_k_p: proportional gain of the TDC baseline (eq. 8), 1/s².
+        edot_source: how TDCIOS and TDC form ``ė`` (eq. 7), one of :data:`EDOT_SOURCES`;
+            TDCFOS ignores it (its GL operators always differentiate the sampled ``e``).
 
     Raises:
         ControllerParameterError: naming the first bad parameter.
@@ -165,6 +181,7 @@ class ControllerParams:
     sampling_period: Any = None
     tdc_k_d: Any = None
     tdc_k_p: Any = None
+    edot_source: str | None = None
 
     FIELD_NAMES: ClassVar[tuple[str, ...]] = (
         "law",
@@ -176,6 +193,7 @@ class ControllerParams:
         "sampling_period",
         "tdc_k_d",
         "tdc_k_p",
+        "edot_source",
     )
 
     def __post_init__(self) -> None:
@@ -195,6 +213,12 @@ class ControllerParams:
                 "law", f"must be one of {', '.join(LAW_NAMES)}, got {law!r}"
             )
         set_field("law", law.strip().lower())
+        source = self.edot_source
+        if not isinstance(source, str) or source.strip().lower() not in EDOT_SOURCES:
+            raise ControllerParameterError(
+                "edot_source", f"must be one of {', '.join(EDOT_SOURCES)}, got {source!r}"
+            )
+        set_field("edot_source", source.strip().lower())
         for name in _VECTOR_FIELDS:
             set_field(name, _positive_vector(name, getattr(self, name)))
         lam = _real("lambda_order", self.lambda_order)
@@ -299,6 +323,8 @@ class ControlLaw(ABC):
         self._tde = TimeDelayEstimator(params.m_bar, self.period, JOINTS, self._n_hat)
         self._e = np.zeros(JOINTS, dtype=np.float64)
         self._edot = np.zeros(JOINTS, dtype=np.float64)
+        self._e_previous = np.zeros(JOINTS, dtype=np.float64)
+        self._edot_from_samples = params.edot_source == "sampled_error"
         self._switch = np.zeros(JOINTS, dtype=np.float64)
         self._armed = False
         self._first_sample = True
@@ -363,9 +389,24 @@ class ControlLaw(ABC):
     def _errors(
         self, q_meas: NDArray[np.float64], q_d: NDArray[np.float64], qd_d: NDArray[np.float64]
     ) -> None:
-        """``e = q_d - q`` (eq. 6) and ``ė = q̇_d - q̇`` (eq. 7, backward-difference q̇)."""
-        np.subtract(q_d, q_meas, out=self._e)
-        np.subtract(qd_d, self._tde.velocity, out=self._edot)
+        """``e = q_d - q`` (eq. 6) and ``ė`` (eq. 7) as ``edot_source`` says.
+
+        ``sampled_error``: ``ė_k = (e_k - e_{k-1}) / h`` (GL order 1, eq. 24), with the error
+        before the first sample taken equal to the first one (robot at rest, as TDCFOS's
+        GL history); ``reference_velocity``: ``ė = q̇_d - q̇`` with the backward-difference
+        ``q̇`` of the TDE (:attr:`TimeDelayEstimator.velocity`).
+        """
+        e, edot = self._e, self._edot
+        np.subtract(q_d, q_meas, out=e)
+        if self._edot_from_samples:
+            if self._first_sample:
+                np.copyto(self._e_previous, e)
+                self._first_sample = False
+            np.subtract(e, self._e_previous, out=edot)
+            np.multiply(edot, 1.0 / self.period, out=edot)
+            np.copyto(self._e_previous, e)
+        else:
+            np.subtract(qd_d, self._tde.velocity, out=edot)
 
     def _fail(self, *inputs: NDArray[np.float64]) -> None:
         self._armed = False

@@ -56,6 +56,7 @@ from delta_common.spin import (
 from delta_common.timebase import stamp_to_seconds
 from delta_control.laws import (
     DIAGNOSTIC_NAMES,
+    EDOT_SOURCES,
     LAW_NAMES,
     ControllerInputError,
     ControllerParameterError,
@@ -144,6 +145,11 @@ def controller_param_specs(defaults: ControllerParams | None = None) -> tuple[Pa
                   range=positive, unit="1/s", read_only=True),
         ParamSpec("tdc_k_p", d["tdc_k_p"], "TDC baseline proportional gain (eq. 8)",
                   length=3, range=positive, unit="1/s^2", read_only=True),
+        ParamSpec("edot_source", d["edot_source"], "how TDCIOS and TDC form the error rate "
+                  "(eq. 7): sampled_error = backward difference of the sampled e (GL order 1, "
+                  "the lambda -> 0 limit of TDCFOS); reference_velocity = analytic qd_d minus "
+                  "backward-difference qd (eq. 7 literally)", choices=EDOT_SOURCES,
+                  read_only=True),
         ParamSpec("mode", "lockstep", "timing mode", choices=("lockstep", "realtime"),
                   read_only=True),
         ParamSpec("recorders", 0, "extra readers (recorders) every output topic must have before "

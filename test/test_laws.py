@@ -277,22 +277,70 @@ def test_tdcfos_follows_eqs_26_28(params: ControllerParams) -> None:
     np.testing.assert_allclose(r["u"], u, rtol=1e-9, atol=1e-6)
 
 
+@pytest.mark.parametrize("source", ["sampled_error", "reference_velocity"])
 @pytest.mark.parametrize("name", ["tdcios", "tdc"])
 def test_integer_order_laws_follow_eqs_29_and_8_corrected(
-    name: str, params: ControllerParams
+    name: str, source: str, params: ControllerParams
 ) -> None:
-    r = _record(name, params)
+    p = params.replace(edot_source=source)
+    r = _record(name, p)
     e = r["q_d"] - r["q"]
-    qd = np.diff(_history(r["q"], r["q"][0], 1), axis=0) / H  # backward difference
-    edot = r["qd_d"] - qd
+    if source == "sampled_error":
+        edot = np.diff(_history(e, e[0], 1), axis=0) / H  # backward difference of e
+    else:
+        qd = np.diff(_history(r["q"], r["q"][0], 1), axis=0) / H  # backward difference
+        edot = r["qd_d"] - qd
     if name == "tdcios":
-        s = edot + params.k_d * e
-        u = r["qdd_d"] + params.k_d * edot + params.k_p * np.sign(s)
+        s = edot + p.k_d * e
+        u = r["qdd_d"] + p.k_d * edot + p.k_p * np.sign(s)
     else:
         s = e  # TDC has no surface; the slot carries e
-        u = r["qdd_d"] + params.tdc_k_d * edot + params.tdc_k_p * e
+        u = r["qdd_d"] + p.tdc_k_d * edot + p.tdc_k_p * e
     np.testing.assert_allclose(r["s"], s, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(r["u"], u, rtol=1e-9, atol=1e-6)
+
+
+def test_edot_source_default_and_choices(params: ControllerParams) -> None:
+    assert ControllerParams().edot_source == "sampled_error"
+    assert params.replace(edot_source=" Reference_Velocity ").edot_source == (
+        "reference_velocity"
+    )
+    with pytest.raises(ControllerParameterError, match="edot_source"):
+        params.replace(edot_source="analytic")
+
+
+def _synthetic_inputs(steps: int = 3000) -> list[tuple[np.ndarray, ...]]:
+    """A 1 Hz reference per joint and a lagging, quantised measurement of it."""
+    t = np.arange(steps)[:, None] * H
+    phase = np.array([0.0, 2.0, 4.0])
+    w = 2.0 * np.pi
+    resolution = 2.0 * np.pi / 49152.0
+    q_meas = np.round((1.0 + 0.2 * np.sin(w * (t - 0.002) + phase)) / resolution) * resolution
+    q_d = 1.0 + 0.2 * np.sin(w * t + phase)
+    qd_d = 0.2 * w * np.cos(w * t + phase)
+    qdd_d = -0.2 * w**2 * np.sin(w * t + phase)
+    return [(q_meas[k], q_d[k], qd_d[k], qdd_d[k]) for k in range(steps)]
+
+
+def test_tdcios_is_the_lambda_to_zero_limit_of_tdcfos(params: ControllerParams) -> None:
+    """Eqs. 26-28 at λ -> 0 are eq. 29 (corrected) when ė is GL order 1 of the sampled e.
+
+    Relative agreement of the torque sequences, 1e-5 of their largest magnitude; with
+    ``reference_velocity`` the two laws differ by far more (the half-sample lag of q̇).
+    """
+    inputs = _synthetic_inputs()
+    limit = make_law("tdcfos", params.replace(lambda_order=1e-6))
+    limit.reset(inputs[0][0])
+    tau_limit = np.array([limit.step(*row) for row in inputs])
+    scale = np.abs(tau_limit).max()
+    gaps = {}
+    for source in ("sampled_error", "reference_velocity"):
+        law = make_law("tdcios", params.replace(edot_source=source))
+        law.reset(inputs[0][0])
+        tau = np.array([law.step(*row) for row in inputs])
+        gaps[source] = np.abs(tau - tau_limit).max() / scale
+    assert gaps["sampled_error"] < 1e-5, gaps
+    assert gaps["reference_velocity"] > 1e-2, gaps
 
 
 def test_diagnostics_layout_and_read_only(params: ControllerParams) -> None:
