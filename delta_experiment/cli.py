@@ -3,16 +3,25 @@
 By default every node runs as its own process over DDS (lockstep), the recorder writes a
 bag per run and the tables come from the bags. ``--headless`` runs plant and controller in
 one process without ROS (fast sweeps, and the reference for the lockstep test).
+
+The laws are labels of ``delta_experiment.variants``: ``tdcfos``, ``tdcios`` (ė from the
+sampled error, the λ → 0 limit of TDCFOS), ``tdcios_rv`` (ė = q̇_d − q̇, eq. 7 literally),
+``tdc``, ``tdc_rv``. After the tables, the seeded statistics (headless, encoder noise and a
+random initial offset per seed, config/experiment.yaml) give each figure and each
+reduction with its 95 % bootstrap interval (``--seeds 0`` skips them).
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+import time
 
 import numpy as np
 
-LAWS = ("tdcfos", "tdcios", "tdc")
+from delta_experiment.variants import DEFAULT_LABELS, VARIANTS, variant
+
+LAWS = tuple(VARIANTS)
 SCENARIOS = ("scenario1", "scenario2")
 
 
@@ -22,13 +31,18 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--headless", action="store_true",
                         help="plant and controller in one process, no DDS")
     parser.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), choices=SCENARIOS)
-    parser.add_argument("--laws", nargs="+", default=["tdcfos", "tdcios"], choices=LAWS)
+    parser.add_argument("--laws", nargs="+", default=list(DEFAULT_LABELS), choices=LAWS,
+                        help="law variants to run (default: %(default)s)")
     parser.add_argument("--out", default="runs", help="parent folder of the run folder")
     parser.add_argument("--seed", type=int, default=0, help="plant noise seed")
     parser.add_argument("--settle", type=float, default=0.2,
                         help="seconds of rest recorded after the path ends")
     parser.add_argument("--max-steps", type=int, default=None,
                         help="stop each run after this many 1 ms steps (quick checks)")
+    parser.add_argument("--seeds", type=int, default=None, metavar="N",
+                        help="seeded headless repeats per (law, scenario) for the 95 %% "
+                        "intervals (default: statistics.seeds of config/experiment.yaml; "
+                        "0 = no statistics)")
     parser.add_argument("--realtime-priority", default="auto", metavar="auto|off|N",
                         help="SCHED_FIFO for the graph's nodes: simulator and controller at "
                         "N, trajectory N-1, recorder N+1 (it sleeps between takes); auto "
@@ -41,31 +55,33 @@ def run_headless(args: argparse.Namespace) -> int:
     from delta_experiment.headless import run_episode
     from delta_experiment.results import new_run_dir, write_results
 
-    run_dir = new_run_dir(args.out, "headless")
+    run_dir = args.run_dir = new_run_dir(args.out, "headless")
     results: dict[str, dict[str, object]] = {}
     extra: dict[str, object] = {"mode": "headless", "runs": {}}
     total = len(args.scenarios) * len(args.laws)
     index = 0
     for scenario in args.scenarios:
-        for law in args.laws:
+        for label in args.laws:
             index += 1
-            print(f"[{index}/{total}] {scenario} {law}: running headless ...", flush=True)
-            record = run_episode(law, scenario, seed=args.seed, settle_s=args.settle,
-                                 max_steps=args.max_steps)
+            law = variant(label)
+            print(f"[{index}/{total}] {scenario} {label}: running headless ...", flush=True)
+            record = run_episode(law.law, scenario, params=law.params(), seed=args.seed,
+                                 settle_s=args.settle, max_steps=args.max_steps)
             m = record.metrics
-            results.setdefault(scenario, {})[law] = m
+            results.setdefault(scenario, {})[label] = m
             sim_s = len(record.t) * 1e-3
-            extra["runs"][f"{scenario}_{law}"] = {
+            extra["runs"][f"{scenario}_{label}"] = {
                 "steps": len(record.t), "wall_s": record.wall_time_s,
                 "real_time_factor": sim_s / record.wall_time_s, "fault": record.fault,
                 "tau_peak": np.abs(record.tau).max(axis=0),
+                "torque_variation": record.torque_variation,
             }
             note = f", FAULT {record.fault}" if record.fault else ""
-            print(f"[{index}/{total}] {scenario} {law}: {len(record.t)} steps in "
+            print(f"[{index}/{total}] {scenario} {label}: {len(record.t)} steps in "
                   f"{record.wall_time_s:.1f} s ({sim_s / record.wall_time_s:.1f}x real time), "
-                  f"RMSE norm {m.rmse_norm:.4f} rad, MAE max {m.mae_max:.4f} rad{note}",
+                  f"RMSE norm {m.rmse_norm:.4g} rad, MAE max {m.mae_max:.4g} rad{note}",
                   flush=True)
-            np.savez_compressed(run_dir / f"{scenario}_{law}.npz", t=record.t, q=record.q,
+            np.savez_compressed(run_dir / f"{scenario}_{label}.npz", t=record.t, q=record.q,
                                 q_true=record.q_true, q_d=record.q_d, tau=record.tau,
                                 tau_applied=record.tau_applied, plate=record.plate,
                                 plate_d=record.plate_d)
@@ -76,13 +92,59 @@ def run_headless(args: argparse.Namespace) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    if args.headless:
-        return run_headless(args)
-    from delta_experiment.graph import run_graph
+def run_statistics(args: argparse.Namespace) -> int:
+    """The seeded repeats, printed and written as ``statistics.md`` / ``statistics.json``."""
+    from delta_experiment.statistics import (
+        StatisticsConfigError,
+        StatisticsSettings,
+        format_statistics,
+        seed_study,
+        write_study,
+    )
 
-    return run_graph(args)
+    try:
+        changes = {} if args.seeds is None else {"seeds": args.seeds}
+        settings = StatisticsSettings.from_config(**changes)
+    except StatisticsConfigError as exc:
+        print(f"delta_experiment: {exc}", file=sys.stderr, flush=True)
+        return 2
+    print(f"delta_experiment: statistics, {settings.seeds} seeds x {len(args.laws)} laws x "
+          f"{len(args.scenarios)} scenarios, headless on {settings.worker_count()} "
+          "processes", flush=True)
+    study = seed_study(args.laws, args.scenarios, settings,
+                       progress=lambda line: print(f"delta_experiment: {line}", flush=True))
+    text = format_statistics(study)
+    run_dir = getattr(args, "run_dir", None)
+    if run_dir is not None:
+        (run_dir / "statistics.md").write_text(text + "\n")
+        write_study(study, run_dir / "statistics.json")
+    print()
+    print("## Statistics over seeds (headless)")
+    print()
+    print(text)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    started = time.monotonic()
+    args = build_parser().parse_args(argv)
+    if args.seeds is not None and args.seeds != 0 and args.seeds < 2:
+        print("delta_experiment: --seeds must be 0 or at least 2", file=sys.stderr)
+        return 2
+    if args.headless:
+        code = run_headless(args)
+    else:
+        from delta_experiment.graph import run_graph
+
+        code = run_graph(args)
+    if code == 0 and args.seeds != 0:
+        if args.max_steps is None:
+            code = run_statistics(args)
+        else:
+            print("delta_experiment: statistics skipped (--max-steps cuts the episodes short)",
+                  flush=True)
+    print(f"delta_experiment: done in {time.monotonic() - started:.1f} s wall", flush=True)
+    return code
 
 
 if __name__ == "__main__":

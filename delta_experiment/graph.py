@@ -22,6 +22,7 @@ from delta_bag.fastdds import write_profile
 from delta_common.config import load_robot, load_scenarios
 from delta_common.processes import ProcessSet, lease_domain_id
 from delta_common.realtime import DEFAULT_LOOP_PRIORITY, MAX_PRIORITY, fifo_permitted
+from delta_experiment.variants import variant
 from delta_traj.trajectory import PickAndPlaceTrajectory
 
 #: Domain IDs the runner leases from (tests use 40-99).
@@ -99,7 +100,7 @@ class GraphRunError(RuntimeError):
 @dataclass
 class RunSpec:
     scenario: str
-    law: str
+    law: str  # law label of delta_experiment.variants (tdcfos, tdcios, tdcios_rv, ...)
     steps: int
     bag: Path
     logs: Path
@@ -157,7 +158,7 @@ def run_one(domain: int, spec: RunSpec, prefix: str, extra_params: list[str],
                 "delta_bag.recorder_node", f"bag_path:={spec.bag}",
                 f"scenario:={spec.scenario}", f"law:={spec.law}", prio["recorder"]),
             "controller": node_argv(
-                "delta_control.node", f"law:={spec.law}", "recorders:=1",
+                "delta_control.node", *variant(spec.law).ros_parameters(), "recorders:=1",
                 prio["controller"], *extra_params),
             "trajectory": node_argv(
                 "delta_traj.node", f"scenario:={spec.scenario}", "recorders:=1",
@@ -207,7 +208,7 @@ def run_graph(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"delta_experiment: {exc}", file=sys.stderr, flush=True)
         return 2
-    run_dir = new_run_dir(args.out, "graph")
+    run_dir = args.run_dir = new_run_dir(args.out, "graph")
     # Larger Fast DDS shared-memory buffers for every node (docs/rosbags.md, "Loss under
     # overload"): without them a starved reader can lose a block of 1 kHz messages.
     profile = write_profile(run_dir / "fastdds_profile.xml")
@@ -251,6 +252,8 @@ def analyze_run(run_dir: Path, bags: list[Path], laws: list[str]) -> int:
     argv = [*map(str, bags), "--out", str(out)]
     if "tdcios" in laws:
         argv += ["--baseline", "tdcios"]
+    elif "tdcios_rv" in laws:
+        argv += ["--baseline", "tdcios_rv"]
     code = analyze_main(argv)
     if code != 0:
         return code

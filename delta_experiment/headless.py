@@ -23,7 +23,11 @@ from numpy.typing import NDArray
 from delta_common.config import load_robot, load_scenarios
 from delta_common.timebase import step_time
 from delta_control.laws import ControllerParams, make_law
-from delta_control.metrics import TrackingMetrics, tracking_metrics
+from delta_control.metrics import (
+    TrackingMetrics,
+    chattering_total_variation,
+    tracking_metrics,
+)
 from delta_sim.plant import DeltaPlant
 from delta_traj.kinematics import DeltaGeometry
 from delta_traj.trajectory import JointReference, PickAndPlaceTrajectory, path_start_joints
@@ -56,6 +60,12 @@ class EpisodeRecord:
         return tracking_metrics(self.q_d, self.q)
 
     @property
+    def torque_variation(self) -> float:
+        """Chattering: total variation per second of the commanded torque, mean over the
+        joints (N·m/s, :func:`delta_control.metrics.chattering_total_variation`)."""
+        return float(np.mean(chattering_total_variation(self.tau, float(self.t[1] - self.t[0]))))
+
+    @property
     def steps_per_second(self) -> float:
         return len(self.t) / self.wall_time_s if self.wall_time_s > 0 else float("nan")
 
@@ -64,8 +74,13 @@ def run_episode(law_name: str, scenario: str, *, robot_cfg: dict[str, Any] | Non
                 scenarios_cfg: dict[str, Any] | None = None,
                 params: ControllerParams | None = None, seed: int = 0,
                 settle_s: float = DEFAULT_SETTLE_S, max_steps: int | None = None,
-                disturbances: dict[str, Any] | None = None) -> EpisodeRecord:
-    """Run one law on one scenario on the PyBullet plant; return every sample."""
+                disturbances: dict[str, Any] | None = None,
+                initial_offset: NDArray[np.float64] | None = None) -> EpisodeRecord:
+    """Run one law on one scenario on the PyBullet plant; return every sample.
+
+    ``initial_offset`` (rad, ``(3,)``) starts the robot at rest that far from the path's
+    first point (the seeded statistics use it); ``None`` starts it on the path.
+    """
     robot_cfg = robot_cfg or load_robot()
     scenarios_cfg = scenarios_cfg or load_scenarios()
     params = params or ControllerParams.from_ros_params_file()
@@ -79,7 +94,10 @@ def run_episode(law_name: str, scenario: str, *, robot_cfg: dict[str, Any] | Non
         n = min(n, max_steps)
 
     plant = DeltaPlant(robot_cfg, seed=seed, disturbances=disturbances)
-    state = plant.reset(path_start_joints(geometry, scenarios_cfg))
+    q_start = path_start_joints(geometry, scenarios_cfg)
+    if initial_offset is not None:
+        q_start = q_start + np.asarray(initial_offset, dtype=np.float64).reshape(3)
+    state = plant.reset(q_start)
     law.reset(state.q)
 
     t = np.empty(n)

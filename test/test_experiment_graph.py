@@ -20,7 +20,7 @@ def test_graph_experiment_records_bags_and_prints_tables(tmp_path, capsys) -> No
                  "--max-steps", str(STEPS), "--out", str(tmp_path)])
     printed = capsys.readouterr().out
     assert code == 0, printed[-3000:]
-    assert "Scenario 1 (Table 3)" in printed and "TDCIOS (paper)" in printed
+    assert "Scenario 1 (Table 3)" in printed and "TDCIOS (paper, as rad)" in printed
     assert "step 400/400" in printed  # progress lines from the simulator
     run_dir = next(tmp_path.iterdir())
     payload = json.loads((run_dir / "results.json").read_text())

@@ -52,7 +52,8 @@ def test_cli_headless_writes_tables_json_csv(tmp_path, capsys) -> None:
                  "--max-steps", "400", "--out", str(tmp_path)])
     assert code == 0
     printed = capsys.readouterr().out
-    assert "Scenario 1 (Table 3)" in printed and "TDCFOS (paper)" in printed
+    assert "Scenario 1 (Table 3)" in printed and "TDCFOS (paper, as rad)" in printed
+    assert "TDCIOS (paper, as deg → rad)" in printed
     run_dir = next(tmp_path.iterdir())
     payload = json.loads((run_dir / "results.json").read_text())
     assert set(payload["results"]["scenario1"]) == {"tdcfos", "tdcios"}
