@@ -27,7 +27,6 @@ import numpy as np
 
 from delta_bag import topics as graph
 from delta_bag.bagio import Bag, open_bag
-from delta_bag.cdr import CdrError, decode_columns
 from delta_bag.errors import (
     BagError,
     BagFormatError,
@@ -35,6 +34,7 @@ from delta_bag.errors import (
     MissingTopicError,
     WrongTypeError,
 )
+from delta_common.cdr import CdrError, decode_columns
 from delta_common.timebase import NS_PER_S, stamp_to_seconds
 
 try:  # the project's metrics (Tables 3-4 definitions); same API as the fallback below

@@ -19,9 +19,8 @@ import numpy as np
 from rosbags.interfaces import MessageDefinitionFormat, Qos
 from rosbags.rosbag2 import Reader
 from rosbags.rosbag2.storage_mcap import McapReader
-from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+from rosbags.typesys import get_types_from_msg
 
-from delta_bag.cdr import MessageBlock
 from delta_bag.errors import (
     BagError,
     BagFormatError,
@@ -32,14 +31,10 @@ from delta_bag.errors import (
     one_line,
 )
 from delta_bag.mcap_index import read_channels
+from delta_common.cdr import MessageBlock, jazzy_typestore
 
 STORAGE_SUFFIXES = (".mcap", ".db3")
 RECOVER_HINT = "python -m delta_bag.recover"
-
-
-def jazzy_typestore() -> Any:
-    """A fresh ``rosbags`` typestore of ROS 2 Jazzy's standard messages."""
-    return get_typestore(Stores.ROS2_JAZZY)
 
 
 @dataclass(frozen=True)
@@ -56,7 +51,7 @@ class TopicInfo:
 @dataclass
 class RawTopic:
     """Serialized messages of one topic in bag time order: bag timestamps (ns) and the
-    CDR bytes, packed in one :class:`~delta_bag.cdr.MessageBlock`."""
+    CDR bytes, packed in one :class:`~delta_common.cdr.MessageBlock`."""
 
     name: str
     msgtype: str

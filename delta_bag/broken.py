@@ -21,7 +21,8 @@ import numpy as np
 from ruamel.yaml import YAML
 
 from delta_bag import topics as graph
-from delta_bag.synthetic import encode_many, make_run, run_messages, write_bag, write_run_bag
+from delta_bag.synthetic import make_run, run_messages, write_bag, write_run_bag
+from delta_common.cdr import encode_columns
 
 
 @dataclass(frozen=True)
@@ -261,14 +262,14 @@ def make_broken_inputs(root: str | Path) -> list[BrokenInput]:
         header=ts.types["std_msgs/msg/Header"](
             stamp=ts.types["builtin_interfaces/msg/Time"](sec=0, nanosec=0), frame_id=""),
         joint_names=list(graph.JOINT_NAMES), points=[])
-    point_less[graph.REFERENCE] = (graph.TRAJECTORY_TYPE, ref_t, encode_many(
-        ts, graph.TRAJECTORY_TYPE, empty_traj, {}, len(ref_t)))
+    point_less[graph.REFERENCE] = (graph.TRAJECTORY_TYPE, ref_t, encode_columns(
+        graph.TRAJECTORY_TYPE, empty_traj, {}, len(ref_t), ts))
     path = write_bag(root / "reference_without_points", point_less)
     add("reference messages without a point", path, replay=False)
     return cases
 
 
 def _typestore() -> object:
-    from delta_bag.bagio import jazzy_typestore
+    from delta_common.cdr import jazzy_typestore
 
     return jazzy_typestore()

@@ -8,7 +8,7 @@ channel: the (log time, offset) of each of that channel's messages in the chunk.
 module reads those indexes with ``np.frombuffer``, checks every referenced record
 (opcode, channel, bounds) with vectorized comparisons, and returns the message payloads
 of a topic as one byte buffer with start offsets and lengths
-(:class:`delta_bag.cdr.MessageBlock`), never touching the other topics' records.
+(:class:`delta_common.cdr.MessageBlock`), never touching the other topics' records.
 
 Any inconsistency raises :class:`delta_bag.errors.BagFormatError`; a file without
 message indexes makes :func:`read_channels` return None (the caller then uses
@@ -24,8 +24,8 @@ from typing import Any, BinaryIO
 import numpy as np
 from rosbags.rosbag2.storage_mcap import decompress
 
-from delta_bag.cdr import MessageBlock
 from delta_bag.errors import BagFormatError
+from delta_common.cdr import MessageBlock
 
 _OP_MESSAGE = 0x05
 _OP_MESSAGE_INDEX = 0x07

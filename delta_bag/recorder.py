@@ -36,9 +36,9 @@ from typing import Any
 
 from rosbags.interfaces import Qos
 from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
-from rosbags.typesys import Stores, get_typestore
 
 from delta_bag.errors import RecorderError
+from delta_common.cdr import jazzy_typestore
 
 #: Rosbag2 metadata version written (9 is what Jazzy's rosbag2 writes).
 BAG_VERSION = 9
@@ -51,10 +51,6 @@ STORAGE_PLUGINS: dict[str, StoragePlugin] = {
 
 _STOP = object()
 _ADD_TOPIC = object()
-
-
-def _typestore() -> Any:
-    return get_typestore(Stores.ROS2_JAZZY)
 
 
 def _describe_os_error(exc: OSError, path: Path) -> str:
@@ -107,7 +103,7 @@ class BagRecorder:
         self.storage = storage
         self.flush_interval_s = float(flush_interval_s)
         self.custom_data = dict(custom_data or {})
-        self._typestore = _typestore()
+        self._typestore = jazzy_typestore()
         self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self._lock = threading.Lock()
         self._topics: dict[str, str] = {}

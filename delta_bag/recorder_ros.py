@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import bisect
 import contextlib
-import struct
 import sys
 import time
 from collections.abc import Sequence
@@ -45,6 +44,7 @@ from delta_bag.errors import (
 )
 from delta_bag.recorder import DEFAULT_FLUSH_INTERVAL_S, STORAGE_PLUGINS, BagRecorder
 from delta_bag.ros_glue import message_class, qos_to_bag, subscription_qos
+from delta_common.cdr import stamp_ns
 from delta_common.ros_params import (
     ParameterValidationError,
     ParamKind,
@@ -63,7 +63,6 @@ from delta_common.spin import (
     stop_requested,
     stop_signal,
 )
-from delta_common.timebase import join_stamp
 
 NODE_NAME = "delta_recorder"
 DIAGNOSTICS_PERIOD_S = 1.0
@@ -71,7 +70,6 @@ DIAGNOSTICS_PERIOD_S = 1.0
 LOOP_WAIT_S = 0.05
 #: Default seconds between two takes (docs/benchmarks.md, "polling_recorder").
 DEFAULT_POLL_PERIOD_S = 0.01
-_CLOCK_FIELDS = struct.Struct("<iI")  # builtin_interfaces/Time after the 4-byte CDR header
 
 
 def parse_topic_types(entries: Sequence[str]) -> dict[str, str]:
@@ -251,8 +249,7 @@ class Recorder:
                 taken += 1
                 received = info["received_timestamp"] or time.time_ns()
                 if is_clock and sim and len(data) >= 12:
-                    sec, nanosec = _CLOCK_FIELDS.unpack_from(data, 4)
-                    self.sim_time_ns = join_stamp(sec, nanosec)
+                    self.sim_time_ns = stamp_ns(data)
                     if clock_received and received < clock_received[-1]:
                         received = clock_received[-1]  # keep the list sorted
                     clock_received.append(received)

@@ -32,9 +32,10 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.rosbag2.metadata import parse_qos
 from rosbags.typesys import get_types_from_msg
 
-from delta_bag.bagio import STORAGE_SUFFIXES, jazzy_typestore
+from delta_bag.bagio import STORAGE_SUFFIXES
 from delta_bag.errors import EXIT_BAD_INPUT, BagError, BagFormatError, BagNotFoundError
 from delta_bag.recorder import BAG_VERSION
+from delta_common.cdr import jazzy_typestore
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _U16 = struct.Struct("<H")

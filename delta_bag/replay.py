@@ -24,8 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from delta_bag import topics as graph
-from delta_bag.cdr import CdrError, MessageBlock, check_messages
 from delta_bag.errors import EXIT_BAD_INPUT, BagError, MissingTopicError, WrongTypeError, one_line
+from delta_common.cdr import CdrError, MessageBlock, check_messages
 
 PROG = "delta_replay"
 DEFAULT_CLOCK_HZ = 100.0

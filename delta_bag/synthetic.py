@@ -4,9 +4,9 @@
 tracking error, torques with a chosen chattering, plate paths); :func:`write_run_bag`
 writes them as a rosbag2 bag exactly as the recorder would (every topic of
 ARCHITECTURE.md at 1 kHz, ``/diagnostics`` at 10 Hz, bag time = stamp). Messages are
-encoded by :func:`encode_many`: one message serialized by ``rosbags``, its byte layout
-found by :func:`delta_bag.cdr.layout_of`, then the numeric fields of all messages written
-as columns, so a 60 s bag (420 000 messages) takes seconds, not minutes.
+encoded by :func:`delta_common.cdr.encode_columns`: one message serialized by ``rosbags``,
+its byte layout found by :func:`delta_common.cdr.layout_of`, then the numeric fields of all
+messages written as columns, so a 60 s bag (420 000 messages) takes seconds, not minutes.
 
 Knobs for tests: ``reference_lead`` (the reference arrives that many steps before the
 state it belongs to), ``drop_states_every`` (missing joint-state samples, so pairing by
@@ -25,26 +25,9 @@ import numpy as np
 from rosbags.rosbag2 import StoragePlugin, Writer
 
 from delta_bag import topics as graph
-from delta_bag.bagio import jazzy_typestore
-from delta_bag.cdr import layout_of
 from delta_bag.recorder import BAG_VERSION
+from delta_common.cdr import encode_columns, jazzy_typestore
 from delta_common.timebase import DEFAULT_PERIOD_NS, NS_PER_S
-
-
-def encode_many(
-    typestore: Any, msgtype: str, template: Any, columns: Mapping[str, np.ndarray], n: int
-) -> list[bytes]:
-    """``n`` CDR messages equal to ``template`` except the numeric ``columns`` (path ->
-    values of shape ``(n,)`` or ``(n, count)``; the template fixes every array length)."""
-    raw = bytes(typestore.serialize_cdr(template, msgtype))
-    layout = layout_of(raw, msgtype, typestore)
-    block = np.tile(np.frombuffer(raw, dtype=np.uint8), (n, 1))
-    for path, values in columns.items():
-        off, dtype, count = layout.numeric[path]
-        width = max(count, 1)
-        array = np.ascontiguousarray(np.asarray(values).astype(dtype).reshape(n, width))
-        block[:, off:off + array.itemsize * width] = array.view(np.uint8).reshape(n, -1)
-    return [row.tobytes() for row in block]
 
 
 @dataclass
@@ -121,6 +104,10 @@ def run_messages(
         return T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=0, nanosec=0),
                                         frame_id="")
 
+    def encode(msgtype: str, template: Any, columns: dict[str, np.ndarray]) -> list[bytes]:
+        count = len(next(iter(columns.values())))
+        return encode_columns(msgtype, template, columns, count, ts)
+
     def vec(values: np.ndarray) -> np.ndarray:
         return np.resize(values, (values.shape[0], j)) if j != 3 else values
 
@@ -134,14 +121,14 @@ def run_messages(
     velocity = np.gradient(run.q, axis=0) * (NS_PER_S / period) if n > 1 else 0 * run.q
     cols = {**_stamp_columns("header.stamp.", stamps), "position": vec(run.q),
             "velocity": vec(velocity), "effort": vec(run.tau)}
-    msgs = encode_many(ts, graph.JOINT_STATE_TYPE, js_template, cols, n)
+    msgs = encode(graph.JOINT_STATE_TYPE, js_template, cols)
     out[graph.JOINT_STATES] = (graph.JOINT_STATE_TYPE, stamps[keep],
                                [m for m, k in zip(msgs, keep, strict=True) if k])
     cmd_template = T[graph.JOINT_STATE_TYPE](header=header(), name=names, position=np.zeros(0),
                                              velocity=np.zeros(0), effort=np.zeros(j))
     cols = {**_stamp_columns("header.stamp.", stamps), "effort": vec(run.tau)}
     out[graph.EFFORT_COMMAND] = (graph.JOINT_STATE_TYPE, stamps + 200_000,
-                                 encode_many(ts, graph.JOINT_STATE_TYPE, cmd_template, cols, n))
+                                 encode(graph.JOINT_STATE_TYPE, cmd_template, cols))
     point = T["trajectory_msgs/msg/JointTrajectoryPoint"](
         positions=np.zeros(j), velocities=np.zeros(j), accelerations=np.zeros(j),
         effort=np.zeros(0), time_from_start=T["builtin_interfaces/msg/Duration"](sec=0, nanosec=0))
@@ -152,32 +139,33 @@ def run_messages(
             "points[0].accelerations": vec(np.zeros_like(qd_dot))}
     out[graph.REFERENCE] = (graph.TRAJECTORY_TYPE,
                             np.maximum(stamps - reference_lead * period, 0),
-                            encode_many(ts, graph.TRAJECTORY_TYPE, ref_template, cols, n))
+                            encode(graph.TRAJECTORY_TYPE, ref_template, cols))
     state_template = T[graph.FLOAT64_ARRAY_TYPE](
         layout=T["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0), data=np.zeros(9))
     s = run.q_d - run.q
     state = np.concatenate([s, 0.1 * s, run.tau], axis=1)
-    out[graph.CONTROLLER_STATE] = (graph.FLOAT64_ARRAY_TYPE, stamps + 200_000, encode_many(
-        ts, graph.FLOAT64_ARRAY_TYPE, state_template, {"data": state}, n))
+    out[graph.CONTROLLER_STATE] = (graph.FLOAT64_ARRAY_TYPE, stamps + 200_000,
+                                   encode(graph.FLOAT64_ARRAY_TYPE, state_template,
+                                          {"data": state}))
     pose_template = T[graph.POINT_STAMPED_TYPE](
         header=header(), point=T["geometry_msgs/msg/Point"](x=0.0, y=0.0, z=0.0))
     for topic, path in ((graph.PLATFORM_POSE, run.plate), (graph.REFERENCE_POSE, run.plate_d)):
         cols = {**_stamp_columns("header.stamp.", stamps), "point.x": path[:, 0],
                 "point.y": path[:, 1], "point.z": path[:, 2]}
         out[topic] = (graph.POINT_STAMPED_TYPE, stamps.copy(),
-                      encode_many(ts, graph.POINT_STAMPED_TYPE, pose_template, cols, n))
+                      encode(graph.POINT_STAMPED_TYPE, pose_template, cols))
     clock_template = T[graph.CLOCK_TYPE](clock=T["builtin_interfaces/msg/Time"](sec=0, nanosec=0))
-    out[graph.CLOCK] = (graph.CLOCK_TYPE, stamps.copy(), encode_many(
-        ts, graph.CLOCK_TYPE, clock_template, _stamp_columns("clock.", stamps), n))
+    out[graph.CLOCK] = (graph.CLOCK_TYPE, stamps.copy(),
+                        encode(graph.CLOCK_TYPE, clock_template, _stamp_columns("clock.", stamps)))
     if diagnostics_every > 0:
         status = T["diagnostic_msgs/msg/DiagnosticStatus"](
             level=0, name="delta_controller", message="ok", hardware_id="",
             values=[T["diagnostic_msgs/msg/KeyValue"](key="loop_rate_hz", value="1000.0")])
         diag_template = T[graph.DIAGNOSTIC_ARRAY_TYPE](header=header(), status=[status])
         picked = stamps[::diagnostics_every]
-        out[graph.DIAGNOSTICS] = (graph.DIAGNOSTIC_ARRAY_TYPE, picked, encode_many(
-            ts, graph.DIAGNOSTIC_ARRAY_TYPE, diag_template,
-            _stamp_columns("header.stamp.", picked), picked.size))
+        out[graph.DIAGNOSTICS] = (graph.DIAGNOSTIC_ARRAY_TYPE, picked,
+                                  encode(graph.DIAGNOSTIC_ARRAY_TYPE, diag_template,
+                                         _stamp_columns("header.stamp.", picked)))
     return out
 
 

@@ -8,24 +8,42 @@ from __future__ import annotations
 
 from delta_common.topic_names import (
     CLOCK,
+    CLOCK_TYPE,
     CONTROLLER_STATE,
+    DIAGNOSTIC_ARRAY_TYPE,
     DIAGNOSTICS,
     EFFORT_COMMAND,
+    FLOAT64_ARRAY_TYPE,
+    JOINT_NAMES,
+    JOINT_STATE_TYPE,
     JOINT_STATES,
+    N_JOINTS,
     PLATFORM_POSE,
+    POINT_STAMPED_TYPE,
     REFERENCE,
     REFERENCE_POSE,
+    TRAJECTORY_TYPE,
 )
 
-__all__ = ["CLOCK", "CONTROLLER_STATE", "DIAGNOSTICS", "EFFORT_COMMAND", "JOINT_STATES",
-           "PLATFORM_POSE", "REFERENCE", "REFERENCE_POSE"]
+__all__ = [
+    "CLOCK",
+    "CLOCK_TYPE",
+    "CONTROLLER_STATE",
+    "DIAGNOSTICS",
+    "DIAGNOSTIC_ARRAY_TYPE",
+    "EFFORT_COMMAND",
+    "FLOAT64_ARRAY_TYPE",
+    "JOINT_NAMES",
+    "JOINT_STATES",
+    "JOINT_STATE_TYPE",
+    "N_JOINTS",
+    "PLATFORM_POSE",
+    "POINT_STAMPED_TYPE",
+    "REFERENCE",
+    "REFERENCE_POSE",
+    "TRAJECTORY_TYPE",
+]
 
-JOINT_STATE_TYPE = "sensor_msgs/msg/JointState"
-TRAJECTORY_TYPE = "trajectory_msgs/msg/JointTrajectory"
-POINT_STAMPED_TYPE = "geometry_msgs/msg/PointStamped"
-FLOAT64_ARRAY_TYPE = "std_msgs/msg/Float64MultiArray"
-DIAGNOSTIC_ARRAY_TYPE = "diagnostic_msgs/msg/DiagnosticArray"
-CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
 
 #: Topic -> message type of every topic of ARCHITECTURE.md ("Interfaces").
 #: ``/controller/state`` is a Float64MultiArray with data = stamp_s, s[3], n_hat[3], u[3]
@@ -40,10 +58,6 @@ GRAPH_TOPICS: dict[str, str] = {
     DIAGNOSTICS: DIAGNOSTIC_ARRAY_TYPE,
     CLOCK: CLOCK_TYPE,
 }
-
-#: Joint names of this robot, in order (a bag with other names is from another robot).
-JOINT_NAMES: tuple[str, ...] = ("joint_1", "joint_2", "joint_3")
-N_JOINTS = len(JOINT_NAMES)
 
 #: Layout of ``/controller/state`` data after its leading stamp: three blocks of N_JOINTS.
 CONTROLLER_STATE_LAYOUT: tuple[str, ...] = ("s", "n_hat", "u")

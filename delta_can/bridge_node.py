@@ -9,10 +9,10 @@ logic lives there, ROS-free):
   simulator's samples: plant time ``k * sync_period`` (delta_common.timebase), k the SYNC
   slot since start on the wall clock, so the trajectory and controller nodes pair
   states and references by stamp exactly as with the simulator;
-* takes ``/effort_command`` (``sensor_msgs/JointState``, effort only, names optional but
-  checked when given): each valid command goes to the drives (asynchronous RPDO by
-  default: at once); invalid ones are counted as ``rejected messages``, non-finite efforts
-  are also counted by the bridge core;
+* takes ``/effort_command`` (``sensor_msgs/JointState``, names ``joint_1..3``, efforts),
+  decoded and checked by the simulator's codec (:func:`delta_common.messages.effort_command_codec`):
+  each valid command goes to the drives (asynchronous RPDO by default: at once); invalid
+  ones (wrong names or length, non-finite efforts) are counted as ``rejected messages``;
 * realtime timing contract: SYNC at 1 kHz on the wall clock (the bridge thread), the
   controller answers each state as it comes; a command missing for longer than
   ``command_watchdog`` trips the bridge;
@@ -61,12 +61,7 @@ from delta_common.diagnostics import (
     WATCHDOG_TRIPS,
     LoopDiagnostics,
 )
-from delta_common.messages import (
-    JOINT_NAMES,
-    JointStateBuffer,
-    header_stamp_ns,
-    names_problem,
-)
+from delta_common.messages import effort_command_codec, joint_states_codec
 from delta_common.ros_params import ParameterValidationError, ParamKind, ParamSpec
 from delta_common.spin import FastLoop, RosSession, run_node, stop_requested
 
@@ -198,7 +193,8 @@ class BridgeNode:
                                                qos.data_qos(depth))
         self.diag_pub = node.create_publisher(DiagnosticArray, qos.DIAGNOSTICS,
                                               qos.diagnostics_qos())
-        self.buffer = JointStateBuffer(JOINT_NAMES)
+        self.state_layout = joint_states_codec().layout  # packed in the CAN receive thread
+        self.command_codec = effort_command_codec()
         self._diag_lock = threading.Lock()
         period = self.config.sync_period_ns / 1e9
         self.diag = LoopDiagnostics(
@@ -242,26 +238,20 @@ class BridgeNode:
         """One SYNC sample: publish it (CAN receive thread)."""
         if stop_requested() or not self.node.context.ok():
             return  # stopping: the ROS context may already be shut down
-        buffer = self.buffer
-        buffer.set_stamp_ns(feedback.stamp_ns)
-        buffer.set_position_from(feedback.position)
-        buffer.set_velocity_from(feedback.velocity)
-        buffer.set_effort_from(feedback.effort)
-        self.joint_pub.publish(buffer.msg)
+        values = [*feedback.position.tolist(), *feedback.velocity.tolist(),
+                  *feedback.effort.tolist()]
+        self.joint_pub.publish(self.state_layout.pack(values, feedback.stamp_ns))
         with self._diag_lock:
             self.diag.tick()
 
-    def on_command(self, msg: JointState) -> None:
-        """One /effort_command (main loop thread)."""
-        reason = names_problem(msg.name) if len(msg.name) else None
-        if reason is None and len(msg.effort) != len(JOINT_NAMES):
-            reason = f"effort has {len(msg.effort)} values, expected {len(JOINT_NAMES)}"
+    def on_command(self, raw: bytes) -> None:
+        """One serialized /effort_command (main loop thread), checked as the simulator does."""
+        stamp, effort, reason = self.command_codec.decode(raw)
         if reason is not None:
             self.node_rejected += 1
             self.log.warning(f"/effort_command rejected: {reason}", throttle_duration_sec=1.0)
             return
-        # Non-finite efforts: rejected and counted by the core.
-        accepted = self.bridge.set_command(msg.effort, header_stamp_ns(msg))
+        accepted = self.bridge.set_command(effort, stamp)
         latency = self.bridge.last_command_latency_ns
         if accepted and latency is not None:
             with self._diag_lock:
@@ -393,7 +383,7 @@ def _run(session: RosSession) -> int | None:
         return EXIT_BRIDGE_FAILED
     loop = FastLoop(node)
     commands = loop.create_subscription(JointState, qos.EFFORT_COMMAND,
-                                        qos.data_qos(int(params.qos_depth)))
+                                        qos.data_qos(int(params.qos_depth)), raw=True)
     session.on_close(loop.close)
     while True:
         if loop.wait(0.1):

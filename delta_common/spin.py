@@ -8,7 +8,7 @@ ping-pong that halves the CPU per step against ``SingleThreadedExecutor`` (about
 against 330-400 µs per process per step, 1.4-2x the steps/s), it lets a
 node wait for *the* message it needs (:meth:`FastLoop.wait_for_stamp`), and it stops
 cleanly: SIGINT and SIGTERM wake the wait and :meth:`FastLoop.wait` raises
-:class:`StopRequested`. ``raw=True`` subscriptions with :class:`~delta_common.messages.CdrTemplate`
+:class:`StopRequested`. ``raw=True`` subscriptions with the codecs of :mod:`delta_common.messages`
 cut the CPU per step by about another quarter. ``rclpy.experimental.EventsExecutor`` is as cheap as
 FastLoop when spun with a finite timeout, but its ``spin()`` (no timeout) runs no callback
 and ignores SIGINT/SIGTERM in rclpy 7.1.6, so it is not used. Everything else the node
@@ -514,7 +514,7 @@ class FastLoop:
 
         Messages with other stamps are handed to ``on_other(msg, stamp)`` (count them as
         rejected there) and skipped. ``stamp_of`` reads the stamp (for a raw subscription:
-        ``CdrTemplate.stamp_ns``). :class:`TimeoutError` after ``timeout_s``.
+        :func:`delta_common.cdr.stamp_ns`). :class:`TimeoutError` after ``timeout_s``.
         """
         deadline = time.monotonic() + timeout_s
         take, msg_type, raw = self._takers[id(sub)]

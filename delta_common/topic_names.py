@@ -1,4 +1,5 @@
-"""The graph's topic names (ARCHITECTURE.md, "Interfaces"), in one place. No rclpy import.
+"""The graph's topic names and joint names (ARCHITECTURE.md, "Interfaces"), in one place.
+No rclpy import.
 
 Re-exported by :mod:`delta_common.qos` (with their QoS profiles) and
 :mod:`delta_bag.topics` (with their message types).
@@ -12,3 +13,15 @@ PLATFORM_POSE = "/platform_pose"
 REFERENCE_POSE = "/reference_pose"
 DIAGNOSTICS = "/diagnostics"
 CLOCK = "/clock"
+
+JOINT_STATE_TYPE = "sensor_msgs/msg/JointState"
+TRAJECTORY_TYPE = "trajectory_msgs/msg/JointTrajectory"
+POINT_STAMPED_TYPE = "geometry_msgs/msg/PointStamped"
+FLOAT64_ARRAY_TYPE = "std_msgs/msg/Float64MultiArray"
+DIAGNOSTIC_ARRAY_TYPE = "diagnostic_msgs/msg/DiagnosticArray"
+CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
+
+#: Joint names of this robot, in order (``/joint_states``, ``/effort_command``,
+#: ``/reference``; a bag with other names is from another robot).
+JOINT_NAMES: tuple[str, ...] = ("joint_1", "joint_2", "joint_3")
+N_JOINTS = len(JOINT_NAMES)

@@ -19,27 +19,20 @@ state older than the newest answered one is dropped as stale (counted).
 
 from __future__ import annotations
 
-import math
 import sys
 import time
 
-from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory
 
 from delta_common import qos
-from delta_common.cdr_layout import (
-    float_array_layout,
-    joint_state_layout,
-    trajectory_point_layout,
-)
 from delta_common.diagnostics import REJECTED, LoopDiagnostics
 from delta_common.messages import (
-    JOINT_NAMES,
-    header_stamp_ns,
-    joint_state_problem,
-    trajectory_problem,
+    effort_command_codec,
+    float_array_layout,
+    joint_states_codec,
+    reference_codec,
 )
 from delta_common.ros_params import ParameterValidationError, ParamSpec, declare_parameters
 from delta_common.spin import (
@@ -73,49 +66,9 @@ STATE_LAYOUT = ("stamp_s", *DIAGNOSTIC_NAMES)
 MAX_STAMP_AHEAD_NS = 1_000_000_000
 
 
-_STATE_LAYOUT = joint_state_layout(JOINT_NAMES)
-_REFERENCE_LAYOUT = trajectory_point_layout(JOINT_NAMES)
-
-
-def _first_non_finite(values: tuple[float, ...], label: str) -> str | None:
-    for i, v in enumerate(values):
-        if not math.isfinite(v):
-            return f"{label}[{i}] is not finite ({v})"
-    return None
-
-
-def decode_joint_state(raw: bytes) -> tuple[int, tuple[float, ...] | None, str | None]:
-    """``(stamp_ns, positions, reason)`` of a serialized ``/joint_states`` sample.
-
-    The simulator's layout is read in place; any other (a bridge without velocities, a
-    rogue writer) is deserialized and checked by :func:`joint_state_problem`.
-    """
-    if _STATE_LAYOUT.matches(raw):
-        q = _STATE_LAYOUT.unpack(raw)[:3]
-        return _STATE_LAYOUT.stamp_ns(raw), q, _first_non_finite(q, "position")
-    try:
-        msg = deserialize_message(raw, JointState)
-    except Exception as exc:  # malformed bytes
-        return -1, None, f"cannot deserialize: {type(exc).__name__}"
-    reason = joint_state_problem(msg, fields=("position",))
-    return header_stamp_ns(msg), None if reason else tuple(msg.position), reason
-
-
-def decode_reference(raw: bytes) -> tuple[int, tuple[float, ...] | None, str | None]:
-    """``(stamp_ns, q_d + q̇_d + q̈_d, reason)`` of a serialized ``/reference``."""
-    if _REFERENCE_LAYOUT.matches(raw):
-        values = _REFERENCE_LAYOUT.unpack(raw)
-        return _REFERENCE_LAYOUT.stamp_ns(raw), values, _first_non_finite(values, "point")
-    try:
-        msg = deserialize_message(raw, JointTrajectory)
-    except Exception as exc:
-        return -1, None, f"cannot deserialize: {type(exc).__name__}"
-    reason = trajectory_problem(msg)
-    if reason:
-        return header_stamp_ns(msg), None, reason
-    point = msg.points[0]
-    return (header_stamp_ns(msg),
-            (*point.positions, *point.velocities, *point.accelerations), None)
+#: The decoders of this process's inputs (decoding is read-only).
+_JOINT_STATES = joint_states_codec()
+_REFERENCE = reference_codec()
 
 
 def _open_unit_interval(value: float) -> str | None:
@@ -183,13 +136,13 @@ class ControllerNode:
         self.loop = FastLoop(node, housekeeping_period_s=0.25 if self.p.mode == "lockstep"
                              else None)
         session.on_close(self.loop.close)
-        # Raw subscriptions, serialized publishing in place (delta_common.cdr_layout).
+        # Raw subscriptions, serialized publishing in place (delta_common.cdr).
         self.joint_sub = self.loop.create_subscription(JointState, qos.JOINT_STATES,
                                                        qos.data_qos(depth), raw=True)
         # References arrive ahead of the states: room for the trajectory's lookahead burst.
         self.ref_sub = self.loop.create_subscription(JointTrajectory, qos.REFERENCE,
                                                      qos.data_qos(max(depth, 100)), raw=True)
-        self.cmd_layout = joint_state_layout(JOINT_NAMES, position=False, velocity=False)
+        self.cmd_layout = effort_command_codec().layout
         self.ctl_layout = float_array_layout(STATE_LAYOUT)
         self.diag = LoopDiagnostics(node, counters=(REJECTED, STALE, LAW_ERRORS),
                                     warn_counters=(REJECTED, LAW_ERRORS))
@@ -204,7 +157,7 @@ class ControllerNode:
     # -- intake -----------------------------------------------------------------------------
     def take_references(self) -> None:
         while (raw := self.loop.take(self.ref_sub)) is not None:
-            stamp, values, reason = decode_reference(raw)
+            stamp, values, reason = _REFERENCE.decode(raw)
             if reason:
                 self._reject("/reference", reason)
                 continue
@@ -218,7 +171,7 @@ class ControllerNode:
 
     def take_states(self) -> None:
         while (raw := self.loop.take(self.joint_sub)) is not None:
-            stamp, q, reason = decode_joint_state(raw)
+            stamp, q, reason = _JOINT_STATES.decode(raw)
             if reason:
                 self._reject("/joint_states", reason)
                 continue

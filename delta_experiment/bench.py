@@ -53,7 +53,6 @@ import platform
 import re
 import signal
 import statistics
-import struct
 import subprocess
 import sys
 import tempfile
@@ -66,13 +65,14 @@ from typing import Any
 
 import numpy as np
 
+from delta_common.cdr import stamp_ns
+
 #: Domain IDs of the benchmark's graphs (tests and the runner use others).
 BENCH_DOMAINS = range(140, 160)
 PERIOD_NS = 1_000_000
 #: Steps skipped before the steady-state window of a lockstep run (start-up transient).
 WARMUP_STEPS = 2000
 POLL_S = 0.02
-_STAMP = struct.Struct("<iI")
 
 
 class BenchError(RuntimeError):
@@ -690,8 +690,7 @@ class SampleListener:
                 for sub, store in targets:
                     while (got := loop.take_with_info(sub)) is not None:
                         raw, info = got
-                        sec, nanosec = _STAMP.unpack_from(raw, 4)
-                        store.append((sec * 1_000_000_000 + nanosec, info["source_timestamp"],
+                        store.append((stamp_ns(raw), info["source_timestamp"],
                                       info["received_timestamp"]))
                 while (got := loop.take_with_info(self.diag_sub)) is not None:
                     for status in got[0].status:
@@ -1006,8 +1005,7 @@ def publisher_child(argv: Sequence[str]) -> int:
     from sensor_msgs.msg import JointState
 
     from delta_common import qos
-    from delta_common.cdr_layout import joint_state_layout
-    from delta_common.messages import JOINT_NAMES
+    from delta_common.messages import joint_states_codec
 
     n, rate, seconds = int(argv[0]), float(argv[1]), float(argv[2])
     stop: list[int] = []
@@ -1017,7 +1015,7 @@ def publisher_child(argv: Sequence[str]) -> int:
     node = rclpy.create_node("delta_bench_publisher")
     pubs = [node.create_publisher(JointState, f"/bench/topic_{i}", qos.data_qos())
             for i in range(n)]
-    layout = joint_state_layout(JOINT_NAMES)
+    layout = joint_states_codec().layout
     deadline = time.monotonic() + 30.0
     while not all(p.get_subscription_count() for p in pubs) and time.monotonic() < deadline:
         time.sleep(0.02)
@@ -1056,8 +1054,7 @@ def bag_stamps(bag: Path) -> dict[str, np.ndarray]:
     with Reader(bag) as reader:
         for conn, _t, raw in reader.messages():
             if len(raw) >= 12:
-                sec, nanosec = _STAMP.unpack_from(raw, 4)
-                out.setdefault(conn.topic, []).append(sec * 1_000_000_000 + nanosec)
+                out.setdefault(conn.topic, []).append(stamp_ns(raw))
     return {t: np.array(v, dtype=np.int64) for t, v in out.items()}
 
 

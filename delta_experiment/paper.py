@@ -6,8 +6,6 @@ Units are not stated in the paper (rad assumed). Table 3 prints TDCIOS joint-1 M
 
 from __future__ import annotations
 
-JOINTS = ("joint_1", "joint_2", "joint_3")
-
 #: PAPER[scenario][law] = {"rmse": (j1, j2, j3), "mae": (j1, j2, j3)}
 PAPER: dict[str, dict[str, dict[str, tuple[float, float, float]]]] = {
     "scenario1": {

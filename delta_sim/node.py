@@ -23,7 +23,6 @@ torque from then on, an ERROR on ``/diagnostics`` and in the log.
 from __future__ import annotations
 
 import contextlib
-import math
 import os
 import sys
 import time
@@ -33,19 +32,19 @@ from typing import Any
 import numpy as np
 from geometry_msgs.msg import PointStamped
 from rclpy.duration import Duration
-from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
 from delta_common import qos
-from delta_common.cdr_layout import (
-    clock_layout,
-    joint_state_layout,
-    point_stamped_layout,
-)
+from delta_common.cdr import stamp_ns
 from delta_common.config import ConfigError, load_robot, load_scenarios
 from delta_common.diagnostics import LEVEL_ERROR, REJECTED, WATCHDOG_TRIPS, LoopDiagnostics
-from delta_common.messages import JOINT_NAMES, effort_command_problem, header_stamp_ns
+from delta_common.messages import (
+    clock_layout,
+    effort_command_codec,
+    joint_states_codec,
+    pose_layout,
+)
 from delta_common.ros_params import ParameterValidationError, ParamSpec, declare_parameters
 from delta_common.spin import (
     REALTIME_PRIORITY_PARAM,
@@ -95,30 +94,8 @@ SIMULATOR_PARAMS = (
 )
 
 
-_EFFORT_LAYOUT = joint_state_layout(JOINT_NAMES, position=False, velocity=False)
-
-
-def decode_effort_command(raw: bytes) -> tuple[int, tuple[float, ...] | None, str | None]:
-    """``(stamp_ns, efforts, reason)`` of a serialized ``/effort_command``.
-
-    The graph's own layout (names joint_1..3, efforts only) is read in place; any other
-    layout is deserialized and checked by :func:`effort_command_problem`. ``reason`` is the
-    one-line cause of a rejection (then ``efforts`` is None).
-    """
-    layout = _EFFORT_LAYOUT
-    if layout.matches(raw):
-        values = layout.unpack(raw)
-        stamp = layout.stamp_ns(raw)
-        for i, v in enumerate(values):
-            if not math.isfinite(v):
-                return stamp, None, f"effort[{i}] is not finite ({v})"
-        return stamp, values, None
-    try:
-        msg = deserialize_message(raw, JointState)
-    except Exception as exc:  # malformed bytes from a rogue writer
-        return -1, None, f"cannot deserialize: {type(exc).__name__}"
-    reason = effort_command_problem(msg)
-    return header_stamp_ns(msg), None if reason else tuple(msg.effort), reason
+#: The one decoder of ``/effort_command`` in this process (decoding is read-only).
+_EFFORT_COMMAND = effort_command_codec()
 
 
 def load_config(loader: Callable[[str | None], dict], name: str, path: str) -> dict:
@@ -156,7 +133,7 @@ class CommandGate:
     def offer(self, raw: bytes, *, expected_ns: int | None = None,
               newest_allowed_ns: int | None = None) -> str | None:
         """Accept a serialized command as the one to apply, or return why it is rejected."""
-        stamp, values, reason = decode_effort_command(raw)
+        stamp, values, reason = _EFFORT_COMMAND.decode(raw)
         if reason is None and expected_ns is not None and stamp != expected_ns:
             reason = f"stamp {stamp} ns does not answer step {expected_ns} ns"
         if reason is None and newest_allowed_ns is not None and stamp > newest_allowed_ns:
@@ -212,9 +189,9 @@ class SimulatorNode:
         session.on_close(self.loop.close)
         self.cmd_sub = self.loop.create_subscription(JointState, qos.EFFORT_COMMAND,
                                                      qos.data_qos(depth), raw=True)
-        # Serialized in place (delta_common.cdr_layout): no message conversion at 1 kHz.
-        self.state_layout = joint_state_layout(JOINT_NAMES)
-        self.pose_layout = point_stamped_layout(frame_id="task")
+        # Serialized in place (delta_common.cdr): no message conversion at 1 kHz.
+        self.state_layout = joint_states_codec().layout
+        self.pose_layout = pose_layout()
         self.clock_layout = clock_layout()
         self.gate = CommandGate(round(self.p.watchdog_timeout * 1e9))
         nominal = self.period_ns / 1e9 if self.p.mode == "realtime" else None
@@ -240,7 +217,7 @@ class SimulatorNode:
         # µs per matched reader in Fast DDS here, docs/benchmarks.md); pose and clock after.
         self.pose_pub.publish(self.pose_layout.pack(state.plate.tolist(), stamp))
         if self.clock_pub is not None:
-            self.clock_pub.publish(self.clock_layout.pack(stamp))
+            self.clock_pub.publish(self.clock_layout.pack((), stamp))
         return stamp
 
     def apply(self, k: int, torque: np.ndarray) -> Any:
@@ -256,7 +233,7 @@ class SimulatorNode:
 
     def _reject(self, raw: bytes, stamp: int, reason: str | None = None) -> None:
         self.diag.count(REJECTED)
-        reason = reason or decode_effort_command(raw)[2] or \
+        reason = reason or _EFFORT_COMMAND.decode(raw)[2] or \
             f"stamp {stamp} ns is not the step awaited"
         self.log.warning(f"rejected /effort_command: {reason}", throttle_duration_sec=1.0)
 
@@ -297,7 +274,7 @@ class SimulatorNode:
             while True:
                 try:
                     msg = self.loop.wait_for_stamp(self.cmd_sub, stamp, timeout,
-                                                   stamp_of=_EFFORT_LAYOUT.stamp_ns,
+                                                   stamp_of=stamp_ns,
                                                    on_other=self._reject)
                 except TimeoutError:
                     self.log.error(f"lockstep: no /effort_command for step {k} (stamp "

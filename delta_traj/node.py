@@ -14,7 +14,6 @@ Only the stamp of ``/joint_states`` is read (raw subscription, no deserialisatio
 
 from __future__ import annotations
 
-import struct
 import sys
 import time
 from collections.abc import Callable
@@ -24,10 +23,10 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
 from delta_common import qos
-from delta_common.cdr_layout import point_stamped_layout, trajectory_point_layout
+from delta_common.cdr import stamp_ns
 from delta_common.config import ConfigError, load_robot, load_scenarios
 from delta_common.diagnostics import REJECTED, LoopDiagnostics
-from delta_common.messages import JOINT_NAMES
+from delta_common.messages import pose_layout, reference_codec
 from delta_common.ros_params import ParameterValidationError, ParamSpec, declare_parameters
 from delta_common.spin import (
     REALTIME_PRIORITY_PARAM,
@@ -39,12 +38,11 @@ from delta_common.spin import (
     run_node,
     wait_for_subscribers,
 )
-from delta_common.timebase import join_stamp, stamp_to_seconds
+from delta_common.timebase import stamp_to_seconds
 from delta_traj.kinematics import DeltaGeometry
 from delta_traj.trajectory import JointReference, PickAndPlaceTrajectory, scenario_names
 
 NODE_NAME = "delta_trajectory"
-_STAMP = struct.Struct("<iI")  # header.stamp right after the 4-byte CDR encapsulation
 #: A state stamped further ahead of the next reference to publish than this, plus twice
 #: the wall time since the last state accepted, is rejected: plant time cannot run that far
 #: ahead (a realtime plant follows the wall clock, a lockstep one waits for the
@@ -78,12 +76,6 @@ def load_config(loader: Callable[[str | None], dict], name: str, path: str) -> d
         raise ParameterValidationError(f"parameter '{name}': {exc}", name) from None
 
 
-def stamp_of_raw_joint_state(raw: bytes) -> int:
-    """Header stamp (ns) of a serialized JointState, read in place."""
-    sec, nanosec = _STAMP.unpack_from(raw, 4)
-    return join_stamp(sec, nanosec)
-
-
 class TrajectoryNode:
     """Publishes reference points ahead of the plant's time."""
 
@@ -113,8 +105,8 @@ class TrajectoryNode:
         session.on_close(self.loop.close)
         self.state_sub = self.loop.create_subscription(JointState, qos.JOINT_STATES,
                                                        qos.data_qos(depth), raw=True)
-        self.ref_layout = trajectory_point_layout(JOINT_NAMES)
-        self.pose_layout = point_stamped_layout(frame_id="task")
+        self.ref_layout = reference_codec().layout
+        self.pose_layout = pose_layout()
         self.diag = LoopDiagnostics(node)
         self.diag.set_value("scenario", self.p.scenario)
         self.diag.set_value("duration [s]", f"{self.trajectory.duration:.4f}")
@@ -173,7 +165,7 @@ class TrajectoryNode:
                     if len(raw) < 12:
                         self.diag.count(REJECTED)
                         continue
-                    self.on_state(stamp_of_raw_joint_state(raw))
+                    self.on_state(stamp_ns(raw))
         except StopRequested:
             return 0
 

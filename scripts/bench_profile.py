@@ -48,7 +48,7 @@ PARTS: tuple[tuple[str, str], ...] = (
     ("take", "take (delta_common/spin.py"),
     ("take", "take_with_info (delta_common/spin.py"),
     ("wait set", "wait (delta_common/spin.py"),
-    ("CDR pack/unpack", "delta_common/cdr_layout.py"),
+    ("CDR pack/unpack", "delta_common/cdr.py"),
     ("diagnostics", "delta_common/diagnostics.py"),
     ("bag writer", "delta_bag/recorder.py"),
     ("housekeeping executor", "housekeeping (delta_common/spin.py"),

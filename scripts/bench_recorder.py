@@ -37,8 +37,8 @@ sys.path.insert(0, str(ROOT))
 
 from delta_bag import topics as graph  # noqa: E402
 from delta_bag.bagio import open_bag  # noqa: E402
-from delta_bag.cdr import decode_columns  # noqa: E402
 from delta_bag.fastdds import ENV_VAR, write_profile  # noqa: E402
+from delta_common.cdr import decode_columns  # noqa: E402
 from delta_common.processes import ProcessSet, lease_domain_id  # noqa: E402
 
 PY = sys.executable

@@ -24,7 +24,8 @@ Transport variants (both sides use the same one):
 * ``raw_serialize``  as ``waitset`` with ``raw=True`` subscriptions: ``deserialize_message``
                      on take, ``serialize_message`` + raw publish on send
 * ``raw_cdr``        as ``waitset`` with raw subscriptions, but the CDR bytes read and written
-                     in place at fixed offsets (:class:`delta_common.messages.CdrTemplate`)
+                     in place at fixed offsets (the nodes' codecs,
+                     :class:`delta_common.cdr.FixedLayout`)
 
 For each variant it prints steps per second, round-trip p50/p99/max (simulator publish to
 matching answer taken), CPU microseconds per step of each process, how the controller
@@ -59,6 +60,7 @@ if str(REPO) not in sys.path:
 
 from delta_common.processes import lease_domain_id, start_process  # noqa: E402
 from delta_common.timebase import join_stamp, split_stamp, step_stamp_ns  # noqa: E402
+from delta_common.topic_names import JOINT_NAMES  # noqa: E402
 
 VARIANTS = (
     "spin_once",
@@ -73,7 +75,7 @@ VARIANTS = (
 EXECUTOR_VARIANTS = ("spin_once", "spin", "events", "events_spin")
 STATE_TOPIC = "bench/joint_states"
 COMMAND_TOPIC = "bench/effort_command"
-NAMES = ["joint_1", "joint_2", "joint_3"]
+NAMES = list(JOINT_NAMES)
 DISCOVERY_TIMEOUT_S = 20.0
 STEP_TIMEOUT_S = 2.0
 
@@ -110,6 +112,19 @@ def _fill_state(msg: Any, k: int) -> None:
     msg.effort[0] = 0.1
     msg.effort[1] = 0.2
     msg.effort[2] = 0.3
+
+
+def _preallocated_state(*, position: bool = True, velocity: bool = True) -> Any:
+    """A JointState with ``array.array`` fields at their final length, filled in place."""
+    from sensor_msgs.msg import JointState
+
+    msg = JointState()
+    msg.name = list(NAMES)
+    zeros = array.array("d", bytes(8 * len(NAMES)))
+    msg.position = array.array("d", zeros) if position else array.array("d")
+    msg.velocity = array.array("d", zeros) if velocity else array.array("d")
+    msg.effort = array.array("d", zeros)
+    return msg
 
 
 def _new_state(k: int) -> Any:
@@ -297,18 +312,16 @@ def _simulate_with_fast_loop(
     from rclpy.serialization import deserialize_message, serialize_message
     from sensor_msgs.msg import JointState
 
-    from delta_common.messages import CdrTemplate, JointStateBuffer
+    from delta_common.cdr import stamp_ns
+    from delta_common.messages import joint_states_codec
     from delta_common.spin import FastLoop
 
     raw = variant.startswith("raw")
     sub = node.create_subscription(JointState, COMMAND_TOPIC, _no_callback, qos, raw=raw)
     _wait_discovery(node, pub, sub)
     loop = FastLoop(node, [sub])
-    state_buf = JointStateBuffer(NAMES)
-    state = state_buf.msg
-    template = CdrTemplate.for_joint_state(NAMES, position=True, velocity=True, effort=True)
-    answer = CdrTemplate.for_joint_state(NAMES, position=False, velocity=False, effort=True)
-    stamp_of = answer.stamp_ns
+    state = _preallocated_state()
+    template = joint_states_codec().layout
     if stats.warmup == 0:
         stats.mark_start()
     for k in range(total):
@@ -327,12 +340,10 @@ def _simulate_with_fast_loop(
             pub.publish(serialize_message(state))
         else:  # raw_cdr
             x = k * 1e-3
-            template.set_stamp_ns(step_stamp_ns(k))
-            template.set_vector("position", x, -x, 2.0 * x)
-            template.set_vector("velocity", 1.0, -1.0, 2.0)
-            template.set_vector("effort", 0.1, 0.2, 0.3)
+            data = template.pack((x, -x, 2.0 * x, 1.0, -1.0, 2.0, 0.1, 0.2, 0.3),
+                                 step_stamp_ns(k))
             t0 = time.perf_counter_ns()
-            pub.publish(template.to_bytes())
+            pub.publish(data)
         # -- wait for the answer -----------------------------------------------------
         got = None
         deadline = time.monotonic() + STEP_TIMEOUT_S
@@ -344,7 +355,7 @@ def _simulate_with_fast_loop(
         if variant == "raw_serialize":
             stamp = _stamp_ns(deserialize_message(got, JointState))
         elif variant == "raw_cdr":
-            stamp = stamp_of(got)
+            stamp = stamp_ns(got)
         else:
             stamp = _stamp_ns(got)
         if stamp != step_stamp_ns(k):
@@ -403,15 +414,13 @@ def _control_with_executor(variant: str, node: Any, pub: Any, qos: Any, account:
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from sensor_msgs.msg import JointState
 
-    from delta_common.messages import JointStateBuffer
-
-    command = JointStateBuffer(NAMES, position=False, velocity=False, effort=True)
+    command = _preallocated_state(position=False, velocity=False)
 
     def on_state(msg: Any) -> None:
-        command.msg.header.stamp = msg.header.stamp
+        command.header.stamp = msg.header.stamp
         p = msg.position
-        command.set_effort(-p[0], -p[1], -p[2])
-        pub.publish(command.msg)
+        command.effort[0:3] = array.array("d", (-p[0], -p[1], -p[2]))
+        pub.publish(command)
         account()
 
     node.create_subscription(JointState, STATE_TOPIC, on_state, qos)
@@ -436,25 +445,26 @@ def _control_with_fast_loop(variant: str, node: Any, pub: Any, qos: Any, account
     from rclpy.serialization import deserialize_message, serialize_message
     from sensor_msgs.msg import JointState
 
-    from delta_common.messages import CdrTemplate, JointStateBuffer
+    from delta_common.cdr import stamp_ns
+    from delta_common.messages import effort_command_codec, joint_states_codec
     from delta_common.spin import FastLoop
 
     raw = variant.startswith("raw")
     sub = node.create_subscription(JointState, STATE_TOPIC, _no_callback, qos, raw=raw)
     loop = FastLoop(node, [sub])
-    command = JointStateBuffer(NAMES, position=False, velocity=False, effort=True)
-    state_cdr = CdrTemplate.for_joint_state(NAMES, position=True, velocity=True, effort=True)
-    answer = CdrTemplate.for_joint_state(NAMES, position=False, velocity=False, effort=True)
+    command = _preallocated_state(position=False, velocity=False)
+    state_cdr = joint_states_codec().layout
+    answer = effort_command_codec().layout
     while True:
         loop.wait(1.0)  # raises StopRequested on SIGINT/SIGTERM
         msg = loop.take(sub)
         if msg is None:
             continue
         if variant == "waitset":
-            command.msg.header.stamp = msg.header.stamp
+            command.header.stamp = msg.header.stamp
             p = msg.position
-            command.set_effort(-p[0], -p[1], -p[2])
-            pub.publish(command.msg)
+            command.effort[0:3] = array.array("d", (-p[0], -p[1], -p[2]))
+            pub.publish(command)
         elif variant == "waitset_new":
             out = JointState()
             out.header.stamp = msg.header.stamp
@@ -464,15 +474,13 @@ def _control_with_fast_loop(variant: str, node: Any, pub: Any, qos: Any, account
             pub.publish(out)
         elif variant == "raw_serialize":
             state = deserialize_message(msg, JointState)
-            command.msg.header.stamp = state.header.stamp
+            command.header.stamp = state.header.stamp
             p = state.position
-            command.set_effort(-p[0], -p[1], -p[2])
-            pub.publish(serialize_message(command.msg))
+            command.effort[0:3] = array.array("d", (-p[0], -p[1], -p[2]))
+            pub.publish(serialize_message(command))
         else:  # raw_cdr
-            p0, p1, p2 = state_cdr.read_vector(msg, "position")
-            answer.copy_stamp_from(msg)
-            answer.set_vector("effort", -p0, -p1, -p2)
-            pub.publish(answer.to_bytes())
+            p0, p1, p2 = state_cdr.unpack(msg)[:3]
+            pub.publish(answer.pack((-p0, -p1, -p2), stamp_ns(msg)))
         account()
 
 
@@ -485,18 +493,18 @@ def message_costs(number: int = 20000) -> list[tuple[str, float]]:
     from rclpy.serialization import deserialize_message, serialize_message
     from sensor_msgs.msg import JointState
 
-    from delta_common.messages import CdrTemplate, JointStateBuffer
+    from delta_common.cdr import stamp_ns
+    from delta_common.messages import joint_states_codec
 
     rclpy.init(args=None)
     node = rclpy.create_node("bench_costs", start_parameter_services=False)
     from delta_common.qos import data_qos
 
     pub = node.create_publisher(JointState, "bench/costs_no_subscriber", data_qos())
-    buf = JointStateBuffer(NAMES)
-    msg = buf.msg
+    msg = _preallocated_state()
     _fill_state(msg, 7)
     raw = serialize_message(msg)
-    cdr = CdrTemplate.for_joint_state(NAMES)
+    cdr = joint_states_codec().layout
     values_list = [0.1, 0.2, 0.3]
     values_array = array.array("d", values_list)
     values_np = np.array(values_list)
@@ -505,7 +513,7 @@ def message_costs(number: int = 20000) -> list[tuple[str, float]]:
         "_new_state": _new_state,
         "_fill_state": _fill_state,
         "msg": msg,
-        "buf": buf,
+        "stamp_ns": stamp_ns,
         "pub": pub,
         "raw": raw,
         "cdr": cdr,
@@ -525,15 +533,15 @@ def message_costs(number: int = 20000) -> list[tuple[str, float]]:
         ("field = array.array('d') of 3", "msg.position = values_array"),
         ("field[0:3] = array.array (in place)", "msg.position[0:3] = values_array"),
         ("array.array('d', numpy 3)", "array.array('d', values_np)"),
-        ("JointStateBuffer.set_position_from(numpy)", "buf.set_position_from(values_np)"),
+        ("field[0:3] = array.array(numpy) (in place)",
+         "msg.position[0:3] = array.array('d', values_np)"),
         ("numpy view of a taken field", "np.frombuffer(msg.position, dtype=np.float64)"),
         ("serialize_message", "serialize_message(msg)"),
         ("deserialize_message", "deserialize_message(raw, JointState)"),
-        ("CdrTemplate: stamp + 3 vectors + bytes", "cdr.set_stamp_ns(7); "
-         "cdr.set_vector('position', 1.0, 2.0, 3.0); cdr.set_vector('velocity', 1.0, 2.0, 3.0);"
-         " cdr.set_vector('effort', 1.0, 2.0, 3.0); cdr.to_bytes()"),
-        ("CdrTemplate: read stamp + 1 vector",
-         "cdr.stamp_ns(raw); cdr.read_vector(raw, 'position')"),
+        ("FixedLayout.pack: stamp + 9 values -> bytes",
+         "cdr.pack((1.0, 2.0, 3.0, 1.0, 2.0, 3.0, 1.0, 2.0, 3.0), 7)"),
+        ("FixedLayout: matches + stamp + unpack", "cdr.matches(raw); stamp_ns(raw); "
+         "cdr.unpack(raw)"),
         ("publish(msg), no subscriber", "pub.publish(msg)"),
         ("publish(bytes), no subscriber", "pub.publish(raw)"),
     ]

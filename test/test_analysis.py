@@ -14,10 +14,10 @@ import pytest
 from delta_bag import topics as graph
 from delta_bag.analysis import analyse, load_run, markdown_report, split_label
 from delta_bag.analyze import main as analyze_main
-from delta_bag.bagio import jazzy_typestore, open_bag
+from delta_bag.bagio import open_bag
 from delta_bag.broken import make_broken_inputs
-from delta_bag.cdr import MessageBlock, check_messages, decode_columns
 from delta_bag.synthetic import make_run, run_messages, write_run_bag
+from delta_common.cdr import MessageBlock, check_messages, decode_columns, jazzy_typestore
 from delta_control.metrics import reduction_percent, tracking_metrics
 
 TS = jazzy_typestore()

@@ -40,7 +40,7 @@ from sensor_msgs.msg import JointState
 
 from delta_common import qos
 from delta_common.config import load_robot
-from delta_common.messages import JOINT_NAMES, header_stamp_ns
+from delta_common.messages import header_stamp_ns
 from delta_common.processes import ProcessSet, lease_domain_id
 from delta_experiment.headless import run_episode
 
@@ -325,10 +325,10 @@ def test_joint_range_fault_gives_safe_state(rogue_controller_run) -> None:
 def test_rogue_messages_serialise_as_intended() -> None:
     """The fast-path rogue messages really have the graph's layout (else they would only
     test the deserialising fallback)."""
-    from delta_common.cdr_layout import joint_state_layout
+    from delta_common.messages import effort_command_codec, joint_states_codec
 
-    state_layout = joint_state_layout(JOINT_NAMES)
-    command_layout = joint_state_layout(JOINT_NAMES, position=False, velocity=False)
+    state_layout = joint_states_codec().layout
+    command_layout = effort_command_codec().layout
     assert command_layout.matches(serialize_message(_rogue_commands(ROGUE_FROM_STEP * MS)[0]))
     assert state_layout.matches(serialize_message(_rogue_states(ROGUE_FROM_STEP * MS)[0][1]))
     assert not command_layout.matches(serialize_message(

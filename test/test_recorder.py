@@ -22,11 +22,11 @@ from rosbags.typesys import Stores, get_typestore
 
 from delta_bag import topics as graph
 from delta_bag.bagio import open_bag
-from delta_bag.cdr import decode_columns
 from delta_bag.errors import RecorderError, UnclosedBagError
 from delta_bag.fastdds import ENV_VAR, write_profile
 from delta_bag.recorder import BagRecorder
 from delta_bag.recover import recover_bag, salvage_mcap, salvage_sqlite
+from delta_common.cdr import decode_columns
 from delta_common.processes import ProcessSet, lease_domain_id
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)

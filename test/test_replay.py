@@ -13,10 +13,10 @@ import pytest
 from delta_bag import topics as graph
 from delta_bag.bagio import open_bag
 from delta_bag.broken import make_broken_inputs
-from delta_bag.cdr import decode_columns
 from delta_bag.fastdds import ENV_VAR, write_profile
 from delta_bag.replay import main as replay_main
 from delta_bag.synthetic import make_run, write_run_bag
+from delta_common.cdr import decode_columns
 from delta_common.processes import ProcessSet, lease_domain_id
 
 PY = sys.executable

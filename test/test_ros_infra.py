@@ -17,7 +17,6 @@ import textwrap
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from delta_common.processes import (
@@ -267,103 +266,33 @@ def test_runtime_changes_are_validated(make_node):
 # ======================================================================================
 # messages
 # ======================================================================================
-def test_joint_state_buffer_reuse_and_readers():
-    from delta_common.messages import JointStateBuffer, joint_state_problem, read_joint_state
-
-    buf = JointStateBuffer()
-    buf.set_stamp_ns(1_234_000_000)
-    buf.set_position(0.1, 0.2, 0.3)
-    buf.set_velocity_from(np.array([1.0, 2.0, 3.0]))
-    buf.set_effort_from([4.0, 5.0, 6.0])
-    stamp, q, qd, tau = read_joint_state(buf.msg)
-    assert stamp == 1_234_000_000
-    assert (buf.msg.header.stamp.sec, buf.msg.header.stamp.nanosec) == (1, 234_000_000)
-    np.testing.assert_array_equal(q, [0.1, 0.2, 0.3])
-    np.testing.assert_array_equal(qd, [1.0, 2.0, 3.0])
-    np.testing.assert_array_equal(tau, [4.0, 5.0, 6.0])
-    assert list(buf.msg.name) == ["joint_1", "joint_2", "joint_3"]
-    assert joint_state_problem(buf.msg) is None
-    q[0] = 99.0  # readers return copies
-    assert buf.msg.position[0] == 0.1
-    with pytest.raises(ValueError, match="needs 3 values"):
-        buf.set_position(1.0, 2.0)
-
-
 def test_validators_give_reasons():
+    from sensor_msgs.msg import JointState
+    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
     from delta_common.messages import (
-        JointStateBuffer,
-        TrajectoryPointBuffer,
+        JOINT_NAMES,
         effort_command_problem,
         joint_state_problem,
-        stamp_problem,
         trajectory_problem,
     )
 
-    buf = JointStateBuffer()
-    buf.msg.name = ["joint_2", "joint_1", "joint_3"]
-    assert "not ['joint_1', 'joint_2', 'joint_3'] in order" in joint_state_problem(buf.msg)
-    buf = JointStateBuffer()
-    buf.msg.velocity[1] = math.nan
-    assert joint_state_problem(buf.msg) == "velocity[1] is not finite (nan)"
-    command = JointStateBuffer(position=False, velocity=False, effort=True)
-    assert effort_command_problem(command.msg) is None
-    assert "effort has 0 values" in effort_command_problem(JointStateBuffer(effort=False).msg)
-    ref = TrajectoryPointBuffer()
-    ref.set_point([0.1, 0.2, 0.3], [0, 0, 0], [0, 0, 0])
-    assert trajectory_problem(ref.msg) is None
-    ref.msg.points = []
-    assert trajectory_problem(ref.msg) == "trajectory has 0 points, expected 1"
-    assert stamp_problem(2_000_000, 1_000_000) == "stamp 2000000 ns, expected 1000000 ns"
-
-
-def test_other_builders():
-    from delta_common.messages import (
-        ClockBuffer,
-        PointStampedBuffer,
-        TrajectoryPointBuffer,
-        read_point,
-        read_trajectory_point,
-        stamp_ns,
-    )
-
-    ref = TrajectoryPointBuffer()
-    ref.set_stamp_ns(5_000_000)
-    ref.set_point(np.array([0.1, 0.2, 0.3]), [1.0, 2.0, 3.0], [4.0, 5.0, 6.0])
-    stamp, q, _qd, qdd = read_trajectory_point(ref.msg)
-    assert stamp == 5_000_000 and list(q) == [0.1, 0.2, 0.3] and list(qdd) == [4.0, 5.0, 6.0]
-    pose = PointStampedBuffer()
-    pose.set(7_000_001, 0.1, -0.2, -0.5)
-    stamp, xyz = read_point(pose.msg)
-    assert stamp == 7_000_001 and list(xyz) == [0.1, -0.2, -0.5]
-    clock = ClockBuffer()
-    clock.set_stamp_ns(3_000_000_007)
-    assert stamp_ns(clock.msg.clock) == 3_000_000_007
-
-
-def test_cdr_template_matches_rclpy_serialization():
-    from rclpy.serialization import deserialize_message, serialize_message
-    from sensor_msgs.msg import JointState
-
-    from delta_common.messages import CdrTemplate, JointStateBuffer
-
-    template = CdrTemplate.for_joint_state()
-    template.set_stamp_ns(12_000_345)
-    template.set_vector("position", 0.1, 0.2, 0.3)
-    template.set_vector("velocity", 1.0, 2.0, 3.0)
-    template.set_vector("effort", -1.0, -2.0, -3.0)
-    msg = deserialize_message(template.to_bytes(), JointState)
-    assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (0, 12_000_345)
-    assert list(msg.name) == ["joint_1", "joint_2", "joint_3"]
-    assert list(msg.position) == [0.1, 0.2, 0.3] and list(msg.effort) == [-1.0, -2.0, -3.0]
-
-    command = CdrTemplate.for_joint_state(position=False, velocity=False)
-    buf = JointStateBuffer(position=False, velocity=False)
-    buf.set_stamp_ns(4_000_000)
-    buf.set_effort(7.0, 8.0, 9.0)
-    raw = serialize_message(buf.msg)
-    assert command.matches(raw) and not template.matches(raw)
-    assert command.stamp_ns(raw) == 4_000_000
-    assert command.read_vector(raw, "effort") == (7.0, 8.0, 9.0)
+    names = list(JOINT_NAMES)
+    state = JointState(name=["joint_2", "joint_1", "joint_3"], position=[0.0] * 3,
+                       velocity=[0.0] * 3)
+    assert "not ['joint_1', 'joint_2', 'joint_3'] in order" in joint_state_problem(state)
+    state = JointState(name=names, position=[0.0] * 3, velocity=[0.0, math.nan, 0.0])
+    assert joint_state_problem(state) == "velocity[1] is not finite (nan)"
+    assert joint_state_problem(JointState(name=names, position=[0.0] * 3,
+                                          velocity=[0.0] * 3)) is None
+    assert effort_command_problem(JointState(name=names, effort=[0.0] * 3)) is None
+    assert "effort has 0 values" in effort_command_problem(JointState(name=names))
+    point = JointTrajectoryPoint(positions=[0.1, 0.2, 0.3], velocities=[0.0] * 3,
+                                 accelerations=[0.0] * 3)
+    ref = JointTrajectory(joint_names=names, points=[point])
+    assert trajectory_problem(ref) is None
+    ref.points = []
+    assert trajectory_problem(ref) == "trajectory has 0 points, expected 1"
 
 
 # ======================================================================================
@@ -596,8 +525,8 @@ LOCKSTEP_PAIR = """
     from sensor_msgs.msg import JointState
     from delta_common import qos
     from delta_common.diagnostics import LoopDiagnostics
-    from delta_common.messages import (JointStateBuffer, effort_command_problem,
-                                       header_stamp_ns, joint_state_problem)
+    from delta_common.messages import (JOINT_NAMES, effort_command_problem, header_stamp_ns,
+                                       joint_state_problem, set_stamp)
     from delta_common.spin import FastLoop, run_node, wait_for_matched
     from delta_common.timebase import step_stamp_ns
 
@@ -609,11 +538,11 @@ LOCKSTEP_PAIR = """
         pub = node.create_publisher(JointState, qos.JOINT_STATES, qos.data_qos())
         sub = loop.create_subscription(JointState, qos.EFFORT_COMMAND, qos.data_qos())
         wait_for_matched([pub], [sub], timeout_s=20.0)
-        state = JointStateBuffer()
+        state = JointState(name=list(JOINT_NAMES), position=[0.0] * 3, velocity=[0.0] * 3)
         for k in range(STEPS):
-            state.set_stamp_ns(step_stamp_ns(k))
-            state.set_position(k * 1e-3, 0.0, 0.0)
-            pub.publish(state.msg)
+            set_stamp(state.header.stamp, step_stamp_ns(k))
+            state.position[0] = k * 1e-3
+            pub.publish(state)
             msg = loop.wait_for_message(sub, 5.0)
             assert effort_command_problem(msg) is None
             assert header_stamp_ns(msg) == step_stamp_ns(k), (k, header_stamp_ns(msg))
@@ -625,7 +554,7 @@ LOCKSTEP_PAIR = """
         loop = FastLoop(node)
         sub = loop.create_subscription(JointState, qos.JOINT_STATES, qos.data_qos())
         pub = node.create_publisher(JointState, qos.EFFORT_COMMAND, qos.data_qos())
-        command = JointStateBuffer(position=False, velocity=False)
+        command = JointState(name=list(JOINT_NAMES), effort=[0.0] * 3)
         diag = LoopDiagnostics(node)
         print("controller up", flush=True)
         while True:
@@ -636,9 +565,9 @@ LOCKSTEP_PAIR = """
             if joint_state_problem(msg):
                 diag.count("rejected messages")
                 continue
-            command.copy_stamp_from(msg)
-            command.set_effort(-msg.position[0], 0.0, 0.0)
-            pub.publish(command.msg)
+            command.header.stamp = msg.header.stamp
+            command.effort[0] = -msg.position[0]
+            pub.publish(command)
             diag.tick()
 
     sys.exit(run_node("infra_" + ROLE, simulator if ROLE == "sim" else controller))
@@ -659,29 +588,12 @@ def test_lockstep_pair_over_dds_answers_every_step_once(tmp_path, domain_id):
 # ======================================================================================
 # the loop in-process: pairing, stamps, housekeeping
 # ======================================================================================
-def test_stamp_pairer_pairs_once_in_order():
-    from delta_common.messages import StampPairer
-
-    pairer = StampPairer(capacity=4)
-    assert pairer.add_state(1, "s1") and pairer.add_state(2, "s2")
-    assert pairer.pop() is None
-    assert pairer.add_reference(2, "r2")
-    assert pairer.pop() == (2, "s2", "r2")
-    assert pairer.dropped == 1  # state 1 never got its reference
-    assert not pairer.add_state(2, "again") and pairer.stale == 1  # answered already
-    assert pairer.add_reference(3, "r3") and not pairer.add_reference(3, "r3b")
-    assert pairer.duplicates == 1
-    assert pairer.add_state(3, "s3") and pairer.pop() == (3, "s3", "r3")
-    for k in range(10, 16):
-        pairer.add_state(k, k)
-    assert pairer.waiting == (4, 0) and pairer.dropped == 3
-
-
 def test_wait_for_stamp_skips_other_stamps_and_times_out(make_node):
     from sensor_msgs.msg import JointState
 
     from delta_common import qos
-    from delta_common.messages import CdrTemplate, JointStateBuffer
+    from delta_common.cdr import stamp_ns
+    from delta_common.messages import JOINT_NAMES, joint_states_codec, set_stamp
     from delta_common.spin import FastLoop, wait_for_matched
     from delta_common.timebase import step_stamp_ns
 
@@ -692,16 +604,16 @@ def test_wait_for_stamp_skips_other_stamps_and_times_out(make_node):
     sub = loop.create_subscription(JointState, topic, qos.data_qos())
     raw_sub = loop.create_subscription(JointState, topic, qos.data_qos(), raw=True)
     wait_for_matched([pub], [sub, raw_sub], timeout_s=10.0, settle_s=0.1)
-    buf = JointStateBuffer()
+    msg = JointState(name=list(JOINT_NAMES), position=[0.0] * 3, velocity=[0.0] * 3,
+                     effort=[0.0] * 3)
     for k in (3, 4, 5):
-        buf.set_stamp_ns(step_stamp_ns(k))
-        pub.publish(buf.msg)
+        set_stamp(msg.header.stamp, step_stamp_ns(k))
+        pub.publish(msg)
     others = []
     msg = loop.wait_for_stamp(sub, step_stamp_ns(4), 5.0, on_other=lambda m, s: others.append(s))
     assert msg.header.stamp.nanosec == 4_000_000 and others == [3_000_000]
-    template = CdrTemplate.for_joint_state()
-    raw = loop.wait_for_stamp(raw_sub, step_stamp_ns(5), 5.0, stamp_of=template.stamp_ns)
-    assert isinstance(raw, bytes) and template.matches(raw)
+    raw = loop.wait_for_stamp(raw_sub, step_stamp_ns(5), 5.0, stamp_of=stamp_ns)
+    assert isinstance(raw, bytes) and joint_states_codec().layout.matches(raw)
     with pytest.raises(TimeoutError, match="stamped 9000000 ns"):
         loop.wait_for_stamp(sub, step_stamp_ns(9), 0.2)
     loop.remove_subscription(raw_sub)

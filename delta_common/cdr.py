@@ -1,29 +1,55 @@
-"""Columnar decoding of many CDR messages of one type at NumPy speed.
+"""The one CDR layer of the graph: byte layouts computed from the ``rosbags`` type
+definitions, used by the nodes at 1 kHz and by the bag tools at NumPy speed. No rclpy import.
 
-A 60 s bag of the graph at 1 kHz holds ~60 000 messages per topic; deserializing them
-one by one with ``rosbags`` costs ~9 µs each. But consecutive messages of a topic nearly
-always share one byte layout (same joint names, same array lengths), so the layout of
-one message, worked out from the ``rosbags`` type definitions, is the layout of all the
-messages whose every length prefix (strings, sequences) has the same value at the same
-offset. :func:`decode_columns` groups the messages that way, checks the prefixes of
-all of them with a few vectorized comparisons, and cuts the numeric fields out of a
-``(messages, bytes)`` array as columns. Messages of another layout start a group of
-their own; non-little-endian CDR falls back to ``rosbags`` deserialization, message by
-message. The result is identical to ``rosbags`` (tested field by field).
+Every message of a topic of this graph has one byte layout (same joint names, same array
+lengths), so its CDR bytes differ from message to message only in the header stamp and the
+numbers. :func:`layout_of` walks one message with the Jazzy type definitions of
+``rosbags`` and says where each field lies. On top of it:
+
+* :class:`FixedLayout`, for the nodes' hot topics: the layout of a template message,
+  with :meth:`~FixedLayout.pack` (stamp and float64 values written into a preallocated
+  buffer that a publisher sends as is, ``publisher.publish(bytes)``: no message
+  conversion, no serialization), :meth:`~FixedLayout.unpack` (the values read from a raw
+  subscription's bytes) and :meth:`~FixedLayout.matches` (everything but stamp, values and
+  alignment padding is byte for byte the template's; bytes of any other layout go to the
+  fallback of :mod:`delta_common.codecs`). Measured in scripts/bench_transport.py:
+  ``deserialize_message`` of a one-point JointTrajectory about 12-25 µs,
+  ``publish(msg)`` about 5 µs; ``unpack`` and ``pack`` about 1-2 µs each,
+  ``publish(bytes)`` about 1.5 µs.
+* :func:`decode_columns` / :func:`encode_columns`, for bags: a 60 s bag of the graph at
+  1 kHz holds ~60 000 messages per topic; deserializing them one by one with ``rosbags``
+  costs ~9 µs each. Messages whose every length prefix (strings, sequences) has the same
+  value at the same offset share a layout, so :func:`decode_columns` groups the messages
+  that way, checks the prefixes of all of them with a few vectorized comparisons, and cuts
+  the numeric fields out of a ``(messages, bytes)`` array as columns. Messages of another
+  layout start a group of their own; non-little-endian CDR falls back to ``rosbags``
+  deserialization, message by message. The result is identical to ``rosbags`` (tested
+  field by field).
+* :func:`stamp_ns`: the header stamp of any stamped message (it comes first).
 
 Field paths: ``header.stamp.sec``, ``position``, ``points[0].positions``, ``point.x``.
-No rclpy import here.
 """
 
 from __future__ import annotations
 
+import functools
 import struct
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from rosbags.interfaces import Nodetype
+from rosbags.typesys import Stores, get_typestore
+
+from delta_common.timebase import join_stamp, split_stamp
+from delta_common.topic_names import (
+    CLOCK_TYPE,
+    FLOAT64_ARRAY_TYPE,
+    JOINT_STATE_TYPE,
+    POINT_STAMPED_TYPE,
+    TRAJECTORY_TYPE,
+)
 
 #: Encapsulation header of little-endian plain CDR (XCDR1), what rmw_fastrtps writes.
 CDR_LE = b"\x00\x01"
@@ -42,6 +68,33 @@ _DTYPES: dict[str, str] = {
     "int64": "<i8", "uint64": "<u8", "float32": "<f4", "float64": "<f8",
 }
 _U32 = struct.Struct("<I")
+#: ``builtin_interfaces/Time`` (sec int32, nanosec uint32), the first field of every stamped
+#: message of the graph, right after the encapsulation header.
+_STAMP = struct.Struct("<iI")
+STAMP_SPAN = (_ENCAPSULATION_BYTES, _ENCAPSULATION_BYTES + _STAMP.size)
+
+
+def jazzy_typestore() -> Any:
+    """A fresh ``rosbags`` typestore of ROS 2 Jazzy's standard messages (a bag reader
+    registers the bag's own definitions into it)."""
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+@functools.cache
+def graph_typestore() -> Any:
+    """The shared Jazzy typestore the graph's layouts are computed from (never modified)."""
+    return jazzy_typestore()
+
+
+def stamp_ns(raw: bytes | bytearray | memoryview) -> int:
+    """The stamp (ns) of a serialized stamped message, read in place (the
+    ``builtin_interfaces/Time`` comes first: ``header.stamp``, ``Clock.clock``)."""
+    return join_stamp(*_STAMP.unpack_from(raw, _ENCAPSULATION_BYTES))
+
+
+def write_stamp(buffer: bytearray, stamp_ns_value: int) -> None:
+    """Write a stamp (ns) into a serialized stamped message in place."""
+    _STAMP.pack_into(buffer, _ENCAPSULATION_BYTES, *split_stamp(stamp_ns_value))
 
 
 class CdrError(ValueError):
@@ -58,6 +111,8 @@ class Layout:
     numeric: dict[str, tuple[int, str, int]] = field(default_factory=dict)
     #: path -> (offset of the characters, length without the NUL).
     strings: dict[str, tuple[int, int]] = field(default_factory=dict)
+    #: Byte offsets of the alignment padding between fields.
+    padding: tuple[int, ...] = ()
 
 
 def _align(pos: int, size: int) -> int:
@@ -72,6 +127,8 @@ class _Walker:
         self.prefixes: list[tuple[int, int]] = []
         self.numeric: dict[str, tuple[int, str, int]] = {}
         self.strings: dict[str, tuple[int, int]] = {}
+        #: Byte spans that hold a field (the rest after the header is alignment padding).
+        self.covered: list[tuple[int, int]] = []
 
     def _need(self, pos: int, size: int) -> None:
         if pos + size > len(self.raw):
@@ -85,6 +142,7 @@ class _Walker:
         pos = _align(pos, 4)
         n = self._u32(pos)
         self.prefixes.append((pos, n))
+        self.covered.append((pos, pos + 4 + n))
         if n < 1:
             raise CdrError(f"field {path}: string without terminating NUL")
         self._need(pos + 4, n)
@@ -106,6 +164,7 @@ class _Walker:
         n = 1 if count < 0 else count
         self._need(pos, n * size)
         self.numeric[path] = (pos, _DTYPES[typename], count)
+        self.covered.append((pos, pos + n * size))
         return pos + n * size
 
     def walk(self, msgtype: str, pos: int, path: str) -> int:
@@ -125,6 +184,7 @@ class _Walker:
                     pos = _align(pos, 4)
                     length = self._u32(pos)
                     self.prefixes.append((pos, length))
+                    self.covered.append((pos, pos + 4))
                     pos += 4
                     if length > len(self.raw):
                         raise CdrError(f"field {here}: sequence length {length} exceeds message")
@@ -145,7 +205,12 @@ def layout_of(raw: bytes | memoryview, msgtype: str, typestore: Any) -> Layout:
     end = walker.walk(msgtype, _ENCAPSULATION_BYTES, "")
     if not 0 <= len(raw) - end <= _MAX_TRAILING:
         raise CdrError(f"{len(raw) - end} bytes left after the last field of {msgtype}")
-    return Layout(len(raw), tuple(walker.prefixes), walker.numeric, walker.strings)
+    covered = np.zeros(end, dtype=bool)
+    covered[:_ENCAPSULATION_BYTES] = True
+    for lo, hi in walker.covered:
+        covered[lo:hi] = True
+    padding = tuple(int(i) for i in np.flatnonzero(~covered))
+    return Layout(len(raw), tuple(walker.prefixes), walker.numeric, walker.strings, padding)
 
 
 @dataclass
@@ -353,3 +418,167 @@ def check_messages(messages: Sequence[bytes] | MessageBlock, msgtype: str,
             raise CdrError(f"message {index} does not decode as {msgtype}: {exc}") from None
         layouts += 1
     return layouts
+
+
+def encode_columns(msgtype: str, template: Any, columns: Mapping[str, np.ndarray], n: int,
+                   typestore: Any | None = None) -> list[bytes]:
+    """``n`` CDR messages equal to ``template`` (a ``rosbags`` message) except the numeric
+    ``columns`` (path -> values of shape ``(n,)`` or ``(n, count)``; the template fixes every
+    array length): the inverse of :func:`decode_columns`."""
+    store = typestore if typestore is not None else graph_typestore()
+    raw = bytes(store.serialize_cdr(template, msgtype))
+    layout = layout_of(raw, msgtype, store)
+    block = np.tile(np.frombuffer(raw, dtype=np.uint8), (n, 1))
+    for path, values in columns.items():
+        off, dtype, count = layout.numeric[path]
+        width = max(count, 1)
+        array = np.ascontiguousarray(np.asarray(values).astype(dtype).reshape(n, width))
+        block[:, off:off + array.itemsize * width] = array.view(np.uint8).reshape(n, -1)
+    return [row.tobytes() for row in block]
+
+
+# -- fixed layouts of the hot topics -----------------------------------------------------------
+class LayoutError(ValueError):
+    """A template whose float slots are not float64 fields of its type."""
+
+
+class FixedLayout:
+    """One message type with a fixed layout: ``n_slots`` float64 slots and (optionally) a
+    stamp, everything else as in the template.
+
+    ``slots`` are field paths of float64 fields (scalars or arrays, a path per field, in
+    the order their values are packed and unpacked); ``stamped``: the message starts with
+    a ``builtin_interfaces/Time``.
+    """
+
+    def __init__(self, msgtype: str, template: Any, slots: Sequence[str], *,
+                 stamped: bool = True, typestore: Any | None = None) -> None:
+        store = typestore if typestore is not None else graph_typestore()
+        raw = bytes(store.serialize_cdr(template, msgtype))
+        layout = layout_of(raw, msgtype, store)
+        offsets: list[int] = []
+        for path in slots:
+            off, dtype, count = layout.numeric.get(path, (0, "", 0))
+            if dtype != "<f8":
+                raise LayoutError(f"{msgtype}: {path} is not a float64 field")
+            offsets.extend(off + 8 * i for i in range(1 if count < 0 else count))
+        if offsets != sorted(offsets):
+            raise LayoutError(f"{msgtype}: slots {list(slots)} are not in byte order")
+        self.msgtype = msgtype
+        self.n_slots = len(offsets)
+        self.stamped = stamped
+        self.size = len(raw)
+        self.buffer = bytearray(raw)
+        first = offsets[0] if offsets else 0
+        fmt, pos = ["<"], first
+        for off in offsets:
+            if off > pos:
+                fmt.append(f"{off - pos}x")
+            fmt.append("d")
+            pos = off + 8
+        self._first = first
+        self._values = struct.Struct("".join(fmt))  # reads skip the bytes between slots
+        # Writes go run by run: a pad byte of the read format would overwrite the sequence
+        # lengths that lie between two arrays.
+        self._runs: list[tuple[int, struct.Struct, int, int]] = []
+        i = 0
+        while i < self.n_slots:
+            j = i
+            while j + 1 < self.n_slots and offsets[j + 1] == offsets[j] + 8:
+                j += 1
+            self._runs.append((offsets[i], struct.Struct(f"<{j - i + 1}d"), i, j + 1))
+            i = j + 1
+        variable = [(off, off + 8) for off in offsets] + [(p, p + 1) for p in layout.padding]
+        if stamped:
+            variable.append(STAMP_SPAN)
+        variable.sort()
+        segments, start = [], 0
+        for lo, hi in variable:
+            if lo > start:
+                segments.append((start, lo))
+            start = max(start, hi)
+        if start < self.size:
+            segments.append((start, self.size))
+        self._fixed = [(lo, hi, bytes(raw[lo:hi])) for lo, hi in segments]
+
+    def matches(self, raw: bytes) -> bool:
+        """Whether ``raw`` has this layout: every byte but stamp, values and alignment padding
+        equal; every length field lies in that prefix, so another layout cannot match."""
+        if len(raw) < self.size:  # writers may append alignment bytes past the CDR end
+            return False
+        view = memoryview(raw)
+        return all(view[lo:hi] == ref for lo, hi, ref in self._fixed)
+
+    def unpack(self, raw: bytes) -> tuple[float, ...]:
+        """The ``n_slots`` float values of ``raw`` (check :meth:`matches` first)."""
+        return self._values.unpack_from(raw, self._first)
+
+    def pack(self, values: Sequence[float], stamp_ns: int | None = None) -> bytes:
+        """Bytes with these values (and stamp), ready for ``publisher.publish``."""
+        if stamp_ns is not None:
+            write_stamp(self.buffer, stamp_ns)
+        if len(values) != self.n_slots:
+            raise LayoutError(f"{len(values)} values for {self.n_slots} slots")
+        buffer = self.buffer
+        for offset, run, lo, hi in self._runs:
+            run.pack_into(buffer, offset, *values[lo:hi])
+        return bytes(buffer)
+
+
+def _types(typestore: Any | None) -> Any:
+    return (typestore if typestore is not None else graph_typestore()).types
+
+
+def _header(T: Any, frame_id: str) -> Any:
+    return T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=0, nanosec=0),
+                                    frame_id=frame_id)
+
+
+def joint_state_layout(names: Sequence[str], *, position: bool = True, velocity: bool = True,
+                       effort: bool = True, frame_id: str = "") -> FixedLayout:
+    """``sensor_msgs/JointState``: slots = position, velocity, effort (those present)."""
+    T = _types(None)
+    n = len(names)
+    present = {"position": position, "velocity": velocity, "effort": effort}
+    arrays = {k: np.zeros(n if flag else 0) for k, flag in present.items()}
+    template = T[JOINT_STATE_TYPE](header=_header(T, frame_id), name=list(names), **arrays)
+    return FixedLayout(JOINT_STATE_TYPE, template, [k for k, flag in present.items() if flag])
+
+
+def trajectory_point_layout(names: Sequence[str], frame_id: str = "") -> FixedLayout:
+    """``trajectory_msgs/JointTrajectory`` with one point: slots = q, q̇, q̈."""
+    T = _types(None)
+    n = len(names)
+    point = T["trajectory_msgs/msg/JointTrajectoryPoint"](
+        positions=np.zeros(n), velocities=np.zeros(n), accelerations=np.zeros(n),
+        effort=np.zeros(0), time_from_start=T["builtin_interfaces/msg/Duration"](sec=0, nanosec=0))
+    template = T[TRAJECTORY_TYPE](header=_header(T, frame_id), joint_names=list(names),
+                                  points=[point])
+    return FixedLayout(TRAJECTORY_TYPE, template, [
+        "points[0].positions", "points[0].velocities", "points[0].accelerations"])
+
+
+def point_stamped_layout(frame_id: str = "") -> FixedLayout:
+    """``geometry_msgs/PointStamped``: slots = x, y, z."""
+    T = _types(None)
+    template = T[POINT_STAMPED_TYPE](header=_header(T, frame_id),
+                                     point=T["geometry_msgs/msg/Point"](x=0.0, y=0.0, z=0.0))
+    return FixedLayout(POINT_STAMPED_TYPE, template, ["point.x", "point.y", "point.z"])
+
+
+def clock_layout() -> FixedLayout:
+    """``rosgraph_msgs/Clock``: the stamp only (no slots: ``pack((), stamp)``)."""
+    T = _types(None)
+    template = T[CLOCK_TYPE](clock=T["builtin_interfaces/msg/Time"](sec=0, nanosec=0))
+    return FixedLayout(CLOCK_TYPE, template, [])
+
+
+def float_array_layout(labels: Sequence[str]) -> FixedLayout:
+    """``std_msgs/Float64MultiArray`` of ``len(labels)`` values, one dimension labelled with
+    the comma-joined ``labels`` (no stamp: by convention the first value carries it)."""
+    T = _types(None)
+    n = len(labels)
+    dim = T["std_msgs/msg/MultiArrayDimension"](label=",".join(labels), size=n, stride=n)
+    template = T[FLOAT64_ARRAY_TYPE](
+        layout=T["std_msgs/msg/MultiArrayLayout"](dim=[dim], data_offset=0), data=np.zeros(n))
+    return FixedLayout(FLOAT64_ARRAY_TYPE, template, ["data"], stamped=False)
