@@ -89,7 +89,7 @@ import struct
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -103,6 +103,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from delta_can.units import DriveUnits, UnitConversionError
 from delta_common.config import ConfigError
+from delta_common.robot_config import RobotConfig
 from delta_common.timebase import step_stamp_ns
 
 logger = logging.getLogger("delta_can.bridge")
@@ -1264,8 +1265,9 @@ def config_from_mapping(params: dict[str, Any]) -> BridgeConfig:
     )
 
 
-def units_from_mapping(robot: dict[str, Any], params: dict[str, Any]) -> DriveUnits:
-    """:class:`DriveUnits` from robot.yaml and the bridge's unit parameters."""
+def units_from_mapping(robot: RobotConfig | Mapping[str, Any], params: dict[str, Any]
+                       ) -> DriveUnits:
+    """:class:`DriveUnits` from the robot description and the bridge's unit parameters."""
     max_permille = int(params.get("max_torque_permille", -1))
     return DriveUnits.from_robot_config(
         robot,

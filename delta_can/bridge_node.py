@@ -52,7 +52,7 @@ from delta_can.bridge import (
     units_from_mapping,
 )
 from delta_common import qos
-from delta_common.config import ConfigError, load_robot
+from delta_common.config import ConfigError
 from delta_common.diagnostics import (
     LEVEL_ERROR,
     LEVEL_OK,
@@ -62,6 +62,7 @@ from delta_common.diagnostics import (
     LoopDiagnostics,
 )
 from delta_common.messages import effort_command_codec, joint_states_codec
+from delta_common.robot_config import load_robot_config
 from delta_common.ros_params import ParameterValidationError, ParamKind, ParamSpec
 from delta_common.spin import FastLoop, RosSession, run_node, stop_requested
 
@@ -181,7 +182,7 @@ class BridgeNode:
             library_logger.addHandler(_RosLogHandler(self.log))
         mapping = _parameter_mapping(params)
         try:
-            robot = load_robot(params.robot_config or None)
+            robot = load_robot_config(params.robot_config or None)
             self.units = units_from_mapping(robot, mapping)
             self.config = config_from_mapping(mapping)
         except (ConfigError, ValueError) as exc:

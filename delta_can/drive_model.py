@@ -28,13 +28,15 @@ ignored here (the PyBullet plant's actuator model has it).
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from delta_common.config import ConfigError, get
+from delta_common.config import ConfigError
+from delta_common.robot_config import RobotConfig, as_robot_config
 
 FloatArray = NDArray[np.float64]
 
@@ -202,33 +204,28 @@ class IndependentJointParams:
     upper_limit: float  # rad
 
     @classmethod
-    def from_robot_config(cls, robot: dict[str, Any]) -> IndependentJointParams:
+    def from_robot_config(cls, robot: RobotConfig | Mapping[str, Any]
+                          ) -> IndependentJointParams:
         """Lumped single-joint numbers of one Delta arm (a decoupled approximation).
 
         Inertia: upper arm as a rod about its end (m L^2 / 3), the elbow, half the
         forearm pair and a third of the plate at the arm's tip (m L^2), plus
         ratio^2 (rotor + gear inertia). About 0.011 kg m^2 with the shipped config.
         """
-        arm = float(get(robot, "geometry.upper_arm"))
-        m_arm = float(get(robot, "masses.upper_arm"))
-        m_tip = (
-            float(get(robot, "masses.elbow"))
-            + 0.5 * float(get(robot, "masses.forearm"))
-            + float(get(robot, "masses.plate")) / 3.0
-        )
-        ratio = float(get(robot, "gear.ratio"))
-        reflected = ratio**2 * (
-            float(get(robot, "motor.rotor_inertia")) + float(get(robot, "gear.gear_inertia"))
-        )
-        g = float(get(robot, "gravity"))
+        cfg = as_robot_config(robot)
+        arm = cfg.geometry.upper_arm
+        m_arm = cfg.masses.upper_arm
+        m_tip = cfg.masses.elbow + 0.5 * cfg.masses.forearm + cfg.masses.plate / 3.0
+        reflected = cfg.gear.ratio**2 * (cfg.motor.rotor_inertia + cfg.gear.gear_inertia)
+        g = cfg.gravity
         return cls(
             inertia=m_arm * arm**2 / 3.0 + m_tip * arm**2 + reflected,
             gravity_moment=g * (m_arm * arm / 2.0 + m_tip * arm),
-            coulomb=float(get(robot, "friction.coulomb")),
-            viscous=float(get(robot, "friction.viscous")),
-            smoothing_velocity=float(get(robot, "friction.smoothing_velocity")),
-            lower_limit=float(get(robot, "joint_limits.lower")),
-            upper_limit=float(get(robot, "joint_limits.upper")),
+            coulomb=cfg.friction.coulomb,
+            viscous=cfg.friction.viscous,
+            smoothing_velocity=cfg.friction.smoothing_velocity,
+            lower_limit=cfg.joint_limits.lower,
+            upper_limit=cfg.joint_limits.upper,
         )
 
 
@@ -244,7 +241,8 @@ class IndependentJointPlant:
         self.tau_applied = np.zeros(3)
 
     @classmethod
-    def from_robot_config(cls, robot: dict[str, Any]) -> IndependentJointPlant:
+    def from_robot_config(cls, robot: RobotConfig | Mapping[str, Any]
+                          ) -> IndependentJointPlant:
         return cls(IndependentJointParams.from_robot_config(robot))
 
     def reset(self, q0: ArrayLike) -> JointSample:
@@ -290,7 +288,8 @@ class PyBulletPlantAdapter:
 
     takes_command_torque = True
 
-    def __init__(self, robot: dict[str, Any]) -> None:
+    def __init__(self, robot: RobotConfig | Mapping[str, Any]) -> None:
+        robot = as_robot_config(robot)
         try:
             from delta_sim.plant import DeltaPlant
         except ImportError as exc:  # pragma: no cover - depends on the sibling package
@@ -299,7 +298,7 @@ class PyBulletPlantAdapter:
         self._q = np.zeros(3)
         self._qd = np.zeros(3)
         self._tau = np.zeros(3)
-        self._period = float(get(robot, "sampling_period"))
+        self._period = robot.sampling_period
 
     def _take(self, measured: Any) -> JointSample:
         q_true = getattr(measured, "q_true", None)

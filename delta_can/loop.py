@@ -13,6 +13,7 @@ and the headless CAN benchmark use it; the realtime path is
 from __future__ import annotations
 
 import uuid
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -21,7 +22,7 @@ from numpy.typing import ArrayLike
 from delta_can.bridge import BridgeConfig, BridgeState, DriveBridge, JointFeedback
 from delta_can.units import DriveUnits
 from delta_can.virtual_drives import VirtualDriveSet
-from delta_common.config import load_robot
+from delta_common.robot_config import RobotConfig, as_robot_config
 from delta_common.timebase import step_stamp_ns
 
 #: How long :meth:`CanLoop.step` waits for the TPDOs of one SYNC.
@@ -35,12 +36,13 @@ class CanLoopError(RuntimeError):
 class CanLoop:
     """Bridge + simulated drives on one bus, stepped by the caller (module docstring)."""
 
-    def __init__(self, robot: dict[str, Any] | None = None, *, channel: str | None = None,
-                 interface: str = "virtual", q0: ArrayLike | None = None,
+    def __init__(self, robot: RobotConfig | Mapping[str, Any] | None = None, *,
+                 channel: str | None = None, interface: str = "virtual",
+                 q0: ArrayLike | None = None,
                  plant: Any = None, units: DriveUnits | None = None,
                  feedback_timeout_s: float = DEFAULT_FEEDBACK_TIMEOUT_S,
                  **config: Any) -> None:
-        self.robot = robot if robot is not None else load_robot()
+        self.robot = as_robot_config(robot)
         self.units = units or DriveUnits.from_robot_config(self.robot)
         self.channel = channel or f"delta_can_{uuid.uuid4().hex[:10]}"
         self.config = BridgeConfig(interface=interface, channel=self.channel, **config)

@@ -37,7 +37,7 @@ from delta_can.bridge import (
     JointFeedback,
 )
 from delta_can.units import DriveUnits
-from delta_common.config import load_robot
+from delta_common.robot_config import load_robot_config
 
 
 def _stop(proc: subprocess.Popen[bytes], grace_s: float = 3.0) -> int | None:
@@ -63,8 +63,7 @@ def _cpu_seconds(pid: int) -> float:
 
 def run(duration_s: float, interface: str, channel: str, port: int,
         rpdo_type: int) -> dict[str, object]:
-    robot = load_robot()
-    units = DriveUnits.from_robot_config(robot)
+    units = DriveUnits.from_robot_config(load_robot_config())
     log = Path(tempfile.mkdtemp(prefix="delta_can_bench_")) / "drives.log"
     options = {"port": port} if interface == "udp_multicast" else {}
     drive_argv = [sys.executable, "-m", "delta_can.virtual_drives", "--interface", interface,

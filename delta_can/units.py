@@ -35,13 +35,15 @@ No rclpy import here.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from delta_common.config import ConfigError, get
+from delta_common.config import ConfigError
+from delta_common.robot_config import RobotConfig, as_robot_config
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -110,7 +112,7 @@ class DriveUnits:
     @classmethod
     def from_robot_config(
         cls,
-        robot: dict[str, Any],
+        robot: RobotConfig | Mapping[str, Any],
         *,
         compensate_efficiency: bool = False,
         max_torque_permille: int | None = None,
@@ -118,23 +120,23 @@ class DriveUnits:
         position_offset: ArrayLike = 0.0,
         direction: ArrayLike = 1.0,
     ) -> DriveUnits:
-        """Units from ``robot.yaml``; ``max_torque_permille`` defaults to the peak-current torque.
+        """Units from the robot description (a :class:`RobotConfig` or a mapping shaped like
+        ``robot.yaml``); ``max_torque_permille`` defaults to the peak-current torque.
 
         The default clamp is the torque the drive's current limit allows,
         ``1000 * peak_current * torque_constant / rated_torque`` per mille (3263 with the
         shipped config), the "rated maximum" a CiA 402 drive holds in 0x6072.
         """
-        rated = float(get(robot, "motor.rated_torque"))
+        cfg = as_robot_config(robot)
+        rated = cfg.motor.rated_torque
         if max_torque_permille is None:
-            peak = float(get(robot, "motor.peak_current")) * float(
-                get(robot, "motor.torque_constant")
-            )
+            peak = cfg.motor.peak_current * cfg.motor.torque_constant
             max_torque_permille = min(INT16_MAX, math.floor(1000.0 * peak / rated))
         return cls(
-            counts_per_rev=int(get(robot, "encoder.counts_per_rev")),
-            gear_ratio=float(get(robot, "gear.ratio")),
+            counts_per_rev=cfg.encoder.counts_per_rev,
+            gear_ratio=cfg.gear.ratio,
             rated_torque=rated,
-            gear_efficiency=float(get(robot, "gear.efficiency")),
+            gear_efficiency=cfg.gear.efficiency,
             compensate_efficiency=bool(compensate_efficiency),
             max_torque_permille=int(max_torque_permille),
             velocity_units_per_count_s=float(velocity_units_per_count_s),

@@ -43,7 +43,7 @@ import struct
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -63,7 +63,8 @@ from delta_can.drive_model import (
     PyBulletPlantAdapter,
 )
 from delta_can.units import INT16_MAX, DriveUnits
-from delta_common.config import ConfigError, get, load_robot
+from delta_common.config import ConfigError
+from delta_common.robot_config import RobotConfig, as_robot_config, load_robot_config
 
 logger = logging.getLogger("delta_can.virtual_drives")
 
@@ -353,7 +354,7 @@ class VirtualDriveSet:
 
     def __init__(
         self,
-        robot: dict[str, Any] | None = None,
+        robot: RobotConfig | Mapping[str, Any] | None = None,
         *,
         node_ids: Sequence[int] = DEFAULT_NODE_IDS,
         eds_path: str | Path | None = None,
@@ -363,7 +364,7 @@ class VirtualDriveSet:
         period_s: float = DEFAULT_PERIOD_S,
         ideal_latency: bool = False,
     ) -> None:
-        self.robot = robot if robot is not None else load_robot()
+        self.robot = as_robot_config(robot)
         node_ids = [int(n) for n in node_ids]
         if len(node_ids) != 3 or len(set(node_ids)) != 3:
             raise VirtualDriveError(f"need 3 distinct node IDs, got {node_ids}")
@@ -384,7 +385,7 @@ class VirtualDriveSet:
         self.plant = plant if plant is not None else IndependentJointPlant.from_robot_config(
             self.robot
         )
-        self.max_velocity = float(get(self.robot, "joint_limits.max_velocity"))
+        self.max_velocity = self.robot.joint_limits.max_velocity
         self.q0 = np.asarray(q0 if q0 is not None else default_q0(self.robot), dtype=float)
         self._share(self.plant.reset(self.q0))
         self.network: canopen.Network | None = None
@@ -557,7 +558,7 @@ class VirtualDriveSet:
         }
 
 
-def default_q0(robot: dict[str, Any]) -> np.ndarray:
+def default_q0(robot: RobotConfig) -> np.ndarray:
     """Joint angles at the first waypoint of the path (what every run starts from).
 
     Falls back to the middle of the joint range when the kinematics or the path
@@ -573,8 +574,7 @@ def default_q0(robot: dict[str, Any]) -> np.ndarray:
         geometry = DeltaGeometry.from_config(robot)
         return np.asarray(inverse(geometry, np.asarray(path[f"point_{first}"], float)), float)
     except Exception as exc:  # any failure falls back, with a log line
-        middle = 0.5 * (float(get(robot, "joint_limits.lower"))
-                        + float(get(robot, "joint_limits.upper")))
+        middle = 0.5 * (robot.joint_limits.lower + robot.joint_limits.upper)
         logger.warning("q0 from the path start failed (%s); using %.3f rad", exc, middle)
         return np.full(3, middle)
 
@@ -614,7 +614,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         format="[%(levelname)s] [%(name)s]: %(message)s")
     logging.getLogger("canopen").setLevel(logging.WARNING)
     try:
-        robot = load_robot(args.robot_config or None)
+        robot = load_robot_config(args.robot_config or None)
         plant = PyBulletPlantAdapter(robot) if args.plant == "pybullet" else None
         drives = VirtualDriveSet(robot, node_ids=args.node_ids, eds_path=args.eds or None,
                                  plant=plant, q0=args.q0)

@@ -87,12 +87,3 @@ def load_ros_parameters(path: str | os.PathLike[str], node_name: str) -> dict[st
             return dict(section["ros__parameters"])
     raise ConfigError(f"{path}: no ros__parameters for node '{node_name}'")
 
-
-def get(mapping: dict[str, Any], dotted: str) -> Any:
-    """``get(cfg, "geometry.base_radius")``; :class:`ConfigError` naming a missing key."""
-    node: Any = mapping
-    for part in dotted.split("."):
-        if not isinstance(node, dict) or part not in node:
-            raise ConfigError(f"missing config key '{dotted}'")
-        node = node[part]
-    return node

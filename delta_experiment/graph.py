@@ -19,9 +19,10 @@ from pathlib import Path
 
 from delta_bag.fastdds import ENV_VAR as FASTDDS_PROFILE_ENV
 from delta_bag.fastdds import write_profile
-from delta_common.config import load_robot, load_scenarios
+from delta_common.config import load_scenarios
 from delta_common.processes import ProcessSet, lease_domain_id
 from delta_common.realtime import DEFAULT_LOOP_PRIORITY, MAX_PRIORITY, fifo_permitted
+from delta_common.robot_config import load_robot_config
 from delta_experiment.variants import variant
 from delta_traj.trajectory import PickAndPlaceTrajectory
 
@@ -117,9 +118,9 @@ def node_argv(module: str, *params: str) -> list[str]:
 
 
 def steps_for(scenario: str, settle_s: float, max_steps: int | None) -> int:
-    robot, scenarios = load_robot(), load_scenarios()
+    robot, scenarios = load_robot_config(), load_scenarios()
     duration = PickAndPlaceTrajectory.from_config(scenarios, scenario).duration
-    steps = round((duration + settle_s) / float(robot["sampling_period"]))
+    steps = round((duration + settle_s) / robot.sampling_period)
     return min(steps, max_steps) if max_steps else steps
 
 

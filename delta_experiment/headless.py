@@ -14,13 +14,15 @@ message (``test_lockstep_equals_headless``):
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from delta_common.config import load_robot, load_scenarios
+from delta_common.config import load_scenarios
+from delta_common.robot_config import RobotConfig, as_robot_config
 from delta_common.timebase import step_time
 from delta_control.laws import ControllerParams, make_law
 from delta_control.metrics import (
@@ -29,7 +31,6 @@ from delta_control.metrics import (
     tracking_metrics,
 )
 from delta_sim.plant import DeltaPlant
-from delta_traj.kinematics import DeltaGeometry
 from delta_traj.trajectory import JointReference, PickAndPlaceTrajectory, path_start_joints
 
 #: Rest after the end of the path, so that settling errors are part of the record.
@@ -70,30 +71,32 @@ class EpisodeRecord:
         return len(self.t) / self.wall_time_s if self.wall_time_s > 0 else float("nan")
 
 
-def run_episode(law_name: str, scenario: str, *, robot_cfg: dict[str, Any] | None = None,
+def run_episode(law_name: str, scenario: str, *,
+                robot_cfg: RobotConfig | Mapping[str, Any] | None = None,
                 scenarios_cfg: dict[str, Any] | None = None,
                 params: ControllerParams | None = None, seed: int = 0,
                 settle_s: float = DEFAULT_SETTLE_S, max_steps: int | None = None,
-                disturbances: dict[str, Any] | None = None,
+                disturbances: Mapping[str, Any] | None = None,
                 initial_offset: NDArray[np.float64] | None = None) -> EpisodeRecord:
     """Run one law on one scenario on the PyBullet plant; return every sample.
 
-    ``initial_offset`` (rad, ``(3,)``) starts the robot at rest that far from the path's
-    first point (the seeded statistics use it); ``None`` starts it on the path.
+    ``robot_cfg`` is a :class:`RobotConfig` or a mapping shaped like ``robot.yaml`` (parsed
+    here; the shipped file when None). ``initial_offset`` (rad, ``(3,)``) starts the robot
+    at rest that far from the path's first point (the seeded statistics use it); ``None``
+    starts it on the path.
     """
-    robot_cfg = robot_cfg or load_robot()
+    robot = as_robot_config(robot_cfg)
     scenarios_cfg = scenarios_cfg or load_scenarios()
     params = params or ControllerParams.from_ros_params_file()
-    geometry = DeltaGeometry.from_config(robot_cfg)
     trajectory = PickAndPlaceTrajectory.from_config(scenarios_cfg, scenario)
-    reference = JointReference(geometry, trajectory)
     law = make_law(law_name, params)
-    period = float(robot_cfg["sampling_period"])
-    n = round((trajectory.duration + settle_s) / period) + 1
+    n = round((trajectory.duration + settle_s) / robot.sampling_period) + 1
     if max_steps is not None:
         n = min(n, max_steps)
 
-    plant = DeltaPlant(robot_cfg, seed=seed, disturbances=disturbances)
+    plant = DeltaPlant(robot, seed=seed, disturbances=disturbances)
+    geometry = plant.geometry
+    reference = JointReference(geometry, trajectory)
     q_start = path_start_joints(geometry, scenarios_cfg)
     if initial_offset is not None:
         q_start = q_start + np.asarray(initial_offset, dtype=np.float64).reshape(3)

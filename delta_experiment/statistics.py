@@ -21,7 +21,6 @@ of the fractional order (``tdcios`` → ``tdcfos``) is additive in points of the
 
 from __future__ import annotations
 
-import copy
 import math
 import multiprocessing
 import os
@@ -36,6 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from delta_common import config as shared_config
+from delta_common.robot_config import RobotConfig, as_robot_config
 
 __all__ = [
     "DECOMPOSITION",
@@ -165,20 +165,17 @@ def initial_offset(seed: int, std: float) -> NDArray[np.float64]:
     return np.random.default_rng([seed, 0x0FF5E7]).normal(0.0, std, 3)
 
 
-def _robot_config(task: EpisodeTask, base: Mapping[str, Any] | None) -> dict[str, Any]:
-    robot = copy.deepcopy(dict(base) if base is not None else shared_config.load_robot())
-    robot.setdefault("encoder", {})["noise_std_counts"] = task.noise_std_counts
-    for dotted, value in task.robot.items():
-        node = robot
-        *parents, leaf = dotted.split(".")
-        for name in parents:
-            node = node.setdefault(name, {})
-        node[leaf] = value
-    return robot
+def _robot_config(task: EpisodeTask, base: RobotConfig | Mapping[str, Any] | None
+                  ) -> RobotConfig:
+    """The robot of ``task``: ``base`` (default: robot.yaml) with its encoder noise and its
+    dotted overrides (checked: an unknown key is a :class:`RobotConfigError`)."""
+    return as_robot_config(base).with_overrides(
+        {"encoder.noise_std_counts": task.noise_std_counts, **task.robot})
 
 
 def run_episode_task(task: EpisodeTask,
-                     robot_base: Mapping[str, Any] | None = None) -> EpisodeOutcome:
+                     robot_base: RobotConfig | Mapping[str, Any] | None = None
+                     ) -> EpisodeOutcome:
     """Run ``task`` headless (:func:`delta_experiment.headless.run_episode`)."""
     from delta_experiment.headless import run_episode
     from delta_experiment.variants import variant

@@ -26,7 +26,6 @@ PNG figure per study (two for chattering, one per scenario).
 from __future__ import annotations
 
 import argparse
-import copy
 import dataclasses
 import datetime as dt
 import json
@@ -42,7 +41,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from delta_common.config import load_robot, load_scenarios
+from delta_common.config import load_scenarios
+from delta_common.robot_config import RobotConfig, RobotConfigError, as_robot_config
 from delta_control.fractional import gl_coefficients
 from delta_control.laws import ControllerInputError, ControllerParams, benchmark_step
 from delta_control.metrics import (
@@ -134,14 +134,13 @@ def torque_high_frequency(tau: ArrayLike, period: float,
     return share, np.sqrt(high) / n
 
 
-def drive_torque_limit(robot_cfg: Mapping[str, Any]) -> float:
+def drive_torque_limit(robot_cfg: RobotConfig | Mapping[str, Any]) -> float:
     """Largest joint torque command the drive passes on: ``N K_t i_peak`` (N·m).
 
     The drive converts ``τ_cmd`` to a current nominally, ``i = τ_cmd / (N K_t)``, and clamps
     it at the peak current (docs/plant.md); beyond this command the plant gets no more.
     """
-    return (float(robot_cfg["gear"]["ratio"]) * float(robot_cfg["motor"]["torque_constant"])
-            * float(robot_cfg["motor"]["peak_current"]))
+    return as_robot_config(robot_cfg).drive_torque_limit
 
 
 @dataclasses.dataclass(frozen=True)
@@ -229,18 +228,6 @@ def _failed_summary(law: str, scenario: str, label: str, wall_s: float,
 # Running episodes (through run_episode, cached)
 # --------------------------------------------------------------------------------------
 
-def _set_dotted(cfg: dict[str, Any], dotted: str, value: Any) -> None:
-    node = cfg
-    *parents, leaf = dotted.split(".")
-    for key in parents:
-        if not isinstance(node.get(key), dict):
-            raise StudyError(f"robot config has no section '{key}' (override {dotted!r})")
-        node = node[key]
-    if leaf not in node:
-        raise StudyError(f"robot config has no key {dotted!r}")
-    node[leaf] = value
-
-
 class EpisodeRunner:
     """Runs :func:`run_episode` with overrides, prints a progress line, caches summaries.
 
@@ -249,12 +236,12 @@ class EpisodeRunner:
     plant is deterministic (same seed, same inputs, bit-identical), so this changes nothing.
     """
 
-    def __init__(self, *, robot_cfg: dict[str, Any] | None = None,
+    def __init__(self, *, robot_cfg: RobotConfig | Mapping[str, Any] | None = None,
                  scenarios_cfg: dict[str, Any] | None = None,
                  params: ControllerParams | None = None, seed: int = 0,
                  max_steps: int | None = None, settle_s: float | None = None,
                  log: Callable[[str], None] | None = print) -> None:
-        self.robot_cfg = robot_cfg if robot_cfg is not None else load_robot()
+        self.robot_cfg = as_robot_config(robot_cfg)
         self.scenarios_cfg = scenarios_cfg if scenarios_cfg is not None else load_scenarios()
         self.params = params if params is not None else ControllerParams.from_ros_params_file()
         self.seed = seed
@@ -263,17 +250,19 @@ class EpisodeRunner:
         self.max_steps = max_steps
         self.settle_s = settle_s
         self.log = log
-        self.period = float(self.robot_cfg["sampling_period"])
+        self.period = self.robot_cfg.sampling_period
         self.episodes_run = 0
         self.sim_steps = 0
         self._cache: dict[str, EpisodeSummary] = {}
 
-    def robot(self, overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
-        """A deep copy of the robot config with dotted-key overrides applied."""
-        cfg = copy.deepcopy(self.robot_cfg)
-        for dotted, value in (overrides or {}).items():
-            _set_dotted(cfg, dotted, value)
-        return cfg
+    def robot(self, overrides: Mapping[str, Any] | None = None) -> RobotConfig:
+        """The robot config with dotted-key overrides applied (checked: StudyError)."""
+        if not overrides:
+            return self.robot_cfg
+        try:
+            return self.robot_cfg.with_overrides(overrides)
+        except RobotConfigError as exc:
+            raise StudyError(f"robot override: {exc}") from None
 
     def run(self, law: str, scenario: str, *, params: Mapping[str, Any] | None = None,
             robot: Mapping[str, Any] | None = None,
@@ -565,7 +554,7 @@ def extra_json(**values: Any) -> dict[str, tuple[tuple[str, ...], list[dict[str,
 # Study 2: M̄ sweep
 # --------------------------------------------------------------------------------------
 
-def tde_condition(robot_cfg: dict[str, Any], scenario: str, m_bar: float,
+def tde_condition(robot_cfg: RobotConfig, scenario: str, m_bar: float,
                   payload: float = 0.0) -> dict[str, float | bool]:
     """``‖I − M(q)⁻¹ M̄ I‖₂`` over the scenario's reference path with the plant's ``M(q)``."""
     q_d = scenario_reference(robot_cfg, scenario)[0]
@@ -614,7 +603,7 @@ def m_bar_study(runner: EpisodeRunner, settings: StudySettings) -> StudyResult:
         f"kg·m², so the TDE condition ‖I − M⁻¹M̄‖ < 1 holds for 0 < M̄ < 2λ_min = "
         f"{2 * lam_min:.4f} kg·m².",
         f"verdict: diverged = plant fault (joint limit, speed above "
-        f"{runner.robot_cfg['joint_limits']['max_velocity']} rad/s, closure gap, non-finite) "
+        f"{runner.robot_cfg.joint_limits.max_velocity} rad/s, closure gap, non-finite) "
         f"or an exception, or true error |q_d − q| > {DIVERGENCE_ERROR_BOUND} rad; "
         f"saturated = commanded torque beyond the drive clamp N·K_t·i_pk = {limit:.3f} N·m on "
         f"more than {SATURATION_SHARE_BOUND:.0%} of the steps (relay limit cycle at the "
@@ -797,7 +786,7 @@ def chattering_study(runner: EpisodeRunner, settings: StudySettings) -> StudyRes
 
 def encoder_study(runner: EpisodeRunner, settings: StudySettings) -> StudyResult:
     """RMSE norm against encoder counts per motor revolution (quantisation floor)."""
-    ratio = float(runner.robot_cfg["gear"]["ratio"])
+    ratio = runner.robot_cfg.gear.ratio
     rows = []
     total = len(settings.encoder_counts) * len(settings.encoder_laws)
     index = 0

@@ -22,31 +22,16 @@ neglected (electrical time constant L/R ~ 0.1 ms, below the 1 ms step).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from delta_common.robot_config import RobotConfig, RobotConfigError, as_robot_config
+
 FloatArray = NDArray[np.float64]
-
-
-class ActuatorConfigError(ValueError):
-    """A motor, gear, friction or encoder value in robot.yaml is missing or not physical."""
-
-
-def _num(section: dict[str, Any], key: str, where: str, *, positive: bool = True) -> float:
-    if key not in section:
-        raise ActuatorConfigError(f"missing config key '{where}.{key}'")
-    try:
-        value = float(section[key])
-    except (TypeError, ValueError):
-        raise ActuatorConfigError(f"{where}.{key} must be a number, got {section[key]!r}") from None
-    if not math.isfinite(value) or (value <= 0.0 if positive else value < 0.0):
-        raise ActuatorConfigError(f"{where}.{key} must be {'> 0' if positive else '>= 0'}, "
-                                  f"got {value}")
-    return value
 
 
 @dataclass(frozen=True)
@@ -66,26 +51,23 @@ class ActuatorParams:
     smoothing_velocity: float  # v_s, rad/s
 
     @classmethod
-    def from_config(cls, robot: dict[str, Any]) -> ActuatorParams:
-        motor = robot.get("motor", {})
-        gear = robot.get("gear", {})
-        fric = robot.get("friction", {})
-        params = cls(
-            torque_constant=_num(motor, "torque_constant", "motor"),
-            resistance=_num(motor, "resistance", "motor"),
-            supply_voltage=_num(motor, "supply_voltage", "motor"),
-            peak_current=_num(motor, "peak_current", "motor"),
-            rotor_inertia=_num(motor, "rotor_inertia", "motor", positive=False),
-            ratio=_num(gear, "ratio", "gear"),
-            efficiency=_num(gear, "efficiency", "gear"),
-            gear_inertia=_num(gear, "gear_inertia", "gear", positive=False),
-            coulomb=_num(fric, "coulomb", "friction", positive=False),
-            viscous=_num(fric, "viscous", "friction", positive=False),
-            smoothing_velocity=_num(fric, "smoothing_velocity", "friction"),
+    def from_config(cls, robot: RobotConfig | Mapping[str, Any]) -> ActuatorParams:
+        """From the robot description (a :class:`RobotConfig` or a YAML-shaped mapping)."""
+        cfg = as_robot_config(robot)
+        motor, gear, fric = cfg.motor, cfg.gear, cfg.friction
+        return cls(
+            torque_constant=motor.torque_constant,
+            resistance=motor.resistance,
+            supply_voltage=motor.supply_voltage,
+            peak_current=motor.peak_current,
+            rotor_inertia=motor.rotor_inertia,
+            ratio=gear.ratio,
+            efficiency=gear.efficiency,
+            gear_inertia=gear.gear_inertia,
+            coulomb=fric.coulomb,
+            viscous=fric.viscous,
+            smoothing_velocity=fric.smoothing_velocity,
         )
-        if params.efficiency > 1.0:
-            raise ActuatorConfigError(f"gear.efficiency must be <= 1, got {params.efficiency}")
-        return params
 
     @property
     def reflected_inertia(self) -> float:
@@ -109,7 +91,7 @@ class ActuatorModel:
         self._out_per_amp = p.torque_per_amp
 
     @classmethod
-    def from_config(cls, robot: dict[str, Any]) -> ActuatorModel:
+    def from_config(cls, robot: RobotConfig | Mapping[str, Any]) -> ActuatorModel:
         return cls(ActuatorParams.from_config(robot))
 
     def current_bounds(self, qd: ArrayLike) -> tuple[FloatArray, FloatArray]:
@@ -178,10 +160,6 @@ class ActuatorModel:
         return -(p.coulomb * np.tanh(qd / p.smoothing_velocity) + p.viscous * qd)
 
 
-class EncoderConfigError(ValueError):
-    """Bad encoder settings."""
-
-
 class IncrementalEncoder:
     """Incremental encoders on the three motor shafts, counting from the homed pose.
 
@@ -194,11 +172,11 @@ class IncrementalEncoder:
     def __init__(self, counts_per_rev: int, ratio: float, noise_std_counts: float = 0.0,
                  seed: int = 0) -> None:
         if int(counts_per_rev) != counts_per_rev or counts_per_rev <= 0:
-            raise EncoderConfigError(f"encoder.counts_per_rev must be a positive integer, "
-                                     f"got {counts_per_rev}")
+            raise RobotConfigError("encoder.counts_per_rev",
+                                   f"must be a positive integer, got {counts_per_rev}")
         if not (math.isfinite(noise_std_counts) and noise_std_counts >= 0.0):
-            raise EncoderConfigError(f"encoder.noise_std_counts must be >= 0, "
-                                     f"got {noise_std_counts}")
+            raise RobotConfigError("encoder.noise_std_counts",
+                                   f"must be >= 0, got {noise_std_counts}")
         self.counts_per_rev = int(counts_per_rev)
         self.ratio = float(ratio)
         self.noise_std_counts = float(noise_std_counts)
@@ -208,16 +186,12 @@ class IncrementalEncoder:
         self._home = np.zeros(3)
 
     @classmethod
-    def from_config(cls, robot: dict[str, Any], seed: int = 0) -> IncrementalEncoder:
-        enc = robot.get("encoder", {})
-        gear = robot.get("gear", {})
-        if "counts_per_rev" not in enc:
-            raise EncoderConfigError("missing config key 'encoder.counts_per_rev'")
-        cpr = enc["counts_per_rev"]
-        if not isinstance(cpr, int) or isinstance(cpr, bool):
-            raise EncoderConfigError(f"encoder.counts_per_rev must be an integer, got {cpr!r}")
-        return cls(cpr, _num(gear, "ratio", "gear"),
-                   float(enc.get("noise_std_counts", 0.0)), seed)
+    def from_config(cls, robot: RobotConfig | Mapping[str, Any], seed: int = 0
+                    ) -> IncrementalEncoder:
+        """From the robot description (a :class:`RobotConfig` or a YAML-shaped mapping)."""
+        cfg = as_robot_config(robot)
+        return cls(cfg.encoder.counts_per_rev, cfg.gear.ratio, cfg.encoder.noise_std_counts,
+                   seed)
 
     def home(self, q_home: ArrayLike) -> None:
         """Zero the counters at the (known) joint angles ``q_home``; restart the noise."""

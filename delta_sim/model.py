@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 import os
 import tempfile
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -34,27 +35,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from delta_common.robot_config import RobotConfig, SimulationConfig, as_robot_config
 from delta_traj.kinematics import DeltaGeometry, forward
 
 FloatArray = NDArray[np.float64]
-
-
-class ModelConfigError(ValueError):
-    """A robot.yaml value the model needs is missing or not physical."""
-
-
-def _positive(section: dict[str, Any], key: str, where: str, allow_zero: bool = False) -> float:
-    if key not in section:
-        raise ModelConfigError(f"missing config key '{where}.{key}'")
-    try:
-        value = float(section[key])
-    except (TypeError, ValueError):
-        raise ModelConfigError(f"{where}.{key} must be a number, got {section[key]!r}") from None
-    ok = value >= 0.0 if allow_zero else value > 0.0
-    if not (math.isfinite(value) and ok):
-        raise ModelConfigError(f"{where}.{key} must be {'>= 0' if allow_zero else '> 0'}, "
-                               f"got {value}")
-    return value
 
 
 @dataclass(frozen=True)
@@ -76,25 +60,21 @@ class MassModel:
     massless_link_mass: float
 
     @classmethod
-    def from_config(cls, robot: dict[str, Any]) -> MassModel:
-        masses = robot.get("masses", {})
-        motor = robot.get("motor", {})
-        gear = robot.get("gear", {})
-        links = robot.get("links", {})
-        sim = robot.get("simulation", {})
-        ratio = _positive(gear, "ratio", "gear")
-        j_rotor = _positive(motor, "rotor_inertia", "motor", allow_zero=True)
-        j_gear = _positive(gear, "gear_inertia", "gear", allow_zero=True)
+    def from_config(cls, robot: RobotConfig | Mapping[str, Any]) -> MassModel:
+        """From the robot description (a :class:`RobotConfig` or a YAML-shaped mapping)."""
+        cfg = as_robot_config(robot)
+        masses, links = cfg.masses, cfg.links
         return cls(
-            plate=_positive(masses, "plate", "masses"),
-            upper_arm=_positive(masses, "upper_arm", "masses"),
-            forearm=_positive(masses, "forearm", "masses"),
-            elbow=_positive(masses, "elbow", "masses", allow_zero=True),
-            reflected_inertia=ratio**2 * (j_rotor + j_gear),
-            upper_arm_tube_radius=_positive(links, "upper_arm_tube_radius", "links"),
-            forearm_rod_radius=_positive(links, "forearm_rod_radius", "links"),
-            plate_disc_radius=_positive(links, "plate_disc_radius", "links"),
-            massless_link_mass=_positive(sim, "massless_link_mass", "simulation"),
+            plate=masses.plate,
+            upper_arm=masses.upper_arm,
+            forearm=masses.forearm,
+            elbow=masses.elbow,
+            reflected_inertia=cfg.gear.ratio**2 * (cfg.motor.rotor_inertia
+                                                   + cfg.gear.gear_inertia),
+            upper_arm_tube_radius=links.upper_arm_tube_radius,
+            forearm_rod_radius=links.forearm_rod_radius,
+            plate_disc_radius=links.plate_disc_radius,
+            massless_link_mass=cfg.simulation.massless_link_mass,
         )
 
     def upper_arm_about_shoulder(self, upper_arm_length: float) -> float:
@@ -140,15 +120,20 @@ def _joint(name: str, kind: str, parent: str, child: str, xyz: tuple[float, floa
             f'<dynamics damping="0" friction="0"/></joint>')
 
 
-def build_urdf(robot: dict[str, Any]) -> str:
-    """URDF text of the Delta robot for ``robot`` (the parsed ``config/robot.yaml``).
+def build_urdf(robot: RobotConfig | Mapping[str, Any]) -> str:
+    """URDF text of the Delta robot for ``robot`` (a :class:`RobotConfig` or a mapping
+    shaped like ``config/robot.yaml``).
 
     Every length and mass comes from the config; nothing is copied by hand. Joint limits
     are left wide open on purpose: the plant reports limit violations itself
     (:class:`delta_sim.plant.DeltaPlant`), PyBullet must not clamp silently.
     """
-    geo = DeltaGeometry.from_config(robot)
-    mm = MassModel.from_config(robot)
+    cfg = as_robot_config(robot)
+    return urdf_text(DeltaGeometry.from_config(cfg), MassModel.from_config(cfg))
+
+
+def urdf_text(geo: DeltaGeometry, mm: MassModel) -> str:
+    """URDF text of the Delta robot with these dimensions and masses (see build_urdf)."""
     la, lb = geo.upper_arm, geo.forearm
     tiny = mm.massless_link_mass
     tiny_i = tiny * 1e-4  # kg m^2: a 1 cm gyration radius on a near-massless link
@@ -275,8 +260,8 @@ class ModelHandles:
 class UrdfFile:
     """The generated URDF written to a private temporary file (removed by :meth:`close`)."""
 
-    def __init__(self, robot: dict[str, Any]) -> None:
-        self.text = build_urdf(robot)
+    def __init__(self, geometry: DeltaGeometry, masses: MassModel) -> None:
+        self.text = urdf_text(geometry, masses)
         fd, name = tempfile.mkstemp(prefix="delta_", suffix=".urdf")
         with os.fdopen(fd, "w", encoding="utf-8") as stream:
             stream.write(self.text)
@@ -286,15 +271,14 @@ class UrdfFile:
         self.path.unlink(missing_ok=True)
 
 
-def load_model(pb: Any, client: int, urdf: UrdfFile, robot: dict[str, Any]) -> ModelHandles:
+def load_model(pb: Any, client: int, urdf: UrdfFile, geo: DeltaGeometry,
+               sim: SimulationConfig) -> ModelHandles:
     """Load the multibody and create the three loop-closure constraints.
 
     ``pb`` is the ``pybullet`` module, ``client`` a physics client id. Link damping is set
     to zero and PyBullet's default velocity motors are switched off (force 0), so the
     only joint torques are those the plant applies.
     """
-    geo = DeltaGeometry.from_config(robot)
-    sim = robot.get("simulation", {})
     body = pb.loadURDF(str(urdf.path), useFixedBase=True,
                        flags=pb.URDF_USE_INERTIA_FROM_FILE, physicsClientId=client)
     by_name: dict[str, int] = {}
@@ -308,7 +292,7 @@ def load_model(pb: Any, client: int, urdf: UrdfFile, robot: dict[str, Any]) -> M
     shoulders, elbow_a, elbow_b = idx("shoulder"), idx("elbow_a"), idx("elbow_b")
     sliders = (by_name["plate_x"], by_name["plate_y"], by_name["plate_z"])
     plate = by_name["plate_z"]
-    max_joint_velocity = float(sim.get("max_joint_velocity", 1000.0))
+    max_joint_velocity = sim.max_joint_velocity
     for link in range(-1, pb.getNumJoints(body, physicsClientId=client)):
         pb.changeDynamics(body, link, linearDamping=0.0, angularDamping=0.0, jointDamping=0.0,
                           maxJointVelocity=max_joint_velocity, physicsClientId=client)
@@ -316,7 +300,7 @@ def load_model(pb: Any, client: int, urdf: UrdfFile, robot: dict[str, Any]) -> M
     pb.setJointMotorControlArray(body, joints, pb.VELOCITY_CONTROL,
                                  targetVelocities=[0.0] * len(joints),
                                  forces=[0.0] * len(joints), physicsClientId=client)
-    max_force = float(sim.get("constraint_max_force", 1.0e4))
+    max_force = sim.constraint_max_force
     constraints = []
     for i, forearm in enumerate(elbow_b):
         attach = geo.plate_radius * geo.radial[i]

@@ -37,7 +37,7 @@ from sensor_msgs.msg import JointState
 
 from delta_common import qos
 from delta_common.cdr import stamp_ns
-from delta_common.config import ConfigError, load_robot, load_scenarios
+from delta_common.config import ConfigError, load_scenarios
 from delta_common.diagnostics import LEVEL_ERROR, REJECTED, WATCHDOG_TRIPS, LoopDiagnostics
 from delta_common.messages import (
     clock_layout,
@@ -45,6 +45,7 @@ from delta_common.messages import (
     joint_states_codec,
     pose_layout,
 )
+from delta_common.robot_config import load_robot_config
 from delta_common.ros_params import ParameterValidationError, ParamSpec, declare_parameters
 from delta_common.spin import (
     REALTIME_PRIORITY_PARAM,
@@ -58,7 +59,6 @@ from delta_common.spin import (
     wait_for_subscribers,
 )
 from delta_common.timebase import step_stamp_ns
-from delta_traj.kinematics import DeltaGeometry
 from delta_traj.trajectory import path_start_joints
 
 NODE_NAME = "delta_simulator"
@@ -98,7 +98,7 @@ SIMULATOR_PARAMS = (
 _EFFORT_COMMAND = effort_command_codec()
 
 
-def load_config(loader: Callable[[str | None], dict], name: str, path: str) -> dict:
+def load_config(loader: Callable[[str | None], Any], name: str, path: str) -> Any:
     """``loader(path)``; a missing or malformed file is a bad parameter (one line)."""
     try:
         return loader(path or None)
@@ -168,15 +168,15 @@ class SimulatorNode:
         self.log = node.get_logger()
         self.p = declare_parameters(node, SIMULATOR_PARAMS)
         apply_realtime_priority(node, self.p.realtime_priority)
-        robot_cfg = load_config(load_robot, "robot_config", self.p.robot_config)
+        robot_cfg = load_config(load_robot_config, "robot_config", self.p.robot_config)
         scenarios_cfg = load_config(load_scenarios, "scenarios_config", self.p.scenarios_config)
-        self.period_ns = round(float(robot_cfg["sampling_period"]) * 1e9)
-        self.geometry = DeltaGeometry.from_config(robot_cfg)
-        self.q0 = path_start_joints(self.geometry, scenarios_cfg)
+        self.period_ns = robot_cfg.period_ns
         with _quiet_stderr():  # pybullet prints its build time on stderr when imported
             from delta_sim.plant import DeltaPlant
         self.plant = DeltaPlant(robot_cfg, seed=self.p.seed)
         session.on_close(self.plant.close)
+        self.geometry = self.plant.geometry
+        self.q0 = path_start_joints(self.geometry, scenarios_cfg)
         depth = self.p.qos_depth
         self.state_pub = node.create_publisher(JointState, qos.JOINT_STATES, qos.data_qos(depth))
         self.pose_pub = node.create_publisher(PointStamped, qos.PLATFORM_POSE,

@@ -16,10 +16,10 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import copy
 import math
 import os
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -27,7 +27,12 @@ import numpy as np
 import pybullet as pb
 from numpy.typing import ArrayLike, NDArray
 
-from delta_common.config import load_robot
+from delta_common.robot_config import (
+    DisturbancesConfig,
+    RobotConfig,
+    as_robot_config,
+    load_robot_config,
+)
 from delta_common.timebase import step_time
 from delta_sim.actuator import ActuatorModel, IncrementalEncoder
 from delta_sim.model import (
@@ -58,10 +63,6 @@ class InvalidTorqueError(PlantError, ValueError):
 
 class InvalidPoseError(PlantError, ValueError):
     """``reset`` was given joint angles that are malformed, outside limits or unreachable."""
-
-
-class DisturbanceConfigError(PlantError, ValueError):
-    """The disturbance settings are malformed."""
 
 
 class PlantNotResetError(PlantError):
@@ -102,9 +103,6 @@ class MeasuredState:
 # Disturbances
 # --------------------------------------------------------------------------------------
 
-_FORCE_KINDS = ("none", "step", "sine")
-
-
 @dataclass(frozen=True)
 class Disturbances:
     """Payload on the plate and external force on the plate (task-frame axes).
@@ -123,62 +121,20 @@ class Disturbances:
     force_frequency: float = 0.0
 
     @classmethod
-    def from_config(cls, defaults: dict[str, Any] | None,
-                    override: dict[str, Any] | None = None) -> Disturbances:
-        """Merge ``override`` (a run's settings) over ``defaults`` (robot.yaml)."""
-        merged: dict[str, Any] = copy.deepcopy(defaults or {})
-        for key, value in (override or {}).items():
-            if key == "force" and isinstance(value, dict):
-                merged.setdefault("force", {})
-                merged["force"] = {**(merged["force"] or {}), **value}
-            else:
-                merged[key] = value
-        known = {"payload_mass", "payload_time", "force"}
-        unknown = set(merged) - known
-        if unknown:
-            raise DisturbanceConfigError(f"unknown disturbance keys: {sorted(unknown)}")
-        force = merged.get("force") or {}
-        if not isinstance(force, dict):
-            raise DisturbanceConfigError("disturbances.force must be a mapping")
-        unknown = set(force) - {"kind", "start_time", "end_time", "vector", "frequency"}
-        if unknown:
-            raise DisturbanceConfigError(f"unknown disturbances.force keys: {sorted(unknown)}")
-
-        def number(value: Any, name: str, minimum: float | None = 0.0) -> float:
-            try:
-                x = float(value)
-            except (TypeError, ValueError):
-                raise DisturbanceConfigError(f"{name} must be a number, got {value!r}") from None
-            if math.isnan(x) or (minimum is not None and x < minimum):
-                raise DisturbanceConfigError(f"{name} must be >= {minimum}, got {value!r}")
-            return x
-
-        kind = str(force.get("kind", "none"))
-        if kind not in _FORCE_KINDS:
-            raise DisturbanceConfigError(f"disturbances.force.kind must be one of "
-                                         f"{_FORCE_KINDS}, got {kind!r}")
-        vector = force.get("vector", [0.0, 0.0, 0.0])
-        try:
-            vec = np.asarray(vector, dtype=float)
-        except (TypeError, ValueError):
-            raise DisturbanceConfigError(f"disturbances.force.vector must be three numbers, "
-                                         f"got {vector!r}") from None
-        if vec.shape != (3,) or not np.all(np.isfinite(vec)):
-            raise DisturbanceConfigError(f"disturbances.force.vector must be three finite "
-                                         f"numbers, got {vector!r}")
-        end = force.get("end_time")
-        dist = cls(
-            payload_mass=number(merged.get("payload_mass", 0.0), "disturbances.payload_mass"),
-            payload_time=number(merged.get("payload_time", 0.0), "disturbances.payload_time"),
-            force_kind=kind,
-            force_start=number(force.get("start_time", 0.0), "disturbances.force.start_time"),
-            force_end=math.inf if end is None else number(end, "disturbances.force.end_time"),
-            force_vector=(float(vec[0]), float(vec[1]), float(vec[2])),
-            force_frequency=number(force.get("frequency", 0.0), "disturbances.force.frequency"),
+    def from_config(cls, config: DisturbancesConfig) -> Disturbances:
+        """From the ``disturbances`` section (merged with a run's override, see
+        :meth:`DisturbancesConfig.merged`)."""
+        force = config.force
+        vector = force.vector
+        return cls(
+            payload_mass=config.payload_mass,
+            payload_time=config.payload_time,
+            force_kind=force.kind,
+            force_start=force.start_time,
+            force_end=math.inf if force.end_time is None else force.end_time,
+            force_vector=(vector[0], vector[1], vector[2]),
+            force_frequency=force.frequency,
         )
-        if math.isinf(dist.payload_mass) or math.isinf(dist.force_frequency):
-            raise DisturbanceConfigError("disturbance values must be finite")
-        return dist
 
     def force(self, t: float) -> tuple[float, float, float] | None:
         """External force (N) on the plate during the step that starts at ``t``."""
@@ -197,30 +153,29 @@ class Disturbances:
 class DeltaPlant:
     """The PyBullet Delta robot behind its actuators and encoders (see module docstring).
 
-    ``robot_cfg`` is the parsed ``config/robot.yaml`` (loaded when ``None``); ``seed``
-    seeds the encoder noise; ``disturbances`` overrides the config's ``disturbances``
-    section (same keys). Same seed and inputs give bit-identical results: every
-    :meth:`reset` rebuilds the PyBullet world from scratch.
+    ``robot_cfg`` is a :class:`RobotConfig` or a mapping shaped like ``config/robot.yaml``
+    (parsed on entry; the shipped file when ``None``); ``seed`` seeds the encoder noise;
+    ``disturbances`` overrides the config's ``disturbances`` section (same keys). Same
+    seed and inputs give bit-identical results: every :meth:`reset` rebuilds the PyBullet
+    world from scratch.
     """
 
-    def __init__(self, robot_cfg: dict[str, Any] | None = None, gui: bool = False,
-                 seed: int = 0, disturbances: dict[str, Any] | None = None) -> None:
-        self.cfg = copy.deepcopy(robot_cfg) if robot_cfg is not None else load_robot()
-        self.geometry = DeltaGeometry.from_config(self.cfg)
-        self.masses = MassModel.from_config(self.cfg)
-        self.actuator = ActuatorModel.from_config(self.cfg)
-        self.encoder = IncrementalEncoder.from_config(self.cfg, seed=seed)
-        self.disturbances = Disturbances.from_config(self.cfg.get("disturbances"), disturbances)
+    def __init__(self, robot_cfg: RobotConfig | Mapping[str, Any] | None = None,
+                 gui: bool = False, seed: int = 0,
+                 disturbances: DisturbancesConfig | Mapping[str, Any] | None = None) -> None:
+        self.config = cfg = as_robot_config(robot_cfg)
+        self.geometry = DeltaGeometry.from_config(cfg)
+        self.masses = MassModel.from_config(cfg)
+        self.actuator = ActuatorModel.from_config(cfg)
+        self.encoder = IncrementalEncoder.from_config(cfg, seed=seed)
+        self.disturbances = Disturbances.from_config(cfg.disturbances.merged(disturbances))
         self.seed = seed
-        period = float(self.cfg["sampling_period"])
-        self.period_ns = round(period * _NS_PER_S)
+        self.period_ns = cfg.period_ns
         self.period = self.period_ns / _NS_PER_S
-        limits = self.cfg["joint_limits"]
-        self.q_lower = float(limits["lower"])
-        self.q_upper = float(limits["upper"])
-        self.max_velocity = float(limits["max_velocity"])
-        sim = self.cfg.get("simulation", {})
-        self.closure_tolerance = float(sim.get("closure_fault_tolerance", 0.002))
+        self.q_lower = cfg.joint_limits.lower
+        self.q_upper = cfg.joint_limits.upper
+        self.max_velocity = cfg.joint_limits.max_velocity
+        self.closure_tolerance = cfg.simulation.closure_fault_tolerance
         self._gui = gui
         if gui and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
             # PyBullet's GUI client calls exit() when it finds no X server: refuse first.
@@ -228,7 +183,7 @@ class DeltaPlant:
         self._client = pb.connect(pb.GUI if gui else pb.DIRECT)
         if self._client < 0:
             raise PlantError("cannot connect to a PyBullet physics server")
-        self._urdf = UrdfFile(self.cfg)
+        self._urdf = UrdfFile(self.geometry, self.masses)
         self._handles: ModelHandles | None = None
         self._k = 0
         self._state: MeasuredState | None = None
@@ -269,17 +224,17 @@ class DeltaPlant:
 
     def _build_world(self) -> ModelHandles:
         c = self._client
-        sim = self.cfg.get("simulation", {})
+        sim = self.config.simulation
         pb.resetSimulation(physicsClientId=c)
         pb.setPhysicsEngineParameter(
             fixedTimeStep=self.period, numSubSteps=0,
-            numSolverIterations=int(sim.get("solver_iterations", 100)),
-            solverResidualThreshold=float(sim.get("solver_residual_threshold", 1e-12)),
-            erp=float(sim.get("erp", 0.8)), physicsClientId=c)
-        pb.setGravity(0.0, 0.0, -float(self.cfg.get("gravity", 9.81)), physicsClientId=c)
+            numSolverIterations=sim.solver_iterations,
+            solverResidualThreshold=sim.solver_residual_threshold,
+            erp=sim.erp, physicsClientId=c)
+        pb.setGravity(0.0, 0.0, -self.config.gravity, physicsClientId=c)
         if self._gui:
             pb.configureDebugVisualizer(pb.COV_ENABLE_GUI, 0, physicsClientId=c)
-        handles = load_model(pb, c, self._urdf, self.cfg)
+        handles = load_model(pb, c, self._urdf, self.geometry, sim)
         self._joints6 = list(handles.shoulders) + list(handles.sliders)
         self._shoulders = list(handles.shoulders)
         return handles
@@ -527,7 +482,7 @@ class FidelityRun:
         return float(np.max(self.error_mm))
 
 
-def track_path(robot_cfg: dict[str, Any], q_d: FloatArray, qd_d: FloatArray,
+def track_path(robot_cfg: RobotConfig | Mapping[str, Any], q_d: FloatArray, qd_d: FloatArray,
                qdd_d: FloatArray, sample_every: int = 100) -> FidelityRun:
     """Drive the plant along ``q_d`` (one row per step) and measure loop-closure fidelity.
 
@@ -536,15 +491,16 @@ def track_path(robot_cfg: dict[str, Any], q_d: FloatArray, qd_d: FloatArray,
     of the paper's controllers. The plant's plate is compared with ``forward(q)`` of the
     kinematics at PyBullet's own joint angles.
     """
-    geometry = DeltaGeometry.from_config(robot_cfg)
-    masses = MassModel.from_config(robot_cfg)
+    robot = as_robot_config(robot_cfg)
+    geometry = DeltaGeometry.from_config(robot)
+    masses = MassModel.from_config(robot)
     n = len(q_d)
     feed = (np.einsum("nij,nj->ni", joint_space_inertia(geometry, masses, q_d), qdd_d)
-            + gravity_torque(geometry, masses, q_d, float(robot_cfg.get("gravity", 9.81))))
+            + gravity_torque(geometry, masses, q_d, robot.gravity))
     q, plate = np.empty((n, 3)), np.empty((n, 3))
     faults: list[str] = []
     tilts, closures = [], []
-    with DeltaPlant(robot_cfg) as plant:
+    with DeltaPlant(robot) as plant:
         state = plant.reset(q_d[0])
         started = time.perf_counter()
         for k in range(n):
@@ -562,15 +518,16 @@ def track_path(robot_cfg: dict[str, Any], q_d: FloatArray, qd_d: FloatArray,
                        float(np.max(np.abs(q - q_d))), faults, wall / n * 1e6)
 
 
-def scenario_reference(robot_cfg: dict[str, Any], scenario: str,
+def scenario_reference(robot_cfg: RobotConfig | Mapping[str, Any], scenario: str,
                        extra_s: float = 0.1) -> tuple[FloatArray, FloatArray, FloatArray]:
     """``(q_d, qd_d, qdd_d)`` of a scenario of ``scenarios.yaml``, one row per step."""
     from delta_common.config import load_scenarios
     from delta_traj.trajectory import JointReference, PickAndPlaceTrajectory
 
-    geometry = DeltaGeometry.from_config(robot_cfg)
+    robot = as_robot_config(robot_cfg)
+    geometry = DeltaGeometry.from_config(robot)
     trajectory = PickAndPlaceTrajectory.from_config(load_scenarios(), scenario)
-    period_ns = round(float(robot_cfg["sampling_period"]) * _NS_PER_S)
+    period_ns = robot.period_ns
     n = round((trajectory.duration + extra_s) * _NS_PER_S / period_ns) + 1
     t = np.array([step_time(k, period_ns) for k in range(n)])
     return JointReference(geometry, trajectory).sample(t)
@@ -608,7 +565,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.steps}), {result['real_time_factor']:.1f}x real time for the plant alone")
     if not args.report:
         return 0
-    robot = load_robot()
+    robot = load_robot_config()
     geometry = DeltaGeometry.from_config(robot)
     masses = MassModel.from_config(robot)
     samples = []
@@ -621,7 +578,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{run.closure_max * 1e3:.4f} mm; tracking max {run.tracking_max:.4f} rad; "
               f"faults {len(run.faults)}; {run.step_us:.0f} us/step with the harness")
         peak = (np.einsum("nij,nj->ni", joint_space_inertia(geometry, masses, q_d), qdd_d)
-                + gravity_torque(geometry, masses, q_d, float(robot["gravity"])))
+                + gravity_torque(geometry, masses, q_d, robot.gravity))
         envelope = ActuatorModel.from_config(robot).torque_envelope(np.zeros(3))[1][0]
         print(f"  peak rigid-body torque |M qdd + g| per joint: "
               f"{np.array2string(np.abs(peak).max(axis=0), precision=3)} N m "

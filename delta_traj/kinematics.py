@@ -26,13 +26,19 @@ loop and bit-deterministic.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from delta_common.config import ConfigError
+from delta_common.robot_config import (
+    GeometryConfig,
+    RobotConfig,
+    RobotConfigError,
+    as_robot_config,
+)
 
 FloatArray = NDArray[np.float64]
 
@@ -77,27 +83,26 @@ class DeltaGeometry:
             raise ValueError(f"geometry.task_frame_z must be finite, got {self.task_frame_z}")
 
     @classmethod
-    def from_config(cls, robot: dict[str, Any]) -> DeltaGeometry:
-        """Build from ``config/robot.yaml`` (the whole file or its ``geometry`` section).
+    def from_config(cls, robot: RobotConfig | GeometryConfig | Mapping[str, Any]
+                    ) -> DeltaGeometry:
+        """Build from the robot description (a :class:`RobotConfig`, its ``geometry``
+        section, or a mapping shaped like ``config/robot.yaml``, parsed on entry).
 
-        Raises :class:`delta_common.config.ConfigError` naming a missing or bad key.
+        Raises :class:`delta_common.robot_config.RobotConfigError` naming a bad key.
         """
-        geo = robot.get("geometry", robot)
+        geo = robot if isinstance(robot, GeometryConfig) else as_robot_config(robot).geometry
+        angles = np.radians(np.asarray(geo.arm_angles_deg, dtype=float))
         try:
-            angles = np.radians(np.asarray(geo.get("arm_angles_deg", [0.0, 120.0, 240.0]),
-                                           dtype=float))
             return cls(
-                base_radius=float(geo["base_radius"]),
-                plate_radius=float(geo["plate_radius"]),
-                upper_arm=float(geo["upper_arm"]),
-                forearm=float(geo["forearm"]),
+                base_radius=geo.base_radius,
+                plate_radius=geo.plate_radius,
+                upper_arm=geo.upper_arm,
+                forearm=geo.forearm,
                 arm_angles=tuple(float(a) for a in np.atleast_1d(angles)),
-                task_frame_z=float(geo.get("task_frame_z", 0.0)),
+                task_frame_z=geo.task_frame_z,
             )
-        except KeyError as exc:
-            raise ConfigError(f"robot config: missing key geometry.{exc.args[0]}") from None
-        except (TypeError, ValueError) as exc:
-            raise ConfigError(f"robot config: bad geometry value ({exc})") from None
+        except ValueError as exc:
+            raise RobotConfigError("geometry.arm_angles_deg", str(exc)) from None
 
     @property
     def assembly_sign(self) -> float:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import sys
 import time
 from collections.abc import Callable
+from typing import Any
 
 from geometry_msgs.msg import PointStamped
 from sensor_msgs.msg import JointState
@@ -24,9 +25,10 @@ from trajectory_msgs.msg import JointTrajectory
 
 from delta_common import qos
 from delta_common.cdr import stamp_ns
-from delta_common.config import ConfigError, load_robot, load_scenarios
+from delta_common.config import ConfigError, load_scenarios
 from delta_common.diagnostics import REJECTED, LoopDiagnostics
 from delta_common.messages import pose_layout, reference_codec
+from delta_common.robot_config import load_robot_config
 from delta_common.ros_params import ParameterValidationError, ParamSpec, declare_parameters
 from delta_common.spin import (
     REALTIME_PRIORITY_PARAM,
@@ -68,7 +70,7 @@ TRAJECTORY_PARAMS = (
 )
 
 
-def load_config(loader: Callable[[str | None], dict], name: str, path: str) -> dict:
+def load_config(loader: Callable[[str | None], Any], name: str, path: str) -> Any:
     """``loader(path)``; a missing or malformed file is a bad parameter (one line)."""
     try:
         return loader(path or None)
@@ -85,12 +87,12 @@ class TrajectoryNode:
         self.log = node.get_logger()
         self.p = declare_parameters(node, TRAJECTORY_PARAMS)
         apply_realtime_priority(node, self.p.realtime_priority)
-        robot_cfg = load_config(load_robot, "robot_config", self.p.robot_config)
+        robot_cfg = load_config(load_robot_config, "robot_config", self.p.robot_config)
         scenarios_cfg = load_config(load_scenarios, "scenarios_config", self.p.scenarios_config)
         if self.p.scenario not in scenario_names(scenarios_cfg):
             raise ParameterValidationError(f"parameter 'scenario': '{self.p.scenario}' is not "
                                            "a scenario of the scenarios file", "scenario")
-        self.period_ns = round(float(robot_cfg["sampling_period"]) * 1e9)
+        self.period_ns = robot_cfg.period_ns
         geometry = DeltaGeometry.from_config(robot_cfg)
         self.trajectory = PickAndPlaceTrajectory.from_config(scenarios_cfg, self.p.scenario)
         self.reference = JointReference(geometry, self.trajectory)

@@ -515,9 +515,10 @@ def report(robot_path: str | None = None, scenarios_path: str | None = None) -> 
     Run ``python -m delta_traj.trajectory``; timings are machine- and load-dependent."""
     import timeit
 
-    from delta_common.config import load_robot, load_scenarios
+    from delta_common.config import load_scenarios
+    from delta_common.robot_config import load_robot_config
 
-    geometry = DeltaGeometry.from_config(load_robot(robot_path))
+    geometry = DeltaGeometry.from_config(load_robot_config(robot_path))
     cfg = load_scenarios(scenarios_path)
     lines = []
     for name in scenario_names(cfg):

@@ -9,11 +9,10 @@ import numpy as np
 import pytest
 
 from delta_common.config import load_robot
+from delta_common.robot_config import RobotConfigError
 from delta_sim.actuator import (
-    ActuatorConfigError,
     ActuatorModel,
     ActuatorParams,
-    EncoderConfigError,
     IncrementalEncoder,
 )
 
@@ -97,14 +96,14 @@ def test_fast_path_equals_vector_path(act: ActuatorModel) -> None:
 def test_bad_actuator_config_is_rejected(section: str, key: str, value: object) -> None:
     cfg = copy.deepcopy(ROBOT)
     cfg[section][key] = value
-    with pytest.raises(ActuatorConfigError, match=key):
+    with pytest.raises(RobotConfigError, match=key):
         ActuatorParams.from_config(cfg)
 
 
 def test_missing_actuator_key_is_named() -> None:
     cfg = copy.deepcopy(ROBOT)
     del cfg["motor"]["supply_voltage"]
-    with pytest.raises(ActuatorConfigError, match=r"motor\.supply_voltage"):
+    with pytest.raises(RobotConfigError, match=r"motor\.supply_voltage"):
         ActuatorParams.from_config(cfg)
 
 
@@ -142,7 +141,7 @@ def test_encoder_noise_is_seeded() -> None:
 def test_bad_encoder_config_is_rejected() -> None:
     cfg = copy.deepcopy(ROBOT)
     cfg["encoder"]["counts_per_rev"] = 4096.5
-    with pytest.raises(EncoderConfigError, match="counts_per_rev"):
+    with pytest.raises(RobotConfigError, match="counts_per_rev"):
         IncrementalEncoder.from_config(cfg)
-    with pytest.raises(EncoderConfigError, match="noise_std_counts"):
+    with pytest.raises(RobotConfigError, match="noise_std_counts"):
         IncrementalEncoder(4096, 12.0, noise_std_counts=-1.0)

@@ -14,9 +14,11 @@ from __future__ import annotations
 from concurrent.futures import ThreadPoolExecutor
 
 import pytest
+import yaml
 from faults_helpers import run_cli
 from graph_helpers import PY
 
+from delta_common.config import load_robot
 from delta_common.processes import lease_domain_id
 
 pytestmark = pytest.mark.nodes
@@ -32,9 +34,13 @@ def _files(folder):
     bad_lambda.write_text("delta_controller:\n  ros__parameters:\n    lambda_order: 1.2\n")
     no_scenario = folder / "scenarios_without_scenario1.yaml"
     no_scenario.write_text("path: {}\nscenarios:\n  scenario2:\n    peak_acceleration: 15.0\n")
+    robot = load_robot()
+    robot["gear"]["ratio"] = -12.0
+    bad_robot = folder / "robot_negative_ratio.yaml"
+    bad_robot.write_text(yaml.safe_dump(robot))
     return {"missing": str(folder / "does_not_exist.yaml"), "malformed": str(malformed),
             "bad_lambda": str(bad_lambda),
-            "no_scenario": str(no_scenario)}
+            "no_scenario": str(no_scenario), "bad_robot": str(bad_robot)}
 
 
 # (case id, node, ROS arguments after --ros-args, fragment the stderr line must contain)
@@ -58,6 +64,8 @@ def _cases(f):
         ("malformed params file", ["--params-file", f["malformed"]], "malformed YAML"),
         ("missing robot config", ["-p", f"robot_config:={f['missing']}"],
          "parameter 'robot_config'"),
+        ("bad value in robot config", ["-p", f"robot_config:={f['bad_robot']}"],
+         "gear.ratio: must be > 0"),
         ("malformed scenarios config", ["-p", f"scenarios_config:={f['malformed']}"],
          "parameter 'scenarios_config'"),
     ]
@@ -70,6 +78,8 @@ def _cases(f):
         ("malformed params file", ["--params-file", f["malformed"]], "malformed YAML"),
         ("missing robot config", ["-p", f"robot_config:={f['missing']}"],
          "parameter 'robot_config'"),
+        ("bad value in robot config", ["-p", f"robot_config:={f['bad_robot']}"],
+         "gear.ratio: must be > 0"),
     ]
     return [(f"{node}: {name}", node, args, fragment)
             for node, rows in (("delta_controller", controller), ("delta_simulator", simulator),
@@ -78,7 +88,7 @@ def _cases(f):
 
 
 CASE_IDS = [case[0] for case in _cases({k: "" for k in (
-    "missing", "malformed", "bad_lambda", "no_scenario")})]
+    "missing", "malformed", "bad_lambda", "no_scenario", "bad_robot")})]
 
 
 @pytest.fixture(scope="module")

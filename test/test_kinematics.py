@@ -261,12 +261,16 @@ def test_bad_input_raises_value_error(geometry, bad):
 
 
 def test_geometry_from_config_errors(robot):
-    broken = {"geometry": {k: v for k, v in robot["geometry"].items() if k != "forearm"}}
-    with pytest.raises(ConfigError, match="forearm"):
+    broken = {**robot, "geometry": {k: v for k, v in robot["geometry"].items()
+                                    if k != "forearm"}}
+    with pytest.raises(ConfigError, match=r"geometry\.forearm: missing"):
         kin.DeltaGeometry.from_config(broken)
-    negative = {"geometry": {**robot["geometry"], "base_radius": -0.1}}
-    with pytest.raises(ConfigError, match="base_radius"):
+    negative = {**robot, "geometry": {**robot["geometry"], "base_radius": -0.1}}
+    with pytest.raises(ConfigError, match=r"geometry\.base_radius: must be > 0"):
         kin.DeltaGeometry.from_config(negative)
+    same = {**robot, "geometry": {**robot["geometry"], "arm_angles_deg": [0.0, 0.0, 0.0]}}
+    with pytest.raises(ConfigError, match=r"geometry\.arm_angles_deg"):
+        kin.DeltaGeometry.from_config(same)
 
 
 # ----------------------------------------------------------------------- the paper's path

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from delta_common.config import load_robot, load_scenarios
+from delta_common.robot_config import DisturbancesConfig, RobotConfigError, load_robot_config
 from delta_common.timebase import step_time
 from delta_sim.model import (
     MassModel,
@@ -18,7 +19,6 @@ from delta_sim.model import (
 )
 from delta_sim.plant import (
     DeltaPlant,
-    DisturbanceConfigError,
     Disturbances,
     FidelityRun,
     FrictionStiffnessError,
@@ -286,19 +286,26 @@ def test_payload_and_force_start_at_their_times() -> None:
 
 
 def test_disturbance_profiles_and_config_errors() -> None:
-    sine = Disturbances.from_config(ROBOT["disturbances"], {"force": {
-        "kind": "sine", "vector": [0.0, 1.0, 0.0], "frequency": 2.0, "start_time": 0.5,
-        "end_time": 1.0}})
+    defaults = load_robot_config().disturbances
+
+    def merged(override: dict) -> Disturbances:
+        return Disturbances.from_config(defaults.merged(override))
+
+    sine = merged({"force": {"kind": "sine", "vector": [0.0, 1.0, 0.0], "frequency": 2.0,
+                             "start_time": 0.5, "end_time": 1.0}})
     assert sine.force(0.4) is None and sine.force(1.0) is None
     assert sine.force(0.625)[1] == pytest.approx(1.0)       # quarter period after start
-    step = Disturbances.from_config(None, {"force": {"kind": "step", "vector": [1, 2, 3]}})
+    step = Disturbances.from_config(DisturbancesConfig().merged(
+        {"force": {"kind": "step", "vector": [1, 2, 3]}}))
     assert step.force(0.0) == (1.0, 2.0, 3.0)
-    assert Disturbances.from_config(ROBOT["disturbances"]).force(1.0) is None
-    with pytest.raises(DisturbanceConfigError, match="unknown"):
-        Disturbances.from_config(None, {"payload": 1.0})
-    with pytest.raises(DisturbanceConfigError, match="kind"):
-        Disturbances.from_config(None, {"force": {"kind": "ramp"}})
-    with pytest.raises(DisturbanceConfigError, match="vector"):
-        Disturbances.from_config(None, {"force": {"kind": "step", "vector": [1, 2]}})
-    with pytest.raises(DisturbanceConfigError, match="payload_mass"):
-        Disturbances.from_config(None, {"payload_mass": -1.0})
+    assert Disturbances.from_config(defaults).force(1.0) is None
+    with pytest.raises(RobotConfigError, match=r"disturbances\.payload\b.*unknown"):
+        merged({"payload": 1.0})
+    with pytest.raises(RobotConfigError, match=r"disturbances\.force\.kind"):
+        merged({"force": {"kind": "ramp"}})
+    with pytest.raises(RobotConfigError, match=r"disturbances\.force\.vector"):
+        merged({"force": {"kind": "step", "vector": [1, 2]}})
+    with pytest.raises(RobotConfigError, match=r"disturbances\.payload_mass"):
+        merged({"payload_mass": -1.0})
+    with pytest.raises(RobotConfigError, match=r"disturbances\.payload_mass"):
+        DeltaPlant(ROBOT, disturbances={"payload_mass": float("nan")})
