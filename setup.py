@@ -15,6 +15,7 @@ CONSOLE_SCRIPTS = [
     "delta_replay = delta_bag.replay:main",
     "delta_can_bridge = delta_can.bridge_node:main",
     "delta_virtual_drives = delta_can.virtual_drives:main",
+    "delta_visualizer = delta_viz.node:main",
     "delta_experiment = delta_experiment.cli:main",
     "delta_bench = delta_experiment.bench:main",
 ]

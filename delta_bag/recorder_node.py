@@ -11,7 +11,10 @@ Parameters (read-only; ``--ros-args -p name:=value``):
 ``storage``
     ``mcap`` (default) or ``sqlite3``.
 ``topics``
-    Topics to record; default every topic of ARCHITECTURE.md.
+    Topics to record; default every topic of ARCHITECTURE.md, the visual ones included
+    (``/robot_markers``, ``/robot_description``, ``/tracking_error``: every bag shows the
+    robot). ``/robot_description`` is taken with a transient-local reader, so the URDF
+    published once before the recorder started is recorded too.
 ``topic_types``
     ``/topic=pkg/msg/Type`` entries; a topic without one takes the type of the
     ARCHITECTURE table, or else the type its publishers advertise on the graph (polled).

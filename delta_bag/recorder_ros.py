@@ -31,7 +31,7 @@ from typing import Any
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
 from delta_bag import topics as graph
@@ -45,6 +45,7 @@ from delta_bag.errors import (
 from delta_bag.recorder import DEFAULT_FLUSH_INTERVAL_S, STORAGE_PLUGINS, BagRecorder
 from delta_bag.ros_glue import message_class, qos_to_bag, subscription_qos
 from delta_common.cdr import stamp_ns
+from delta_common.qos import LATCHED_TOPICS
 from delta_common.ros_params import (
     ParameterValidationError,
     ParamKind,
@@ -97,7 +98,7 @@ RECORDER_PARAMS = (
               "delta_bag_<UTC date-time>", read_only=True),
     ParamSpec("storage", "mcap", "rosbag2 storage plugin", choices=tuple(STORAGE_PLUGINS),
               read_only=True),
-    ParamSpec("topics", list(graph.GRAPH_TOPICS), "topics to record", read_only=True),
+    ParamSpec("topics", list(graph.RECORDED_TOPICS), "topics to record", read_only=True),
     ParamSpec("topic_types", [], "'/topic=pkg/msg/Type' entries for topics not in "
               "ARCHITECTURE.md (else taken from the graph)", kind=ParamKind.STR_ARRAY,
               read_only=True, check=_check_topic_types),
@@ -129,6 +130,8 @@ class TopicTap:
         self.msgtype = msgtype
         self.subscription: Any = None
         self.best_effort = False
+        self.latched = name in LATCHED_TOPICS  # published once: transient local reader
+        self.transient_local = False
         self.added = False
         self.record = True
 
@@ -145,7 +148,7 @@ class Recorder:
         if not wanted:
             raise RecorderError("parameter 'topics': no topic to record")
         self.taps = {
-            t: TopicTap(t, overrides.get(t, graph.GRAPH_TOPICS.get(t))) for t in wanted
+            t: TopicTap(t, overrides.get(t, graph.RECORDED_TOPICS.get(t))) for t in wanted
         }
         self.use_sim_time = bool(self.node.get_parameter("use_sim_time").value)
         if self.use_sim_time and graph.CLOCK not in self.taps:
@@ -187,15 +190,19 @@ class Recorder:
 
     def _subscribe(self, tap: TopicTap, offered: list[QoSProfile]) -> None:
         assert tap.msgtype is not None
-        qos = subscription_qos(offered, self.queue_depth)
+        qos = subscription_qos(offered, self.queue_depth, latched=tap.latched)
         if tap.subscription is not None:
             # A FastLoop cannot drop one subscription: keep the old one, it gets nothing
-            # from the best-effort publisher anyway (and its messages are still taken).
-            self.node.get_logger().warning(f"{tap.name}: adding a best-effort subscription")
+            # from the new (best-effort or volatile) publisher anyway (and its messages are
+            # still taken).
+            self.node.get_logger().warning(f"{tap.name}: adding a "
+                                           f"{qos.reliability.name.lower()} "
+                                           f"{qos.durability.name.lower()} subscription")
         tap.subscription = self.loop.create_subscription(
             message_class(tap.msgtype), tap.name, qos, raw=True
         )
         tap.best_effort = qos.reliability == ReliabilityPolicy.BEST_EFFORT
+        tap.transient_local = qos.durability == DurabilityPolicy.TRANSIENT_LOCAL
 
     def poll_graph(self) -> None:
         """Subscribe to topics whose type became known; adapt to best-effort publishers."""
@@ -211,9 +218,14 @@ class Recorder:
                 self.node.get_logger().info(f"{tap.name}: type {tap.msgtype} from the graph")
             if tap.subscription is None:
                 self._subscribe(tap, self._offered(tap.name))
-            elif not tap.best_effort:
+            elif not tap.best_effort or tap.transient_local:
                 offered = self._offered(tap.name)
-                if any(p.reliability == ReliabilityPolicy.BEST_EFFORT for p in offered):
+                best_effort = not tap.best_effort and any(
+                    p.reliability == ReliabilityPolicy.BEST_EFFORT for p in offered)
+                # A transient-local reader does not match a volatile writer.
+                volatile = tap.transient_local and any(
+                    p.durability == DurabilityPolicy.VOLATILE for p in offered)
+                if best_effort or volatile:
                     self._subscribe(tap, offered)
 
     # -- recording --------------------------------------------------------------------------

@@ -99,15 +99,22 @@ def qos_from_bag(profiles: Sequence[Qos], default_depth: int = 10) -> QoSProfile
     return profile
 
 
-def subscription_qos(offered: Sequence[QoSProfile], depth: int) -> QoSProfile:
+def subscription_qos(offered: Sequence[QoSProfile], depth: int, *,
+                     latched: bool = False) -> QoSProfile:
     """Subscription QoS that matches every publisher in ``offered`` (like ros2 bag record):
-    reliable unless one publisher is best effort, transient local only if all are."""
+    reliable unless one publisher is best effort, transient local only if all are.
+
+    ``latched`` (a topic published once, like ``/robot_description``): transient local also
+    while no publisher is known yet, so that a publisher discovered later, which published
+    before this reader matched it, still delivers its sample.
+    """
     profile = QoSProfile(depth=depth, history=HistoryPolicy.KEEP_LAST)
     profile.reliability = ReliabilityPolicy.RELIABLE
     profile.durability = DurabilityPolicy.VOLATILE
     if any(p.reliability == ReliabilityPolicy.BEST_EFFORT for p in offered):
         profile.reliability = ReliabilityPolicy.BEST_EFFORT
-    if offered and all(p.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in offered):
+    if (offered or latched) and all(p.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                                    for p in offered):
         profile.durability = DurabilityPolicy.TRANSIENT_LOCAL
     return profile
 

@@ -17,11 +17,16 @@ from delta_common.topic_names import (
     JOINT_NAMES,
     JOINT_STATE_TYPE,
     JOINT_STATES,
+    MARKER_ARRAY_TYPE,
     N_JOINTS,
     PLATFORM_POSE,
     POINT_STAMPED_TYPE,
     REFERENCE,
     REFERENCE_POSE,
+    ROBOT_DESCRIPTION,
+    ROBOT_MARKERS,
+    STRING_TYPE,
+    TRACKING_ERROR,
     TRAJECTORY_TYPE,
 )
 
@@ -36,11 +41,16 @@ __all__ = [
     "JOINT_NAMES",
     "JOINT_STATES",
     "JOINT_STATE_TYPE",
+    "MARKER_ARRAY_TYPE",
     "N_JOINTS",
     "PLATFORM_POSE",
     "POINT_STAMPED_TYPE",
     "REFERENCE",
     "REFERENCE_POSE",
+    "ROBOT_DESCRIPTION",
+    "ROBOT_MARKERS",
+    "STRING_TYPE",
+    "TRACKING_ERROR",
     "TRAJECTORY_TYPE",
 ]
 
@@ -58,6 +68,18 @@ GRAPH_TOPICS: dict[str, str] = {
     DIAGNOSTICS: DIAGNOSTIC_ARRAY_TYPE,
     CLOCK: CLOCK_TYPE,
 }
+
+#: The visual topics of ``delta_visualizer`` (delta_viz.node), off the critical path:
+#: ``/tracking_error`` is a Float64MultiArray with data = stamp_s, e[3], rmse[3].
+VISUAL_TOPICS: dict[str, str] = {
+    ROBOT_MARKERS: MARKER_ARRAY_TYPE,
+    ROBOT_DESCRIPTION: STRING_TYPE,
+    TRACKING_ERROR: FLOAT64_ARRAY_TYPE,
+}
+
+#: What the recorder records by default: every graph topic and the visual ones, so that
+#: every bag shows the robot.
+RECORDED_TOPICS: dict[str, str] = {**GRAPH_TOPICS, **VISUAL_TOPICS}
 
 #: Layout of ``/controller/state`` data after its leading stamp: three blocks of N_JOINTS.
 CONTROLLER_STATE_LAYOUT: tuple[str, ...] = ("s", "n_hat", "u")

@@ -4,7 +4,10 @@
   ``/platform_pose``, ``/reference_pose``): reliable, keep last ``depth`` (100 by default,
   the ``qos_depth`` parameter of every node), volatile. Reliable is what makes lockstep
   lossless; keep-last bounds memory when a reader stalls.
-* ``/diagnostics`` and ``/clock``: the ROS 2 default profile (reliable, keep last 10).
+* ``/diagnostics``, ``/clock``, ``/robot_markers`` and ``/tracking_error``: the ROS 2 default
+  profile (reliable, keep last 10).
+* ``/robot_description``: reliable, keep last 1, transient local (as ``robot_state_publisher``
+  offers it): a reader that comes later still gets the URDF.
   rclpy's own ``/clock`` reader (``use_sim_time``) is best effort, keep last 1, which is
   compatible with a reliable writer.
 
@@ -33,6 +36,9 @@ from delta_common.topic_names import (  # re-exported: qos.JOINT_STATES etc.
     PLATFORM_POSE,
     REFERENCE,
     REFERENCE_POSE,
+    ROBOT_DESCRIPTION,
+    ROBOT_MARKERS,
+    TRACKING_ERROR,
 )
 
 #: Keep last 100 (100 ms at 1 kHz): ARCHITECTURE.md's "keep last 10 (configurable)" raised so
@@ -97,10 +103,26 @@ def clock_qos() -> QoSProfile:
     return default_qos()
 
 
+def latched_qos() -> QoSProfile:
+    """``/robot_description``: reliable, keep last 1, transient local (late readers get it)."""
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=1,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL,
+    )
+
+
+#: Topics published once and kept for late readers (transient local).
+LATCHED_TOPICS = (ROBOT_DESCRIPTION,)
+
+
 def topic_qos(topic: str, depth: int = DEFAULT_DATA_DEPTH) -> QoSProfile:
     """The profile of ``topic`` (one of the names above); :class:`QoSError` otherwise."""
     if topic in DATA_TOPICS:
         return data_qos(depth)
-    if topic in (DIAGNOSTICS, CLOCK):
+    if topic in (DIAGNOSTICS, CLOCK, ROBOT_MARKERS, TRACKING_ERROR):
         return default_qos()
+    if topic in LATCHED_TOPICS:
+        return latched_qos()
     raise QoSError(f"no QoS profile defined for topic '{topic}'")

@@ -13,6 +13,10 @@ PLATFORM_POSE = "/platform_pose"
 REFERENCE_POSE = "/reference_pose"
 DIAGNOSTICS = "/diagnostics"
 CLOCK = "/clock"
+# Visual topics (delta_viz), off the 1 kHz critical path.
+ROBOT_MARKERS = "/robot_markers"
+ROBOT_DESCRIPTION = "/robot_description"
+TRACKING_ERROR = "/tracking_error"
 
 JOINT_STATE_TYPE = "sensor_msgs/msg/JointState"
 TRAJECTORY_TYPE = "trajectory_msgs/msg/JointTrajectory"
@@ -20,6 +24,8 @@ POINT_STAMPED_TYPE = "geometry_msgs/msg/PointStamped"
 FLOAT64_ARRAY_TYPE = "std_msgs/msg/Float64MultiArray"
 DIAGNOSTIC_ARRAY_TYPE = "diagnostic_msgs/msg/DiagnosticArray"
 CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
+MARKER_ARRAY_TYPE = "visualization_msgs/msg/MarkerArray"
+STRING_TYPE = "std_msgs/msg/String"
 
 #: Joint names of this robot, in order (``/joint_states``, ``/effort_command``,
 #: ``/reference``; a bag with other names is from another robot).
