@@ -5,7 +5,10 @@ MAE (maximum absolute error) of every run, the aggregates (‖RMSE‖₂ and the
 the reductions of every run against its scenario's baseline (the first bag of that
 scenario, or ``--baseline LAW``), and the chattering (total variation of the torque per
 second). With ``--out DIR`` it also writes ``DIR/metrics.csv``, ``DIR/metrics.json`` and
-the figures (PNG; ``--no-figures`` to skip them).
+the figures (PNG; ``--no-figures`` to skip them). ``--animate`` writes an animation of each
+bag (``--animate-per-scenario``: of the first bag of each scenario): the Delta in 3D over
+its reference path and the joint errors below, MP4 (or GIF without an encoder), at real
+time or ``--speed``, with a progress bar (:mod:`delta_viz.animation`).
 
 Scenario and law of a bag come from ``--label`` (``scenario_law`` or ``scenario/law``;
 one per bag, in order), else from the bag's metadata (written by the recorder's
@@ -43,6 +46,22 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", metavar="DIR", type=Path,
                         help="write metrics.csv, metrics.json and the figures here")
     parser.add_argument("--no-figures", action="store_true", help="tables only")
+    animation = parser.add_argument_group(
+        "animation", "the Delta in 3D over its reference path, the joint errors below "
+        "(delta_viz.animation; MP4 where an encoder exists, else GIF)")
+    animation.add_argument("--animate", action="store_true",
+                           help="write animation_<scenario>_<law>.mp4 (or .gif) of every "
+                           "bag into --out (default: the current folder)")
+    animation.add_argument("--animate-per-scenario", action="store_true",
+                           help="only the first bag of each scenario (implies --animate)")
+    animation.add_argument("--speed", type=float, default=1.0,
+                           help="plant seconds per animation second (default 1: real time)")
+    animation.add_argument("--fps", type=float, default=15.0,
+                           help="frames per second of the animation (default 15)")
+    animation.add_argument("--animate-format", choices=("auto", "mp4", "gif"), default="auto",
+                           help="auto (default): MP4 if an encoder exists, else GIF")
+    animation.add_argument("--no-progress", action="store_true",
+                           help="no progress bar on stderr")
     parser.add_argument("--timing", action="store_true", help="print the time taken")
     parser.add_argument("--debug", action="store_true", help="tracebacks instead of one line")
     return parser
@@ -55,6 +74,31 @@ class _ArgumentError(Exception):
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # type: ignore[override]
         raise _ArgumentError(message)
+
+
+def write_animations(tables: Sequence[object], args: argparse.Namespace) -> list[Path]:
+    """The animations asked for by ``--animate`` / ``--animate-per-scenario``."""
+    from delta_common.config import load_robot
+    from delta_viz.animation import AnimationError, RunTrack, animate_track, text_progress
+    from delta_viz.markers import SceneStyle
+
+    style = SceneStyle.from_config(load_robot())
+    folder = args.out if args.out is not None else Path.cwd()
+    written: list[Path] = []
+    for table in tables:
+        runs = table.runs[:1] if args.animate_per_scenario else table.runs
+        for result in runs:
+            series = result.series
+            name = f"animation_{series.scenario}_{series.law}".replace("/", "_")
+            progress = None if args.no_progress else text_progress(f"{PROG}: {name}")
+            try:
+                written.append(animate_track(
+                    RunTrack.from_series(series, style), style, folder / name,
+                    fps=args.fps, speed=args.speed, fmt=args.animate_format,
+                    progress=progress))
+            except AnimationError as exc:
+                raise BagError(f"animation of {series.path}: {exc}") from None
+    return written
 
 
 def run(argv: Sequence[str] | None = None) -> int:
@@ -91,6 +135,9 @@ def run(argv: Sequence[str] | None = None) -> int:
                     written += write_figures(tables, args.out)
             except OSError as exc:
                 raise BagError(f"cannot write to {args.out}: {exc.strerror or exc}") from None
+        figured = time.perf_counter()
+        if args.animate or args.animate_per_scenario:
+            written += write_animations(tables, args)
     except BagError as exc:
         if args.debug:
             raise
@@ -108,7 +155,8 @@ def run(argv: Sequence[str] | None = None) -> int:
     if args.timing:
         done = time.perf_counter()
         print(f"timing: analysis {analysed - start:.3f} s, reports and figures "
-              f"{done - analysed:.3f} s", file=sys.stderr)
+              f"{figured - analysed:.3f} s, animations {done - figured:.3f} s",
+              file=sys.stderr)
     return 0
 
 

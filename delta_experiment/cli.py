@@ -43,6 +43,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="seeded headless repeats per (law, scenario) for the 95 %% "
                         "intervals (default: statistics.seeds of config/experiment.yaml; "
                         "0 = no statistics)")
+    parser.add_argument("--no-visualizer", dest="visualizer", action="store_false",
+                        help="graph without delta_visualizer (bags without /robot_markers "
+                        "and /robot_description)")
     parser.add_argument("--realtime-priority", default="auto", metavar="auto|off|N",
                         help="SCHED_FIFO for the graph's nodes: simulator and controller at "
                         "N, trajectory N-1, recorder N+1 (it sleeps between takes); auto "

@@ -34,14 +34,16 @@ WALL_PER_SIM_S = 30.0
 #: Seconds the recorder gets after the last step before it is stopped.
 RECORDER_CATCH_UP_S = 1.5
 #: The graph's nodes.
-NODES = ("recorder", "controller", "trajectory", "simulator")
+NODES = ("recorder", "controller", "trajectory", "simulator", "visualizer")
 #: Start order: the critical path first, the others ``START_STAGGER_S`` later. A Fast DDS
 #: writer delivers to its readers one by one, in the order they were matched, ~35 µs of
 #: publisher CPU each (docs/benchmarks.md): started first, the controller's /joint_states
 #: reader and the simulator's /effort_command reader come first in those lists, and the
 #: recorder's last. The recorder misses nothing: the nodes' outputs wait for its readers
 #: (``recorders:=1``) and the simulator waits for every /joint_states reader.
-START_ORDER = ("controller", "simulator", "trajectory", "recorder")
+#: The visualiser (off the critical path, docs/visualization.md) comes last, so that its
+#: /joint_states reader is the last one served.
+START_ORDER = ("controller", "simulator", "trajectory", "recorder", "visualizer")
 START_STAGGER_S = 1.0
 
 
@@ -83,15 +85,18 @@ def node_priorities(setting: str | int, mode: str = "lockstep") -> dict[str, int
     if not 11 <= top <= MAX_PRIORITY - 1:
         raise ValueError(f"--realtime-priority {top}: must be in 11..{MAX_PRIORITY - 1}")
     recorder = top + 1 if mode == "lockstep" else top - 10
+    # The visualiser always runs under normal scheduling: it must never take a core from
+    # the loop (it falls behind instead; its queues hold 10 s).
     return {"simulator": top, "controller": top, "trajectory": top - 1,
-            "recorder": recorder}
+            "recorder": recorder, "visualizer": 0}
 
 
 def describe_priorities(priorities: dict[str, int]) -> str:
     """One line for the runner's log: who runs under SCHED_FIFO."""
     if not any(priorities.values()):
         return "normal scheduling (SCHED_FIFO off or not permitted here)"
-    return "SCHED_FIFO " + ", ".join(f"{n} {p}" for n, p in priorities.items())
+    return "SCHED_FIFO " + ", ".join(f"{n} {p}" if p else f"{n} normal"
+                                     for n, p in priorities.items())
 
 
 class GraphRunError(RuntimeError):
@@ -146,15 +151,24 @@ class ProgressTail:
 
 def run_one(domain: int, spec: RunSpec, prefix: str, extra_params: list[str],
             env: dict[str, str] | None = None,
-            priorities: dict[str, int] | None = None) -> float:
-    """Run one (scenario, law) over the graph; the wall seconds of the stepping."""
+            priorities: dict[str, int] | None = None, visualizer: bool = True) -> float:
+    """Run one (scenario, law) over the graph; the wall seconds of the stepping.
+
+    ``visualizer``: also run ``delta_visualizer`` (``/robot_markers`` and
+    ``/robot_description`` in the bag, docs/visualization.md).
+    """
     prio = {n: f"realtime_priority:={(priorities or {}).get(n, 0)}" for n in NODES}
+    argvs: dict[str, list[str]] = {}
+    if visualizer:
+        argvs["visualizer"] = node_argv(
+            "delta_viz.node", f"scenario:={spec.scenario}", f"law:={spec.law}",
+            "recorders:=1")
     with ProcessSet(domain, spec.logs, extra_env=env) as procs:
         # No use_sim_time for controller and trajectory: their time is the stamps of the
         # messages they take, and rclpy's /clock reader would cost the simulator two
         # deliveries per step (docs/benchmarks.md, variant sim_time). /clock is still
         # published and recorded.
-        started = start_in_order(procs, {
+        started = start_in_order(procs, {**argvs,
             "recorder": node_argv(
                 "delta_bag.recorder_node", f"bag_path:={spec.bag}",
                 f"scenario:={spec.scenario}", f"law:={spec.law}", prio["recorder"]),
@@ -166,7 +180,8 @@ def run_one(domain: int, spec: RunSpec, prefix: str, extra_params: list[str],
                 prio["trajectory"]),
             "simulator": node_argv(
                 "delta_sim.node", "mode:=lockstep", f"steps:={spec.steps}",
-                "expected_subscribers:=3", "recorders:=1", "lockstep_timeout:=30.0",
+                f"expected_subscribers:={3 + len(argvs)}", "recorders:=1",
+                "lockstep_timeout:=30.0",
                 prio["simulator"]),
         })
         sim = started["simulator"]
@@ -230,7 +245,8 @@ def run_graph(args: argparse.Namespace) -> int:
                                run_dir / "logs" / name)
                 prefix = f"[{i}/{len(pairs)}] {scenario} {law}:"
                 print(f"{prefix} starting {steps} steps", flush=True)
-                wall = run_one(domain, spec, prefix, [], env, priorities)
+                wall = run_one(domain, spec, prefix, [], env, priorities,
+                               visualizer=getattr(args, "visualizer", True))
                 print(f"{prefix} done, {steps / 1000:.2f} s simulated in {wall:.1f} s wall "
                       f"({steps / 1000 / wall:.2f}x real time incl. start-up)", flush=True)
                 bags.append(spec.bag)
@@ -250,7 +266,8 @@ def analyze_run(run_dir: Path, bags: list[Path], laws: list[str]) -> int:
 
     out = run_dir / "analysis"
     print("delta_experiment: analysing the bags (delta_analyze)", flush=True)
-    argv = [*map(str, bags), "--out", str(out)]
+    # One animation per scenario (its first law's bag) next to the figures.
+    argv = [*map(str, bags), "--out", str(out), "--animate-per-scenario", "--no-progress"]
     if "tdcios" in laws:
         argv += ["--baseline", "tdcios"]
     elif "tdcios_rv" in laws:

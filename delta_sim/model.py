@@ -100,12 +100,18 @@ def _inertial(mass: float, com: tuple[float, float, float],
             f'</inertial>')
 
 
+def _material_name(rgba: str) -> str:
+    """A material name that is the same in every process (``hash`` of a str is salted per
+    process, which made the URDF text differ from one run to the next)."""
+    return "rgba_" + rgba.replace(".", "p").replace(" ", "_")
+
+
 def _cylinder_visual(length: float, radius: float, xyz: tuple[float, float, float],
                      rpy: tuple[float, float, float], rgba: str) -> str:
     return (f'<visual><origin xyz="{_f(xyz[0])} {_f(xyz[1])} {_f(xyz[2])}" '
             f'rpy="{_f(rpy[0])} {_f(rpy[1])} {_f(rpy[2])}"/>'
             f'<geometry><cylinder length="{_f(length)}" radius="{_f(radius)}"/></geometry>'
-            f'<material name="c{abs(hash(rgba)) % 997}"><color rgba="{rgba}"/></material>'
+            f'<material name="{_material_name(rgba)}"><color rgba="{rgba}"/></material>'
             f'</visual>')
 
 

@@ -69,7 +69,17 @@ RED: Rgba = (0.85, 0.1, 0.1, 0.8)
 GOLD: Rgba = (0.95, 0.7, 0.1, 1.0)
 WHITE: Rgba = (1.0, 1.0, 1.0, 1.0)
 
-LAW_TITLES = {"tdcfos": "TDCFOS", "tdcios": "TDCIOS", "tdc": "TDC"}
+
+
+def law_title(label: str) -> str:
+    """The tables' name of a law label (``tdcios_rv`` -> ``TDCIOS (q̇_d−q̇)``,
+    delta_experiment.variants), else the label in capitals."""
+    try:
+        from delta_experiment.variants import VARIANTS
+
+        return VARIANTS[label].title
+    except (ImportError, KeyError):
+        return label.upper()
 
 
 class MarkerKind(IntEnum):
@@ -411,7 +421,7 @@ class DeltaMarkers:
         self._last_stamp: int | None = None
         self._last_wall_ns = 0
         self._trail_pending: list[tuple[float, float, float]] = []
-        self.title = " ".join(t for t in (LAW_TITLES.get(law, law), scenario) if t)
+        self.title = " ".join(t for t in (law_title(law) if law else "", scenario) if t)
         self.fixed_markers = self._static_markers(desired_path)
 
     # -- input -------------------------------------------------------------------------------

@@ -7,9 +7,11 @@ import json
 import pytest
 from rosbags.highlevel import AnyReader
 
+from delta_bag.analysis import load_run
 from delta_common.realtime import fifo_permitted
 from delta_experiment.cli import main
 from delta_experiment.graph import node_priorities
+from delta_viz.animation import count_frames, frame_times
 
 pytestmark = [pytest.mark.nodes, pytest.mark.slow]
 STEPS = 400
@@ -36,11 +38,23 @@ def test_graph_experiment_records_bags_and_prints_tables(tmp_path, capsys) -> No
         assert counts["/effort_command"] >= STEPS
         assert counts["/reference"] >= STEPS
     assert (run_dir / "analysis" / "tracking_error_scenario1.png").stat().st_size > 10_000
+    # One animation per scenario (its first law's bag) next to the figures, one frame per
+    # 1/15 s of the bag's paired samples; and the bags show the robot.
+    (animation,) = (run_dir / "analysis").glob("animation_scenario1_*")
+    assert animation.stem == "animation_scenario1_tdcfos"
+    series = load_run(run_dir / "bags" / "scenario1_tdcfos")
+    duration = (series.stamps_ns[-1] - series.stamps_ns[0]) / 1e9
+    assert count_frames(animation) == len(frame_times(duration, 15.0, 1.0)) >= STEPS // 70
+    with AnyReader([run_dir / "bags" / "scenario1_tdcfos"]) as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+    assert counts["/robot_description"] == 1 and counts["/robot_markers"] >= 10
     # --realtime-priority auto: every node under SCHED_FIFO where the kernel permits it
     # (each logs its policy), else normal scheduling, said once by the runner.
     logs = run_dir / "logs" / "scenario1_tdcfos"
     if fifo_permitted():
         for node, priority in node_priorities(50, "lockstep").items():
+            if priority == 0:  # the visualiser: normal scheduling on purpose
+                continue
             log = (logs / f"{node}.log").read_text()
             assert f"real-time scheduling: SCHED_FIFO {priority} on" in log, (node, log)
     else:

@@ -183,3 +183,31 @@ def test_planned_path_is_the_trajectory_thinned(style, trajectory) -> None:
     assert steps.min() >= 0.002 and 50 < len(path) < 1000
     line = np.array([[0, 0, 0], [0.001, 0, 0], [0.0025, 0, 0], [0.003, 0, 0]], float)
     assert np.allclose(thin_polyline(line, 0.002), line[[0, 2, 3]])
+
+
+def test_marker_messages_carry_the_specs(style, trajectory) -> None:
+    from visualization_msgs.msg import Marker
+
+    from delta_viz.node import MarkerArrayBuilder, to_marker
+
+    for kind in MarkerKind:
+        assert int(kind) == getattr(Marker, kind.name)
+    q_d = _reference(style, trajectory, 100)
+    scene = DeltaMarkers(style, desired_path=planned_path(style.geometry, trajectory))
+    frames = _run(scene, q_d, q_d)
+    builder = MarkerArrayBuilder()
+    first = builder.build(frames[0], scene.fixed_markers)
+    array = builder.build(frames[-1], scene.fixed_markers)
+    assert len(array.markers) == len(frames[-1].markers)
+    for spec, marker in zip(frames[-1].markers, array.markers, strict=True):
+        assert (marker.ns, marker.id, marker.type) == (spec.ns, spec.id, int(spec.kind))
+        assert marker.header.frame_id == "base" and marker.action == Marker.ADD
+        assert marker.header.stamp.nanosec == frames[-1].stamp_ns  # restamped, also fixed
+        got = np.array([[p.x, p.y, p.z] for p in marker.points]).reshape(-1, 3)
+        assert np.array_equal(got, spec.points.reshape(-1, 3))
+        assert marker.pose.orientation.w == 1.0
+    plate = to_marker(frames[-1].markers[5], frames[-1].stamp_ns)
+    assert plate.ns == "plate" and plate.type == Marker.CYLINDER
+    assert (plate.pose.position.x, plate.pose.position.y, plate.pose.position.z) == \
+        frames[-1].markers[5].position
+    assert first.markers[0] is array.markers[0]  # the fixed base is converted once
