@@ -78,11 +78,11 @@ class _Parser(argparse.ArgumentParser):
 
 def write_animations(tables: Sequence[object], args: argparse.Namespace) -> list[Path]:
     """The animations asked for by ``--animate`` / ``--animate-per-scenario``."""
-    from delta_common.config import load_robot
+    from delta_common.robot_config import load_robot_config
     from delta_viz.animation import AnimationError, RunTrack, animate_track, text_progress
     from delta_viz.markers import SceneStyle
 
-    style = SceneStyle.from_config(load_robot())
+    style = SceneStyle.from_config(load_robot_config())
     folder = args.out if args.out is not None else Path.cwd()
     written: list[Path] = []
     for table in tables:

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from enum import IntEnum
 from functools import cached_property
@@ -46,6 +47,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from delta_common.robot_config import RobotConfig, as_robot_config
 from delta_traj.kinematics import DeltaGeometry, KinematicsError, forward
 
 FloatArray = NDArray[np.float64]
@@ -124,16 +126,16 @@ class SceneStyle:
     plate_thickness: float = 0.006
 
     @classmethod
-    def from_config(cls, robot: dict[str, Any]) -> SceneStyle:
-        """From the parsed ``config/robot.yaml`` (the file the plant is built from)."""
-        geometry = DeltaGeometry.from_config(robot)
-        geo = robot.get("geometry", {})
-        links = robot.get("links", {})
+    def from_config(cls, robot: RobotConfig | Mapping[str, Any]) -> SceneStyle:
+        """From the robot description the plant is built from (a :class:`RobotConfig`, or a
+        mapping shaped like ``config/robot.yaml``)."""
+        cfg = as_robot_config(robot)
+        width = cfg.geometry.parallelogram_width
         return cls(
-            geometry=geometry,
-            parallelogram_width=float(geo.get("parallelogram_width", 0.04)),
-            upper_arm_width=2.0 * float(links.get("upper_arm_tube_radius", 0.008)),
-            forearm_width=2.0 * float(links.get("forearm_rod_radius", 0.003)),
+            geometry=DeltaGeometry.from_config(cfg),
+            parallelogram_width=0.04 if width is None else float(width),
+            upper_arm_width=2.0 * cfg.links.upper_arm_tube_radius,
+            forearm_width=2.0 * cfg.links.forearm_rod_radius,
         )
 
     @cached_property

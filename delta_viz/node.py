@@ -30,23 +30,16 @@ import time
 from typing import Any
 
 from geometry_msgs.msg import Point
-from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import ColorRGBA, Float64MultiArray, String
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import Marker, MarkerArray
 
 from delta_common import qos
-from delta_common.cdr_layout import joint_state_layout, trajectory_point_layout
-from delta_common.config import ConfigError, load_robot, load_scenarios
+from delta_common.config import ConfigError, load_scenarios
 from delta_common.diagnostics import REJECTED, LoopDiagnostics
-from delta_common.messages import (
-    JOINT_NAMES,
-    header_stamp_ns,
-    joint_state_problem,
-    set_stamp,
-    trajectory_problem,
-)
+from delta_common.messages import joint_states_codec, reference_codec, set_stamp
+from delta_common.robot_config import load_robot_config
 from delta_common.ros_params import ParameterValidationError, ParamSpec, declare_parameters
 from delta_common.spin import (
     FastLoop,
@@ -154,7 +147,7 @@ class VisualizerNode:
         self.node = node
         self.log = node.get_logger()
         self.p = declare_parameters(node, VISUALIZER_PARAMS)
-        robot_cfg = _config(load_robot, "robot_config", self.p.robot_config)
+        robot_cfg = _config(load_robot_config, "robot_config", self.p.robot_config)
         style = SceneStyle.from_config(robot_cfg)
         path = None
         if self.p.scenario:
@@ -187,8 +180,8 @@ class VisualizerNode:
                                                        qos.data_qos(depth), raw=True)
         self.ref_sub = self.loop.create_subscription(JointTrajectory, qos.REFERENCE,
                                                      qos.data_qos(depth), raw=True)
-        self.state_layout = joint_state_layout(JOINT_NAMES)
-        self.ref_layout = trajectory_point_layout(JOINT_NAMES)
+        self.state_codec = joint_states_codec()
+        self.ref_codec = reference_codec()
         self.diag = LoopDiagnostics(node, counters=(REJECTED, FRAMES),
                                     warn_counters=(REJECTED,))
         self.diag.set_value("marker rate [Hz]", self.p.marker_rate)
@@ -201,35 +194,19 @@ class VisualizerNode:
 
     def state_of(self, raw: bytes) -> tuple[int, tuple[float, ...]] | None:
         """``(stamp_ns, q)`` of a serialized ``/joint_states`` (None: rejected)."""
-        layout = self.state_layout
-        if layout.matches(raw):
-            return layout.stamp_ns(raw), layout.unpack(raw)[:3]
-        try:
-            msg = deserialize_message(raw, JointState)
-        except Exception as exc:  # malformed bytes from a rogue writer
-            self._reject(qos.JOINT_STATES, f"cannot deserialize: {type(exc).__name__}")
+        stamp, values, reason = self.state_codec.decode(raw)
+        if reason is not None or values is None:
+            self._reject(qos.JOINT_STATES, reason or "no positions")
             return None
-        reason = joint_state_problem(msg, fields=("position",))
-        if reason:
-            self._reject(qos.JOINT_STATES, reason)
-            return None
-        return header_stamp_ns(msg), tuple(msg.position)
+        return stamp, values
 
     def reference_of(self, raw: bytes) -> tuple[int, tuple[float, ...]] | None:
         """``(stamp_ns, q_d)`` of a serialized ``/reference`` (None: rejected)."""
-        layout = self.ref_layout
-        if layout.matches(raw):
-            return layout.stamp_ns(raw), layout.unpack(raw)[:3]
-        try:
-            msg = deserialize_message(raw, JointTrajectory)
-        except Exception as exc:
-            self._reject(qos.REFERENCE, f"cannot deserialize: {type(exc).__name__}")
+        stamp, values, reason = self.ref_codec.decode(raw)
+        if reason is not None or values is None:
+            self._reject(qos.REFERENCE, reason or "no point")
             return None
-        reason = trajectory_problem(msg)
-        if reason:
-            self._reject(qos.REFERENCE, reason)
-            return None
-        return header_stamp_ns(msg), tuple(msg.points[0].positions)
+        return stamp, values[:3]
 
     # -- output -----------------------------------------------------------------------------
     def publish_description(self) -> None:

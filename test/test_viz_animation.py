@@ -7,7 +7,8 @@ import pytest
 
 from delta_bag.analyze import main as analyze_main
 from delta_bag.synthetic import SyntheticRun, make_run, write_run_bag
-from delta_common.config import load_robot, load_scenarios
+from delta_common.config import load_scenarios
+from delta_common.robot_config import load_robot_config
 from delta_traj.kinematics import DeltaGeometry
 from delta_traj.trajectory import JointReference, PickAndPlaceTrajectory
 from delta_viz.animation import (
@@ -22,7 +23,7 @@ from delta_viz.animation import (
 @pytest.fixture(scope="module")
 def bag(tmp_path_factory):
     """2 s of scenario 1 (angles of the real path, a small error), as the recorder writes."""
-    robot, scenarios = load_robot(), load_scenarios()
+    robot, scenarios = load_robot_config(), load_scenarios()
     geometry = DeltaGeometry.from_config(robot)
     trajectory = PickAndPlaceTrajectory.from_config(scenarios, "scenario1")
     stamps = np.arange(2000, dtype=np.int64) * 1_000_000

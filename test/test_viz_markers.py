@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from delta_common.config import load_robot, load_scenarios
+from delta_common.config import load_scenarios
+from delta_common.robot_config import load_robot_config
 from delta_traj.kinematics import inverse
 from delta_traj.trajectory import JointReference, PickAndPlaceTrajectory
 from delta_viz.markers import (
@@ -24,7 +25,7 @@ MS = 1_000_000
 
 @pytest.fixture(scope="module")
 def style() -> SceneStyle:
-    return SceneStyle.from_config(load_robot())
+    return SceneStyle.from_config(load_robot_config())
 
 
 @pytest.fixture(scope="module")

@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 from graph_helpers import TopicListener, node_argv
 
-from delta_common.config import load_robot
 from delta_common.processes import ProcessSet, lease_domain_id
+from delta_common.robot_config import load_robot_config
 from delta_sim.model import build_urdf
 from delta_traj.kinematics import DeltaGeometry
 from delta_viz.markers import SceneStyle, robot_pose
@@ -87,7 +87,7 @@ def test_markers_at_the_configured_rate_in_frame_base(bag) -> None:
 
 
 def test_plate_marker_within_1_mm_of_platform_pose(bag) -> None:
-    geometry = DeltaGeometry.from_config(load_robot())
+    geometry = DeltaGeometry.from_config(load_robot_config())
     poses = {_ns(p.header.stamp): np.array([p.point.x, p.point.y, p.point.z])
              for p in bag["/platform_pose"]}
     worst = 0.0
@@ -108,7 +108,7 @@ def test_plate_marker_within_1_mm_of_platform_pose(bag) -> None:
 
 def test_one_robot_description_the_plant_urdf_with_three_arms(bag) -> None:
     (description,) = bag["/robot_description"]
-    assert description.data == build_urdf(load_robot())  # what delta_sim's plant loads
+    assert description.data == build_urdf(load_robot_config())  # what delta_sim's plant loads
     root = ET.fromstring(description.data)
     links = {link.get("name") for link in root.iter("link")}
     joints = {joint.get("name"): joint.get("type") for joint in root.iter("joint")}
@@ -179,7 +179,7 @@ def test_markers_over_the_can_bridge(bridge_graph) -> None:
     states = {_ns(s.header.stamp): s for s in
               (deserialize_message(r, JointState) for r in listener.raw["/joint_states"])}
     assert len(arrays) >= 45, procs["visualizer"].read_log()[-2000:]
-    style = SceneStyle.from_config(load_robot())
+    style = SceneStyle.from_config(load_robot_config())
     seen = sorted(states)
     intervals = []
     for array in arrays[5:]:
