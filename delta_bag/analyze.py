@@ -4,11 +4,15 @@ Prints the tables of the paper's layout (Tables 3, 4) as Markdown: per joint the
 MAE (maximum absolute error) of every run, the aggregates (‖RMSE‖₂ and the largest MAE),
 the reductions of every run against its scenario's baseline (the first bag of that
 scenario, or ``--baseline LAW``), and the chattering (total variation of the torque per
-second). With ``--out DIR`` it also writes ``DIR/metrics.csv``, ``DIR/metrics.json`` and
-the figures (PNG; ``--no-figures`` to skip them). ``--animate`` writes an animation of each
-bag (``--animate-per-scenario``: of the first bag of each scenario): the Delta in 3D over
-its reference path and the joint errors below, MP4 (or GIF without an encoder), at real
-time or ``--speed``, with a progress bar (:mod:`delta_viz.animation`).
+second). ``--compare`` prints instead the tables side by side with the paper's (both unit
+readings), TDCFOS's reduction against every other law and the split of its reduction
+against ``tdcios_rv`` into the ė estimator's and the fractional order's shares
+(``delta_experiment.tables``). With ``--out DIR`` it also writes ``DIR/metrics.csv``,
+``DIR/metrics.json`` and the figures (PNG; ``--no-figures`` to skip them). ``--animate``
+writes an animation of each bag (``--animate-per-scenario``: of the first bag of each
+scenario): the Delta in 3D over its reference path and the joint errors below, MP4 (or GIF
+without an encoder), at real time or ``--speed``, with a progress bar
+(:mod:`delta_viz.animation`).
 
 Scenario and law of a bag come from ``--label`` (``scenario_law`` or ``scenario/law``;
 one per bag, in order), else from the bag's metadata (written by the recorder's
@@ -45,6 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="law each scenario's runs are compared with (default: first bag)")
     parser.add_argument("--out", metavar="DIR", type=Path,
                         help="write metrics.csv, metrics.json and the figures here")
+    parser.add_argument("--compare", action="store_true",
+                        help="Tables 3/4 beside the paper's (both unit readings), reductions "
+                        "and the estimator / fractional-order split")
     parser.add_argument("--no-figures", action="store_true", help="tables only")
     animation = parser.add_argument_group(
         "animation", "the Delta in 3D over its reference path, the joint errors below "
@@ -101,6 +108,15 @@ def write_animations(tables: Sequence[object], args: argparse.Namespace) -> list
     return written
 
 
+def compare_report(tables: Sequence[object]) -> str:
+    """The ``--compare`` text: :func:`delta_experiment.tables.format_tables` of the bags."""
+    from delta_experiment.tables import format_tables
+
+    results = {t.scenario: {r.label: r.metrics for r in t.runs}  # type: ignore[attr-defined]
+               for t in tables}
+    return format_tables(results, label="bags")
+
+
 def run(argv: Sequence[str] | None = None) -> int:
     """Run the analysis; the exit status (0, or 2 for bad input)."""
     parser = build_parser()
@@ -116,7 +132,7 @@ def run(argv: Sequence[str] | None = None) -> int:
 
         tables = analyse(args.bags, args.label, args.baseline)
         analysed = time.perf_counter()
-        report = markdown_report(tables)
+        report = compare_report(tables) if args.compare else markdown_report(tables)
         written: list[Path] = []
         if args.out is not None:
             try:

@@ -46,6 +46,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--no-visualizer", dest="visualizer", action="store_false",
                         help="graph without delta_visualizer (bags without /robot_markers "
                         "and /robot_description)")
+    parser.add_argument("--effort", action="store_true",
+                        help="instead of the experiment: the matched-effort study (headless "
+                        "k_d and λ sweeps, RMSE norm against torque total variation, "
+                        "TDCIOS at TDCFOS's TV and at equal stability margin)")
     parser.add_argument("--realtime-priority", default="auto", metavar="auto|off|N",
                         help="SCHED_FIFO for the graph's nodes: simulator and controller at "
                         "N, trajectory N-1, recorder N+1 (it sleeps between takes); auto "
@@ -128,9 +132,46 @@ def run_statistics(args: argparse.Namespace) -> int:
     return 0
 
 
+def run_effort(args: argparse.Namespace) -> int:
+    """``--effort``: the matched-effort study, printed and written to a run folder."""
+    from delta_experiment.effort import (
+        EffortConfigError,
+        EffortSettings,
+        format_effort,
+        run_effort_study,
+        write_effort,
+    )
+    from delta_experiment.results import new_run_dir
+    from delta_experiment.statistics import StatisticsConfigError
+
+    try:
+        changes: dict[str, object] = {"max_steps": args.max_steps}
+        if args.seeds:
+            changes["seeds"] = args.seeds
+        settings = EffortSettings.from_config(**changes)
+    except (EffortConfigError, StatisticsConfigError) as exc:
+        print(f"delta_experiment: {exc}", file=sys.stderr, flush=True)
+        return 2
+    run_dir = new_run_dir(args.out, "effort")
+    print(f"delta_experiment: matched-effort study, headless, output in {run_dir}", flush=True)
+    study = run_effort_study(args.scenarios, settings,
+                             progress=lambda line: print(f"delta_experiment: {line}",
+                                                         flush=True))
+    written = write_effort(study, run_dir)
+    print()
+    print(format_effort(study))
+    for path in written:
+        print(f"wrote {path}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     started = time.monotonic()
     args = build_parser().parse_args(argv)
+    if args.effort:
+        code = run_effort(args)
+        print(f"delta_experiment: done in {time.monotonic() - started:.1f} s wall", flush=True)
+        return code
     if args.seeds is not None and args.seeds != 0 and args.seeds < 2:
         print("delta_experiment: --seeds must be 0 or at least 2", file=sys.stderr)
         return 2

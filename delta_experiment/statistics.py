@@ -141,6 +141,7 @@ class EpisodeTask:
     initial_offset_std: float = 0.0
     controller: Mapping[str, Any] = field(default_factory=dict)
     robot: Mapping[str, Any] = field(default_factory=dict)
+    max_steps: int | None = None
 
 
 @dataclass(frozen=True)
@@ -156,6 +157,7 @@ class EpisodeOutcome:
     torque_peak: float
     fault: str
     wall_s: float
+    max_true_error: float = 0.0
 
 
 def initial_offset(seed: int, std: float) -> NDArray[np.float64]:
@@ -182,7 +184,7 @@ def run_episode_task(task: EpisodeTask,
 
     params = variant(task.label).params(**dict(task.controller))
     record = run_episode(params.law, task.scenario, robot_cfg=_robot_config(task, robot_base),
-                         params=params, seed=task.seed,
+                         params=params, seed=task.seed, max_steps=task.max_steps,
                          initial_offset=initial_offset(task.seed, task.initial_offset_std))
     m = record.metrics
     return EpisodeOutcome(
@@ -191,14 +193,22 @@ def run_episode_task(task: EpisodeTask,
         rmse_norm=float(m.rmse_norm), mae_max=float(m.mae_max),
         torque_variation=record.torque_variation,
         torque_peak=float(np.abs(record.tau).max()), fault=record.fault,
-        wall_s=record.wall_time_s)
+        wall_s=record.wall_time_s,
+        max_true_error=float(np.abs(record.q_d - record.q_true).max()))
 
 
 def _quiet_worker() -> None:
-    # PyBullet prints its build time from C on import: keep the progress output clean.
+    """Import PyBullet with stderr silenced: it prints its build time from C on import,
+    once per worker, into the progress output. Later errors still reach stderr."""
+    saved = os.dup(2)
     devnull = os.open(os.devnull, os.O_WRONLY)
-    os.dup2(devnull, 1)
-    os.close(devnull)
+    try:
+        os.dup2(devnull, 2)
+        import pybullet  # noqa: F401
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
 
 
 def run_tasks(tasks: Sequence[EpisodeTask], workers: int = 2,
@@ -221,7 +231,7 @@ def run_tasks(tasks: Sequence[EpisodeTask], workers: int = 2,
         eta = (total - done) / rate if rate > 0 else float("nan")
         progress(f"{what}: {done}/{total} done, {rate:.1f}/s, ETA {eta:.0f} s")
 
-    if workers <= 1 or total <= 1:
+    if workers <= 1 or total <= 2:  # a pool costs more than it saves on one or two runs
         for i, task in enumerate(tasks, 1):
             outcomes.append(run_episode_task(task))
             report(i)

@@ -204,3 +204,26 @@ def test_console_script_never_prints_a_traceback(broken):
                                 capture_output=True, text=True, timeout=60, check=False)
         assert result.returncode == 2
         assert len(result.stderr.strip().splitlines()) == 1 and "Traceback" not in result.stderr
+
+
+def test_compare_prints_paper_readings_reductions_and_the_split(tmp_path, capsys):
+    bags = [write_run_bag(tmp_path / f"scenario1_{law}", make_run(1.0, error_scale=scale,
+                                                                  seed=seed),
+                          scenario="scenario1", law=law)
+            for law, scale, seed in (("tdcfos", 1.0, 1), ("tdcios", 1.3, 2),
+                                     ("tdcios_rv", 3.0, 3))]
+    assert analyze_main([*map(str, bags), "--compare"]) == 0
+    printed = capsys.readouterr().out
+    assert "TDCIOS (q̇_d−q̇) (bags)" in printed
+    assert "TDCFOS (paper, as rad)" in printed and "TDCIOS (paper, as deg → rad)" in printed
+    assert "| RMSE (rad) | 1 |" in printed and "0.0143" in printed  # the paper's joint 1
+    assert "0.0002496" in printed  # 0.0143 degrees in rad
+    runs = {t.scenario: {r.label: r.metrics for r in t.runs} for t in analyse(bags)}["scenario1"]
+    for baseline in ("tdcios", "tdcios_rv"):
+        expected = reduction_percent(runs[baseline].rmse_norm, runs["tdcfos"].rmse_norm)
+        title = "TDCIOS" if baseline == "tdcios" else "TDCIOS (q̇_d−q̇)"
+        assert f"Reduction TDCFOS vs {title} (bags): RMSE norm {expected:.1f}%" in printed
+    split = next(line for line in printed.splitlines() if line.startswith("Split of"))
+    b, i, c = (runs[law].rmse_norm for law in ("tdcios_rv", "tdcios", "tdcfos"))
+    assert f"RMSE norm {(1 - c / b) * 100:.1f} % = {(b - i) / b * 100:.1f} points ė estimator"\
+        f" + {(i - c) / b * 100:.1f} points fractional order" in split
