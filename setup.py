@@ -7,15 +7,15 @@ from setuptools import find_packages, setup
 PACKAGE = "delta_tdcfos"
 
 CONSOLE_SCRIPTS = [
-    "delta_simulator = delta_sim.node:main",
-    "delta_trajectory = delta_traj.node:main",
-    "delta_controller = delta_control.node:main",
-    "delta_recorder = delta_bag.recorder_node:main",
+    "delta_simulator = delta_common.node_main:delta_simulator",
+    "delta_trajectory = delta_common.node_main:delta_trajectory",
+    "delta_controller = delta_common.node_main:delta_controller",
+    "delta_recorder = delta_common.node_main:delta_recorder",
     "delta_analyze = delta_bag.analyze:main",
     "delta_replay = delta_bag.replay:main",
-    "delta_can_bridge = delta_can.bridge_node:main",
+    "delta_can_bridge = delta_common.node_main:delta_can_bridge",
     "delta_virtual_drives = delta_can.virtual_drives:main",
-    "delta_visualizer = delta_viz.node:main",
+    "delta_visualizer = delta_common.node_main:delta_visualizer",
     "delta_experiment = delta_experiment.cli:main",
     "delta_bench = delta_experiment.bench:main",
 ]

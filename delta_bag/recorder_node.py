@@ -42,37 +42,23 @@ parameter or a bag that cannot be created (exists, unwritable folder), 1 if writ
 
 from __future__ import annotations
 
-import signal
 import sys
 from collections.abc import Sequence
 
-_early: list[int] = []
-
-
-def _early_stop(signum: int, _frame: object) -> None:
-    """A stop signal while rclpy is still being imported: remembered, acted on later."""
-    _early.append(signum)
+from delta_common.stop import STOP
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Console script ``delta_recorder``.
 
-    The stop signals are caught before rclpy is even imported, so SIGINT or SIGTERM at any
-    moment of the start-up ends the process cleanly (exit 0, no traceback).
+    The process's stop state is installed before rclpy is even imported, so SIGINT or
+    SIGTERM at any moment of the start-up ends the process cleanly (exit 0, no traceback).
     """
-    previous = {s: signal.signal(s, _early_stop) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    with STOP.caught(restore=argv is not None):  # from Python (tests): handlers given back
         from delta_bag.recorder_ros import run
 
-        code = run(list(sys.argv if argv is None else argv), _early[0] if _early else None)
-    finally:
-        if argv is not None:  # called from Python (tests): give the handlers back
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
-    if argv is None:
-        sys.exit(code)
-    return code
+        return run(list(sys.argv if argv is None else argv))
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -2,7 +2,7 @@
 
 A thin rclpy shell around :class:`delta_bag.recorder.BagRecorder`. One raw subscription
 per topic (the loop takes the serialized CDR bytes, which go to the bag untouched), taken
-by a :class:`delta_common.spin.FastLoop` (one wait set, no executor: the cheapest way to
+by a :class:`delta_common.fast_loop.FastLoop` (one wait set, no executor: the cheapest way to
 take ~7000 messages/s in Python). The loop does not wake for each message: it sleeps
 ``poll_period`` (10 ms) and then takes everything DDS holds, in batches of ~10 messages per
 topic at 1 kHz. Waking per message cost the recorder 430-480 µs of CPU per lockstep step,
@@ -29,10 +29,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.signals import SignalHandlerOptions
 
 from delta_bag import topics as graph
 from delta_bag.errors import (
@@ -40,30 +38,20 @@ from delta_bag.errors import (
     EXIT_RECORD_FAILED,
     BagError,
     RecorderError,
-    one_line,
 )
 from delta_bag.recorder import DEFAULT_FLUSH_INTERVAL_S, STORAGE_PLUGINS, BagRecorder
 from delta_bag.ros_glue import message_class, qos_to_bag, subscription_qos
 from delta_common.cdr import stamp_ns
+from delta_common.fast_loop import FastLoop
+from delta_common.node_main import RosSession, run_node
 from delta_common.qos import LATCHED_TOPICS
+from delta_common.realtime import REALTIME_PRIORITY_PARAM, apply_realtime_priority
 from delta_common.ros_params import (
-    ParameterValidationError,
     ParamKind,
     ParamSpec,
-    check_params_files,
     declare_parameters,
 )
-from delta_common.spin import (
-    REALTIME_PRIORITY_PARAM,
-    FastLoop,
-    RosSession,
-    StopRequested,
-    apply_realtime_priority,
-    install_stop_signals,
-    request_stop,
-    stop_requested,
-    stop_signal,
-)
+from delta_common.stop import STOP, StopRequested
 
 NODE_NAME = "delta_recorder"
 DIAGNOSTICS_PERIOD_S = 1.0
@@ -355,7 +343,7 @@ class Recorder:
             self.close_status = EXIT_RECORD_FAILED
             return self.close_status
         written = ", ".join(f"{t}={n}" for t, n in sorted(stats.written.items()))
-        signum = stop_signal()
+        signum = STOP.signal
         why = f" on signal {signum}" if signum is not None else ""
         print(f"{NODE_NAME}: closed {self.recorder.path}{why}: {stats.total_written()} "
               f"messages ({written}); largest burst taken at once: {self.max_burst}",
@@ -364,7 +352,7 @@ class Recorder:
 
 
 def _body(session: RosSession) -> int:
-    if stop_requested():
+    if STOP.requested:
         return 0  # stopped during start-up: no bag to create
     try:
         recorder = Recorder(session)
@@ -378,34 +366,12 @@ def _body(session: RosSession) -> int:
     return status
 
 
-def run(args: Sequence[str], early_signal: int | None = None) -> int:
+def run(args: Sequence[str]) -> int:
     """Run the recorder with ROS arguments ``args``; the exit status.
 
-    Stop signals only set a flag (:func:`delta_common.spin.install_stop_signals`), which
+    Stop signals only set the process's stop state (:data:`delta_common.stop.STOP`), which
     the loop checks at least every ``LOOP_WAIT_S``; rclpy's own signal handlers are not
     installed, so nothing shuts the ROS context down under the loop's feet while it takes
     messages or closes the bag (that race crashed the process in tests).
     """
-    install_stop_signals()
-    if early_signal is not None:
-        request_stop(early_signal)
-    session: RosSession | None = None
-    try:
-        check_params_files(args)
-        try:
-            rclpy.init(args=list(args), signal_handler_options=SignalHandlerOptions.NO)
-        except Exception as exc:  # UnknownROSArgsError, RCLError: one line
-            print(f"{NODE_NAME}: bad ROS arguments: {one_line(exc)}", file=sys.stderr)
-            return EXIT_BAD_INPUT
-        session = RosSession(rclpy.get_default_context(), args)
-        return _body(session)
-    except ParameterValidationError as exc:
-        print(f"{NODE_NAME}: {exc}", file=sys.stderr, flush=True)
-        return EXIT_BAD_INPUT
-    except StopRequested:
-        return 0
-    finally:
-        if session is not None:
-            session.close()
-        else:
-            rclpy.try_shutdown()
+    return run_node(NODE_NAME, _body, args)

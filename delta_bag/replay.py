@@ -16,7 +16,6 @@ SIGINT/SIGTERM stop the playback (exit 0). The ROS side is :mod:`delta_bag.repla
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -26,15 +25,11 @@ import numpy as np
 from delta_bag import topics as graph
 from delta_bag.errors import EXIT_BAD_INPUT, BagError, MissingTopicError, WrongTypeError, one_line
 from delta_common.cdr import CdrError, MessageBlock, check_messages
+from delta_common.stop import STOP
 
 PROG = "delta_replay"
 DEFAULT_CLOCK_HZ = 100.0
 
-_early: list[int] = []
-
-
-def _early_stop(signum: int, _frame: object) -> None:
-    _early.append(signum)
 
 
 @dataclass
@@ -167,18 +162,14 @@ def run(argv: Sequence[str] | None = None) -> int:
         return EXIT_BAD_INPUT
     from delta_bag.replay_ros import play
 
-    return play(schedule, classes, args, _early[0] if _early else None)
+    return play(schedule, classes, args)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Console script ``delta_replay`` (stop signals are caught from the start)."""
-    previous = {s: signal.signal(s, _early_stop) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    """Console script ``delta_replay`` (stop signals are caught from the start: the
+    process's stop state, :data:`delta_common.stop.STOP`)."""
+    with STOP.caught(restore=argv is not None):  # from Python (tests): handlers given back
         code = run(list(sys.argv[1:]) if argv is None else list(argv))
-    finally:
-        if argv is not None:
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
     if argv is None:
         sys.exit(code)
     return code

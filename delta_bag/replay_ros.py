@@ -3,7 +3,7 @@
 One publisher per topic with the recorded QoS; raw publishing (``publish(bytes)``) of the
 recorded CDR messages; wall-clock pacing with ``time.sleep`` in slices of at most
 :data:`SLICE_S` (so a stop signal or a ``/clock`` tick is never late by more than that).
-Stop signals only set a flag (rclpy's own handlers are not installed).
+Stop signals only set the process's stop state (rclpy's own handlers are not installed).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from delta_bag.errors import EXIT_BAD_INPUT, one_line
 from delta_bag.replay import PROG, Schedule
 from delta_bag.ros_glue import qos_from_bag
 from delta_common.qos import clock_qos
-from delta_common.spin import install_stop_signals, request_stop, stop_requested
+from delta_common.stop import STOP
 from delta_common.timebase import split_stamp
 
 #: Longest sleep between two looks at the stop flag and the clock, seconds.
@@ -37,7 +37,7 @@ def _clock_msg(stamp_ns: int) -> Clock:
 
 def _wait_subscribers(publishers: list[Any], timeout_s: float) -> bool:
     deadline = time.monotonic() + timeout_s
-    while not stop_requested():
+    while not STOP.requested:
         if all(p.get_subscription_count() > 0 for p in publishers):
             time.sleep(0.3)  # let the subscribers match these writers too
             return True
@@ -61,7 +61,7 @@ def _play_once(schedule: Schedule, pubs: list[Any], clock_pub: Any, clock_period
     for k, t_ns in enumerate(times.tolist()):
         due = start + (t_ns - first) / 1e9 / rate
         while True:
-            if stop_requested():
+            if STOP.requested:
                 return published
             now = time.monotonic()
             if clock_pub is not None:
@@ -80,12 +80,9 @@ def _play_once(schedule: Schedule, pubs: list[Any], clock_pub: Any, clock_period
     return published
 
 
-def play(schedule: Schedule, classes: list[Any], args: argparse.Namespace,
-         early_signal: int | None = None) -> int:
+def play(schedule: Schedule, classes: list[Any], args: argparse.Namespace) -> int:
     """Publish ``schedule``; the exit status (0 when done or stopped)."""
-    install_stop_signals()
-    if early_signal is not None:
-        request_stop(early_signal)
+    STOP.install()
     try:
         rclpy.init(args=[PROG], signal_handler_options=SignalHandlerOptions.NO)
     except Exception as exc:
@@ -103,14 +100,14 @@ def play(schedule: Schedule, classes: list[Any], args: argparse.Namespace,
             clock_period_ns = max(1, round(1e9 / args.clock))
         if args.wait_for_subscribers > 0 and not _wait_subscribers(
             pubs + ([clock_pub] if clock_pub else []), args.wait_for_subscribers
-        ) and not stop_requested():
+        ) and not STOP.requested:
             node.get_logger().warning("not every topic has a subscriber; playing anyway")
         end = time.monotonic() + args.delay
-        while time.monotonic() < end and not stop_requested():
+        while time.monotonic() < end and not STOP.requested:
             time.sleep(min(SLICE_S, max(0.0, end - time.monotonic())))
         total = passes = 0
         started = time.monotonic()
-        while not stop_requested():
+        while not STOP.requested:
             total += _play_once(schedule, pubs, clock_pub, clock_period_ns, args.rate)
             passes += 1
             if not args.loop:

@@ -10,10 +10,7 @@ import importlib
 from collections.abc import Sequence
 from typing import Any
 
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.duration import Duration
-from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.qos import (
     DurabilityPolicy,
     HistoryPolicy,
@@ -117,13 +114,3 @@ def subscription_qos(offered: Sequence[QoSProfile], depth: int, *,
                                     for p in offered):
         profile.durability = DurabilityPolicy.TRANSIENT_LOCAL
     return profile
-
-
-def declare(node: Node, name: str, default: Any, description: str) -> Any:
-    """Declare a read-only parameter with a descriptor and return its value (an empty list
-    default declares a string array)."""
-    descriptor = ParameterDescriptor(name=name, description=description, read_only=True)
-    if isinstance(default, list) and not default:
-        value = node.declare_parameter(name, Parameter.Type.STRING_ARRAY, descriptor)
-        return list(value.value or [])
-    return node.declare_parameter(name, default, descriptor).value

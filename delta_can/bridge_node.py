@@ -61,10 +61,12 @@ from delta_common.diagnostics import (
     WATCHDOG_TRIPS,
     LoopDiagnostics,
 )
+from delta_common.fast_loop import FastLoop
 from delta_common.messages import effort_command_codec, joint_states_codec
+from delta_common.node_main import RosSession, run_node
 from delta_common.robot_config import load_robot_config
 from delta_common.ros_params import ParameterValidationError, ParamKind, ParamSpec
-from delta_common.spin import FastLoop, RosSession, run_node, stop_requested
+from delta_common.stop import STOP
 
 NODE_NAME = "delta_can_bridge"
 EXIT_BRIDGE_FAILED = 1
@@ -237,7 +239,7 @@ class BridgeNode:
     # ------------------------------------------------------------------ data path
     def _on_feedback(self, feedback: JointFeedback) -> None:
         """One SYNC sample: publish it (CAN receive thread)."""
-        if stop_requested() or not self.node.context.ok():
+        if STOP.requested or not self.node.context.ok():
             return  # stopping: the ROS context may already be shut down
         values = [*feedback.position.tolist(), *feedback.velocity.tolist(),
                   *feedback.effort.tolist()]
@@ -280,7 +282,7 @@ class BridgeNode:
         return response
 
     def _on_trip(self, reason: TripReason) -> None:
-        if stop_requested() or not self.node.context.ok():
+        if STOP.requested or not self.node.context.ok():
             return
         # The core has logged the reason (forwarded to this node's log); say how to go on.
         self.log.error(f"bridge tripped ({reason.kind}); call ~/reset to run again")
@@ -301,7 +303,7 @@ class BridgeNode:
         return report
 
     def publish_diagnostics(self) -> None:
-        if stop_requested() or not self.node.context.ok():
+        if STOP.requested or not self.node.context.ok():
             return
         self.diag_pub.publish(self.build_diagnostics())
 

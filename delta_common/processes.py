@@ -8,7 +8,7 @@ use it to run every node as its own OS process, isolated in one ROS domain:
   traffic leaves the machine), unbuffered Python output, stdout and stderr captured to one
   log file per process.
 * :meth:`NodeProcess.stop` ends it: SIGINT (what Ctrl-C sends, the clean path of
-  :mod:`delta_common.spin`), wait, SIGTERM, wait, then SIGKILL of the whole group. A process
+  :mod:`delta_common.stop`), wait, SIGTERM, wait, then SIGKILL of the whole group. A process
   blocked inside rclpy's C++ code may not react to the first two; the group kill always works
   and also takes any children with it.
 * :class:`ProcessSet` is the context manager of a run: every process it started is stopped,
@@ -196,7 +196,7 @@ class NodeProcess:
                 ):
                     if signum == signal.SIGTERM and self._dump_stacks_on_stall:
                         # Our nodes dump every thread's Python stack to their log on
-                        # SIGUSR1 (delta_common.spin): where the process hung, for the log.
+                        # SIGUSR1 (delta_common.stop): where the process hung, for the log.
                         self._popen.send_signal(signal.SIGUSR1)
                         self.wait(0.5)
                     self.send_signal(signum)

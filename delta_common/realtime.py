@@ -16,7 +16,9 @@ priority. The kernel's real-time throttling (``/proc/sys/kernel/sched_rt_runtime
 default 95 %) still leaves normal processes a share of every core.
 
 :func:`fifo_permitted` asks the kernel (in a throwaway child process) whether the policy
-may be set, so that a runner can choose before it starts any node.
+may be set, so that a runner can choose before it starts any node. A node declares
+:data:`REALTIME_PRIORITY_PARAM` and calls :func:`apply_realtime_priority` (a warning, not a
+failure, where the kernel refuses).
 """
 
 from __future__ import annotations
@@ -32,6 +34,9 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
+
+from delta_common.ros_params import ParamSpec
 
 #: Highest priority a node may ask for (99 is left to the kernel's own threads).
 MAX_PRIORITY = 98
@@ -136,3 +141,28 @@ def cpu_wakeup_latency(max_us: int = 0, device: Path = CPU_DMA_LATENCY) -> Itera
         yield True
     finally:
         os.close(fd)  # the request ends with the last open file descriptor
+
+
+#: The ``realtime_priority`` parameter of every node with a 1 kHz loop (docs/executor.md).
+REALTIME_PRIORITY_PARAM = ParamSpec(
+    "realtime_priority", 0, "SCHED_FIFO priority of every thread of the node's process "
+    "(0 = normal scheduling); needs root, CAP_SYS_NICE or 'ulimit -r', else a warning and "
+    "normal scheduling", range=(0, MAX_PRIORITY), read_only=True)
+
+
+def apply_realtime_priority(node: Any, priority: int) -> bool:
+    """Move the node's process to SCHED_FIFO ``priority`` (0: leave it); True if it is.
+
+    Refused by the kernel: a warning, and the node goes on under normal scheduling (as
+    ``ros2_control``'s ``controller_manager`` does with its ``thread_priority``).
+    """
+    if priority <= 0:
+        return False
+    log = node.get_logger()
+    try:
+        result = set_fifo_priority(int(priority))
+    except RealtimeError as exc:
+        log.warning(f"{exc.strerror or exc}; running with normal scheduling")
+        return False
+    log.info(f"real-time scheduling: {current_policy()} on {result.threads} threads")
+    return True

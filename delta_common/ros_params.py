@@ -12,7 +12,7 @@ Every value (default, ``-p`` override, params file) is checked before it is acce
 (an integer is accepted for a float, ``1`` for ``1.0``), finiteness, range (per element for
 arrays), allowed strings, array length, and an optional extra check. A bad value raises
 :class:`ParameterValidationError` whose message is ONE line naming the parameter;
-:func:`delta_common.spin.run_node` turns it into that line on stderr and exit code 2.
+:func:`delta_common.node_main.run_node` turns it into that line on stderr and exit code 2.
 Overrides that match no declared parameter (a typo such as ``lamda_order``) are an error
 too, unless ``allow_unknown=True``. Parameters that are not read-only stay validated when
 changed at run time (``ros2 param set``) through an on-set-parameters callback.
@@ -449,3 +449,14 @@ def parameter_table(specs: Sequence[ParamSpec]) -> str:
             f" {spec.constraints_text()}{ro} | {desc} |"
         )
     return "\n".join(rows)
+
+
+def load_config(loader: Callable[[str | None], Any], name: str, path: str) -> Any:
+    """``loader(path)`` for the file a parameter ``name`` names (empty: the shipped one); a
+    missing or malformed file is a bad parameter (one line)."""
+    from delta_common.config import ConfigError
+
+    try:
+        return loader(path or None)
+    except ConfigError as exc:
+        raise ParameterValidationError(f"parameter '{name}': {exc}", name) from None

@@ -28,24 +28,18 @@ from trajectory_msgs.msg import JointTrajectory
 
 from delta_common import qos
 from delta_common.diagnostics import REJECTED, LoopDiagnostics
+from delta_common.discovery import wait_for_matched, wait_for_subscribers
+from delta_common.fast_loop import FastLoop, freeze_heap
 from delta_common.messages import (
     effort_command_codec,
     float_array_layout,
     joint_states_codec,
     reference_codec,
 )
+from delta_common.node_main import RosSession, run_node
+from delta_common.realtime import REALTIME_PRIORITY_PARAM, apply_realtime_priority
 from delta_common.ros_params import ParameterValidationError, ParamSpec, declare_parameters
-from delta_common.spin import (
-    REALTIME_PRIORITY_PARAM,
-    FastLoop,
-    RosSession,
-    StopRequested,
-    apply_realtime_priority,
-    freeze_heap,
-    run_node,
-    wait_for_matched,
-    wait_for_subscribers,
-)
+from delta_common.stop import StopRequested
 from delta_common.timebase import stamp_to_seconds
 from delta_control.laws import (
     DIAGNOSTIC_NAMES,
@@ -258,13 +252,9 @@ class ControllerNode:
             return 0
 
 
-def _body(session: RosSession) -> int:
-    return ControllerNode(session).run()
-
-
 def main(argv: list[str] | None = None) -> int:
     """Console script ``delta_controller``."""
-    return run_node(NODE_NAME, _body, argv)
+    return run_node(NODE_NAME, ControllerNode, argv)
 
 
 if __name__ == "__main__":

@@ -643,7 +643,7 @@ class SampleListener:
         from sensor_msgs.msg import JointState
 
         from delta_common import qos
-        from delta_common.spin import FastLoop
+        from delta_common.fast_loop import FastLoop
 
         self._rclpy = rclpy
         self.fifo = False

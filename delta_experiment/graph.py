@@ -113,8 +113,10 @@ class RunSpec:
 
 
 def node_argv(module: str, *params: str) -> list[str]:
-    """``python -m module --ros-args -p a:=b ...`` (works installed or from a checkout)."""
-    argv = [sys.executable, "-m", module]
+    """``python -m delta_common.node_main module --ros-args -p a:=b ...``: the node of
+    ``module`` with the stop state installed before rclpy is imported (works installed or
+    from a checkout)."""
+    argv = [sys.executable, "-m", "delta_common.node_main", module]
     if params:
         argv.append("--ros-args")
         for param in params:

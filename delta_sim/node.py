@@ -26,7 +26,7 @@ import contextlib
 import os
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -37,27 +37,25 @@ from sensor_msgs.msg import JointState
 
 from delta_common import qos
 from delta_common.cdr import stamp_ns
-from delta_common.config import ConfigError, load_scenarios
+from delta_common.config import load_scenarios
 from delta_common.diagnostics import LEVEL_ERROR, REJECTED, WATCHDOG_TRIPS, LoopDiagnostics
+from delta_common.discovery import wait_for_matched, wait_for_subscribers
+from delta_common.fast_loop import FastLoop, freeze_heap
 from delta_common.messages import (
     clock_layout,
     effort_command_codec,
     joint_states_codec,
     pose_layout,
 )
+from delta_common.node_main import RosSession, run_node
+from delta_common.realtime import REALTIME_PRIORITY_PARAM, apply_realtime_priority
 from delta_common.robot_config import load_robot_config
-from delta_common.ros_params import ParameterValidationError, ParamSpec, declare_parameters
-from delta_common.spin import (
-    REALTIME_PRIORITY_PARAM,
-    FastLoop,
-    RosSession,
-    StopRequested,
-    apply_realtime_priority,
-    freeze_heap,
-    run_node,
-    wait_for_matched,
-    wait_for_subscribers,
+from delta_common.ros_params import (
+    ParamSpec,
+    declare_parameters,
+    load_config,
 )
+from delta_common.stop import StopRequested
 from delta_common.timebase import step_stamp_ns
 from delta_traj.trajectory import path_start_joints
 
@@ -97,13 +95,6 @@ SIMULATOR_PARAMS = (
 #: The one decoder of ``/effort_command`` in this process (decoding is read-only).
 _EFFORT_COMMAND = effort_command_codec()
 
-
-def load_config(loader: Callable[[str | None], Any], name: str, path: str) -> Any:
-    """``loader(path)``; a missing or malformed file is a bad parameter (one line)."""
-    try:
-        return loader(path or None)
-    except ConfigError as exc:
-        raise ParameterValidationError(f"parameter '{name}': {exc}", name) from None
 
 
 @contextlib.contextmanager
@@ -359,13 +350,9 @@ class SimulatorNode:
             return EXIT_LOCKSTEP_TIMEOUT
 
 
-def _body(session: RosSession) -> int:
-    return SimulatorNode(session).run()
-
-
 def main(argv: list[str] | None = None) -> int:
     """Console script ``delta_simulator``."""
-    return run_node(NODE_NAME, _body, argv)
+    return run_node(NODE_NAME, SimulatorNode, argv)
 
 
 if __name__ == "__main__":

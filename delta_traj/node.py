@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import sys
 import time
-from collections.abc import Callable
-from typing import Any
 
 from geometry_msgs.msg import PointStamped
 from sensor_msgs.msg import JointState
@@ -25,21 +23,21 @@ from trajectory_msgs.msg import JointTrajectory
 
 from delta_common import qos
 from delta_common.cdr import stamp_ns
-from delta_common.config import ConfigError, load_scenarios
+from delta_common.config import load_scenarios
 from delta_common.diagnostics import REJECTED, LoopDiagnostics
+from delta_common.discovery import wait_for_subscribers
+from delta_common.fast_loop import FastLoop, freeze_heap
 from delta_common.messages import pose_layout, reference_codec
+from delta_common.node_main import RosSession, run_node
+from delta_common.realtime import REALTIME_PRIORITY_PARAM, apply_realtime_priority
 from delta_common.robot_config import load_robot_config
-from delta_common.ros_params import ParameterValidationError, ParamSpec, declare_parameters
-from delta_common.spin import (
-    REALTIME_PRIORITY_PARAM,
-    FastLoop,
-    RosSession,
-    StopRequested,
-    apply_realtime_priority,
-    freeze_heap,
-    run_node,
-    wait_for_subscribers,
+from delta_common.ros_params import (
+    ParameterValidationError,
+    ParamSpec,
+    declare_parameters,
+    load_config,
 )
+from delta_common.stop import StopRequested
 from delta_common.timebase import stamp_to_seconds
 from delta_traj.kinematics import DeltaGeometry
 from delta_traj.trajectory import JointReference, PickAndPlaceTrajectory, scenario_names
@@ -69,13 +67,6 @@ TRAJECTORY_PARAMS = (
     qos.QOS_DEPTH_PARAM,
 )
 
-
-def load_config(loader: Callable[[str | None], Any], name: str, path: str) -> Any:
-    """``loader(path)``; a missing or malformed file is a bad parameter (one line)."""
-    try:
-        return loader(path or None)
-    except ConfigError as exc:
-        raise ParameterValidationError(f"parameter '{name}': {exc}", name) from None
 
 
 class TrajectoryNode:
@@ -172,13 +163,9 @@ class TrajectoryNode:
             return 0
 
 
-def _body(session: RosSession) -> int:
-    return TrajectoryNode(session).run()
-
-
 def main(argv: list[str] | None = None) -> int:
     """Console script ``delta_trajectory``."""
-    return run_node(NODE_NAME, _body, argv)
+    return run_node(NODE_NAME, TrajectoryNode, argv)
 
 
 if __name__ == "__main__":

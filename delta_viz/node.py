@@ -36,19 +36,20 @@ from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import Marker, MarkerArray
 
 from delta_common import qos
-from delta_common.config import ConfigError, load_scenarios
+from delta_common.config import load_scenarios
 from delta_common.diagnostics import REJECTED, LoopDiagnostics
+from delta_common.discovery import wait_for_subscribers
+from delta_common.fast_loop import FastLoop, freeze_heap
 from delta_common.messages import joint_states_codec, reference_codec, set_stamp
+from delta_common.node_main import RosSession, run_node
 from delta_common.robot_config import load_robot_config
-from delta_common.ros_params import ParameterValidationError, ParamSpec, declare_parameters
-from delta_common.spin import (
-    FastLoop,
-    RosSession,
-    StopRequested,
-    freeze_heap,
-    run_node,
-    wait_for_subscribers,
+from delta_common.ros_params import (
+    ParameterValidationError,
+    ParamSpec,
+    declare_parameters,
+    load_config,
 )
+from delta_common.stop import StopRequested
 from delta_common.timebase import stamp_to_seconds
 from delta_sim.model import build_urdf
 from delta_traj.trajectory import PickAndPlaceTrajectory, TrajectoryError, scenario_names
@@ -82,12 +83,6 @@ VISUALIZER_PARAMS = (
               range=(0.1, 3600.0), unit="s", read_only=True),
 )
 
-
-def _config(loader: Any, name: str, path: str) -> dict:
-    try:
-        return loader(path or None)
-    except ConfigError as exc:
-        raise ParameterValidationError(f"parameter '{name}': {exc}", name) from None
 
 
 def _color(rgba: Any) -> ColorRGBA:
@@ -147,11 +142,11 @@ class VisualizerNode:
         self.node = node
         self.log = node.get_logger()
         self.p = declare_parameters(node, VISUALIZER_PARAMS)
-        robot_cfg = _config(load_robot_config, "robot_config", self.p.robot_config)
+        robot_cfg = load_config(load_robot_config, "robot_config", self.p.robot_config)
         style = SceneStyle.from_config(robot_cfg)
         path = None
         if self.p.scenario:
-            scenarios_cfg = _config(load_scenarios, "scenarios_config", self.p.scenarios_config)
+            scenarios_cfg = load_config(load_scenarios, "scenarios_config", self.p.scenarios_config)
             if self.p.scenario not in scenario_names(scenarios_cfg):
                 raise ParameterValidationError(f"parameter 'scenario': '{self.p.scenario}' is "
                                                "not a scenario of the scenarios file",
@@ -275,13 +270,9 @@ class VisualizerNode:
             return 0
 
 
-def _body(session: RosSession) -> int:
-    return VisualizerNode(session).run()
-
-
 def main(argv: list[str] | None = None) -> int:
     """Console script ``delta_visualizer``."""
-    return run_node(NODE_NAME, _body, argv)
+    return run_node(NODE_NAME, VisualizerNode, argv)
 
 
 if __name__ == "__main__":

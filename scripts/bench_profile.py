@@ -45,13 +45,13 @@ PARTS: tuple[tuple[str, str], ...] = (
     ("law step", "step (delta_control/laws.py"),
     ("publish", "publish (rclpy/publisher.py"),
     ("take", "take_message"),
-    ("take", "take (delta_common/spin.py"),
-    ("take", "take_with_info (delta_common/spin.py"),
-    ("wait set", "wait (delta_common/spin.py"),
+    ("take", "take (delta_common/fast_loop.py"),
+    ("take", "take_with_info (delta_common/fast_loop.py"),
+    ("wait set", "wait (delta_common/fast_loop.py"),
     ("CDR pack/unpack", "delta_common/cdr.py"),
     ("diagnostics", "delta_common/diagnostics.py"),
     ("bag writer", "delta_bag/recorder.py"),
-    ("housekeeping executor", "housekeeping (delta_common/spin.py"),
+    ("housekeeping executor", "housekeeping (delta_common/fast_loop.py"),
     ("trajectory sample", "delta_traj/trajectory.py"),
 )
 

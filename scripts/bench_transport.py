@@ -19,7 +19,7 @@ Transport variants (both sides use the same one):
                      7.1.6 it runs no callback at all and ignores SIGINT/SIGTERM
 * ``waitset``        no executor: one rclpy wait set (subscription + signal guard condition),
                      ``take_message`` directly, preallocated messages reused every step
-                     (:class:`delta_common.spin.FastLoop`)
+                     (:class:`delta_common.fast_loop.FastLoop`)
 * ``waitset_new``    as ``waitset`` but a new message object (list fields) every step
 * ``raw_serialize``  as ``waitset`` with ``raw=True`` subscriptions: ``deserialize_message``
                      on take, ``serialize_message`` + raw publish on send
@@ -313,8 +313,8 @@ def _simulate_with_fast_loop(
     from sensor_msgs.msg import JointState
 
     from delta_common.cdr import stamp_ns
+    from delta_common.fast_loop import FastLoop
     from delta_common.messages import joint_states_codec
-    from delta_common.spin import FastLoop
 
     raw = variant.startswith("raw")
     sub = node.create_subscription(JointState, COMMAND_TOPIC, _no_callback, qos, raw=raw)
@@ -378,9 +378,9 @@ def run_controller(variant: str, total: int, warmup: int, result_path: str) -> N
     """The controller role: answer every state with an effort of the same stamp."""
     from sensor_msgs.msg import JointState
 
-    from delta_common.spin import StopRequested, install_stop_signals
+    from delta_common.stop import STOP, StopRequested
 
-    install_stop_signals()
+    STOP.install()
     node, qos = _ros_setup("bench_controller")
     pub = node.create_publisher(JointState, COMMAND_TOPIC, qos)
     cpu = {"start": 0.0, "n": 0}
@@ -446,8 +446,8 @@ def _control_with_fast_loop(variant: str, node: Any, pub: Any, qos: Any, account
     from sensor_msgs.msg import JointState
 
     from delta_common.cdr import stamp_ns
+    from delta_common.fast_loop import FastLoop
     from delta_common.messages import effort_command_codec, joint_states_codec
-    from delta_common.spin import FastLoop
 
     raw = variant.startswith("raw")
     sub = node.create_subscription(JointState, STATE_TOPIC, _no_callback, qos, raw=raw)

@@ -347,7 +347,8 @@ def test_diagnostics_published_once_per_period_and_fast_loop_takes_it(make_node)
 
     from delta_common import qos
     from delta_common.diagnostics import LoopDiagnostics, status_values
-    from delta_common.spin import FastLoop, wait_for_matched
+    from delta_common.discovery import wait_for_matched
+    from delta_common.fast_loop import FastLoop
 
     publisher_node = make_node()
     listener = make_node()
@@ -456,7 +457,8 @@ def test_domain_leases_are_exclusive_and_skip_busy_domains():
 CHILD_NODE = """
     import sys
     from delta_common.ros_params import ParamSpec, declare_parameters
-    from delta_common.spin import FastLoop, run_node
+    from delta_common.fast_loop import FastLoop
+    from delta_common.node_main import run_node
 
     SPECS = (ParamSpec("law", "tdcfos", "law", choices=("tdcfos", "tdcios", "tdc")),
              ParamSpec("gain", 1.0, "gain", range=(0.0, 10.0)))
@@ -527,7 +529,9 @@ LOCKSTEP_PAIR = """
     from delta_common.diagnostics import LoopDiagnostics
     from delta_common.messages import (JOINT_NAMES, effort_command_problem, header_stamp_ns,
                                        joint_state_problem, set_stamp)
-    from delta_common.spin import FastLoop, run_node, wait_for_matched
+    from delta_common.discovery import wait_for_matched
+    from delta_common.fast_loop import FastLoop
+    from delta_common.node_main import run_node
     from delta_common.timebase import step_stamp_ns
 
     ROLE, STEPS = sys.argv[1], int(sys.argv[2])
@@ -593,8 +597,9 @@ def test_wait_for_stamp_skips_other_stamps_and_times_out(make_node):
 
     from delta_common import qos
     from delta_common.cdr import stamp_ns
+    from delta_common.discovery import wait_for_matched
+    from delta_common.fast_loop import FastLoop
     from delta_common.messages import JOINT_NAMES, joint_states_codec, set_stamp
-    from delta_common.spin import FastLoop, wait_for_matched
     from delta_common.timebase import step_stamp_ns
 
     node = make_node()
@@ -625,7 +630,8 @@ def test_housekeeping_serves_other_entities_but_not_the_fast_subscriptions(make_
     from std_msgs.msg import String
 
     from delta_common import qos
-    from delta_common.spin import FastLoop, wait_for_matched
+    from delta_common.discovery import wait_for_matched
+    from delta_common.fast_loop import FastLoop
 
     node = make_node()
     topic = f"/infra_test/house_{os.getpid()}"
