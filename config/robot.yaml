@@ -26,20 +26,30 @@ motor:                        # small brushed DC motor (Maxon RE 25 class) [assu
   supply_voltage: 24.0        # V, drive bus voltage [assumption]
   rated_torque: 0.0288        # N*m continuous, motor side [assumption]
   peak_current: 8.0           # A, drive peak current limit (about 1.9 N*m at the joint) [assumption]
+  # Actuation effects (docs/plant.md, "Actuation effects"); these defaults are the ideal drive.
+  current_loop_bandwidth_hz: null  # Hz, first-order current loop; null = ideal (current = set-point) [assumption]
+  torque_ripple: 0.0          # fraction of the motor torque, 0 = none [assumption]
+  ripple_periods_per_rev: 0   # ripple periods per motor revolution [assumption]
 
 gear:
   ratio: 12.0                 # joint turns 1 per 12 motor turns [paper section 4]
   efficiency: 0.85            # planetary gearbox [assumption]
   gear_inertia: 0.5e-7        # kg*m^2, motor side [assumption]
+  stiffness: null             # N*m/rad at the joint; null = rigid gear (no two-mass model) [assumption]
+  damping: 0.0                # N*m*s/rad at the joint, acts in contact (needs stiffness) [assumption]
+  backlash_deg: 0.0           # deg at the joint, total play, 0 = none (needs stiffness) [assumption]
 
 friction:                     # joint side
   coulomb: 0.05               # N*m [assumption]
   viscous: 0.01               # N*m*s/rad [assumption]
   smoothing_velocity: 0.005   # rad/s, tanh smoothing of the Coulomb term [assumption]
+  static: null                # N*m, Stribeck breakaway torque; null = Coulomb + viscous only [assumption]
+  stribeck_velocity: null     # rad/s, Stribeck velocity (with static) [assumption]
 
 encoder:
   counts_per_rev: 4096        # motor-shaft counts per turn (1024 lines, quadrature) [assumption]
   noise_std_counts: 0.0       # optional Gaussian noise on the count, before rounding [assumption]
+  delay_steps: 0              # steps of sensor latency, 0 = the count of the step itself [assumption]
 
 joint_limits:
   lower: 0.60                 # rad, upper arm angle below the horizontal [assumption]
@@ -63,6 +73,10 @@ simulation:                   # PyBullet settings of delta_sim (docs/plant.md sa
   massless_link_mass: 1.0e-5  # kg, U-joint cross and plate sliders [assumption]
   max_joint_velocity: 1000.0  # rad/s or m/s, PyBullet's internal clamp, kept out of the way [assumption]
   closure_fault_tolerance: 0.002  # m, |E_i P_i| - L_b beyond this is reported as a fault [assumption]
+  substeps: 1                 # physics steps per 1 ms control step, torque held (ZOH) [assumption]
+
+actuation:
+  command_delay_steps: 0      # steps from a command's stamp to its application (1 = next SYNC) [assumption]
 
 # Default disturbances: none. A run may pass its own (same keys) to DeltaPlant.
 disturbances:

@@ -115,6 +115,19 @@ class MotorConfig:
                                 minimum=0.0, exclusive_minimum=True)
     peak_current: float = _spec("drive peak current limit", unit="A", minimum=0.0,
                                 exclusive_minimum=True)
+    current_loop_bandwidth_hz: float | None = _spec(
+        "drive current loop as a first-order lag of this bandwidth (null: ideal)", unit="Hz",
+        default=None, minimum=0.0, exclusive_minimum=True, nullable=True)
+    torque_ripple: float = _spec("commutation ripple, fraction of the motor torque",
+                                 default=0.0, minimum=0.0, maximum=0.5)
+    ripple_periods_per_rev: int = _spec("ripple periods per motor revolution", kind="int",
+                                        default=0, minimum=0)
+
+    def __post_init__(self) -> None:
+        if self.torque_ripple > 0.0 and self.ripple_periods_per_rev < 1:
+            raise RobotConfigError("motor.ripple_periods_per_rev",
+                                   f"must be >= 1 with motor.torque_ripple "
+                                   f"{self.torque_ripple}, got {self.ripple_periods_per_rev}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -125,6 +138,20 @@ class GearConfig:
     efficiency: float = _spec("eta, the same in both directions", minimum=0.0,
                               exclusive_minimum=True, maximum=1.0)
     gear_inertia: float = _spec("gear inertia J_g, motor side", unit="kg m^2", minimum=0.0)
+    stiffness: float | None = _spec("torsional stiffness at the joint (null: rigid gear)",
+                                    unit="N m/rad", default=None, minimum=0.0,
+                                    exclusive_minimum=True, nullable=True)
+    damping: float = _spec("torsional damping at the joint, in contact", unit="N m s/rad",
+                           default=0.0, minimum=0.0)
+    backlash_deg: float = _spec("total play at the joint (0: none)", unit="deg", default=0.0,
+                                minimum=0.0, maximum=10.0)
+
+    def __post_init__(self) -> None:
+        if self.stiffness is None:
+            for name in ("backlash_deg", "damping"):
+                if getattr(self, name) > 0.0:
+                    raise RobotConfigError(f"gear.{name}", "needs gear.stiffness (the "
+                                           "two-mass gear); null means a rigid gear")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -135,6 +162,22 @@ class FrictionConfig:
     viscous: float = _spec("viscous coefficient b", unit="N m s/rad", minimum=0.0)
     smoothing_velocity: float = _spec("v_s of the tanh smoothing", unit="rad/s", minimum=0.0,
                                       exclusive_minimum=True)
+    static: float | None = _spec("breakaway (static) torque F_s of the Stribeck curve "
+                                 "(null: Coulomb only)", unit="N m", default=None,
+                                 minimum=0.0, nullable=True)
+    stribeck_velocity: float | None = _spec("v_st of exp(-(qd / v_st)^2)", unit="rad/s",
+                                            default=None, minimum=0.0,
+                                            exclusive_minimum=True, nullable=True)
+
+    def __post_init__(self) -> None:
+        if (self.static is None) != (self.stribeck_velocity is None):
+            raise RobotConfigError("friction.stribeck_velocity" if self.static is not None
+                                   else "friction.static",
+                                   "friction.static and friction.stribeck_velocity go "
+                                   "together (both null: Coulomb + viscous)")
+        if self.static is not None and self.static < self.coulomb:
+            raise RobotConfigError("friction.static", f"must be >= friction.coulomb "
+                                   f"({self.coulomb}), got {self.static}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -144,6 +187,8 @@ class EncoderConfig:
     counts_per_rev: int = _spec("counts per motor turn (quadrature)", kind="int", minimum=1)
     noise_std_counts: float = _spec("Gaussian noise on the count, before rounding",
                                     unit="counts", default=0.0, minimum=0.0)
+    delay_steps: int = _spec("sensor latency: the state of step k reports the count of step "
+                             "k - d", unit="steps", kind="int", default=0, minimum=0)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -187,6 +232,17 @@ class SimulationConfig:
     closure_fault_tolerance: float = _spec("| |E_i P_i| - L_b | beyond this is a fault",
                                            unit="m", default=0.002, minimum=0.0,
                                            exclusive_minimum=True)
+    substeps: int = _spec("physics steps per control step, the torque command held (ZOH)",
+                          kind="int", default=1, minimum=1)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ActuationConfig:
+    """Transport of the command to the drive (``actuation``)."""
+
+    command_delay_steps: int = _spec("the command stamped k is applied from step k + d (1: a "
+                                     "CiA 402 RPDO latched at the next SYNC)", unit="steps",
+                                     kind="int", default=0, minimum=0)
 
 
 _FORCE_KINDS = ("none", "step", "sine")
@@ -253,6 +309,9 @@ class RobotConfig:
     disturbances: DisturbancesConfig = field(
         default_factory=DisturbancesConfig,
         metadata=_section(DisturbancesConfig, "payload and force"))
+    actuation: ActuationConfig = field(
+        default_factory=ActuationConfig,
+        metadata=_section(ActuationConfig, "command transport"))
 
     def __post_init__(self) -> None:
         limits = self.joint_limits

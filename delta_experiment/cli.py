@@ -33,6 +33,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), choices=SCENARIOS)
     parser.add_argument("--laws", nargs="+", default=list(DEFAULT_LABELS), choices=LAWS,
                         help="law variants to run (default: %(default)s)")
+    parser.add_argument("--robot-config", default="", metavar="FILE",
+                        help="robot description (default: config/robot.yaml; e.g. "
+                        "config/robot_hardware_like.yaml)")
     parser.add_argument("--out", default="runs", help="parent folder of the run folder")
     parser.add_argument("--seed", type=int, default=0, help="plant noise seed")
     parser.add_argument("--settle", type=float, default=0.2,
@@ -64,7 +67,8 @@ def run_headless(args: argparse.Namespace) -> int:
 
     run_dir = args.run_dir = new_run_dir(args.out, "headless")
     results: dict[str, dict[str, object]] = {}
-    extra: dict[str, object] = {"mode": "headless", "runs": {}}
+    extra: dict[str, object] = {"mode": "headless", "runs": {},
+                                "robot_config": args.robot_config or "config/robot.yaml"}
     total = len(args.scenarios) * len(args.laws)
     index = 0
     for scenario in args.scenarios:
@@ -72,7 +76,8 @@ def run_headless(args: argparse.Namespace) -> int:
             index += 1
             law = variant(label)
             print(f"[{index}/{total}] {scenario} {label}: running headless ...", flush=True)
-            record = run_episode(law.law, scenario, params=law.params(), seed=args.seed,
+            record = run_episode(law.law, scenario, robot_cfg=args.robot,
+                                 params=law.params(), seed=args.seed,
                                  settle_s=args.settle, max_steps=args.max_steps)
             m = record.metrics
             results.setdefault(scenario, {})[label] = m
@@ -119,7 +124,8 @@ def run_statistics(args: argparse.Namespace) -> int:
           f"{len(args.scenarios)} scenarios, headless on {settings.worker_count()} "
           "processes", flush=True)
     study = seed_study(args.laws, args.scenarios, settings,
-                       progress=lambda line: print(f"delta_experiment: {line}", flush=True))
+                       progress=lambda line: print(f"delta_experiment: {line}", flush=True),
+                       robot=args.robot)
     text = format_statistics(study)
     run_dir = getattr(args, "run_dir", None)
     if run_dir is not None:
@@ -174,6 +180,14 @@ def main(argv: list[str] | None = None) -> int:
         return code
     if args.seeds is not None and args.seeds != 0 and args.seeds < 2:
         print("delta_experiment: --seeds must be 0 or at least 2", file=sys.stderr)
+        return 2
+    from delta_common.config import ConfigError
+    from delta_common.robot_config import load_robot_config
+
+    try:
+        args.robot = load_robot_config(args.robot_config or None)
+    except ConfigError as exc:
+        print(f"delta_experiment: --robot-config: {exc}", file=sys.stderr)
         return 2
     if args.headless:
         code = run_headless(args)

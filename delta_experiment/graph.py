@@ -22,7 +22,7 @@ from delta_bag.fastdds import write_profile
 from delta_common.config import load_scenarios
 from delta_common.processes import ProcessSet, lease_domain_id
 from delta_common.realtime import DEFAULT_LOOP_PRIORITY, MAX_PRIORITY, fifo_permitted
-from delta_common.robot_config import load_robot_config
+from delta_common.robot_config import RobotConfig, load_robot_config
 from delta_experiment.variants import variant
 from delta_traj.trajectory import PickAndPlaceTrajectory
 
@@ -124,8 +124,9 @@ def node_argv(module: str, *params: str) -> list[str]:
     return argv
 
 
-def steps_for(scenario: str, settle_s: float, max_steps: int | None) -> int:
-    robot, scenarios = load_robot_config(), load_scenarios()
+def steps_for(scenario: str, settle_s: float, max_steps: int | None,
+              robot: RobotConfig | None = None) -> int:
+    robot, scenarios = robot or load_robot_config(), load_scenarios()
     duration = PickAndPlaceTrajectory.from_config(scenarios, scenario).duration
     steps = round((duration + settle_s) / robot.sampling_period)
     return min(steps, max_steps) if max_steps else steps
@@ -153,18 +154,22 @@ class ProgressTail:
 
 def run_one(domain: int, spec: RunSpec, prefix: str, extra_params: list[str],
             env: dict[str, str] | None = None,
-            priorities: dict[str, int] | None = None, visualizer: bool = True) -> float:
+            priorities: dict[str, int] | None = None, visualizer: bool = True,
+            robot_config: str = "") -> float:
     """Run one (scenario, law) over the graph; the wall seconds of the stepping.
 
     ``visualizer``: also run ``delta_visualizer`` (``/robot_markers`` and
-    ``/robot_description`` in the bag, docs/visualization.md).
+    ``/robot_description`` in the bag, docs/visualization.md). ``robot_config`` (a robot
+    YAML file, '' = the shipped one) goes to the simulator, the trajectory node and the
+    visualizer.
     """
     prio = {n: f"realtime_priority:={(priorities or {}).get(n, 0)}" for n in NODES}
+    robot = [f"robot_config:={Path(robot_config).resolve()}"] if robot_config else []
     argvs: dict[str, list[str]] = {}
     if visualizer:
         argvs["visualizer"] = node_argv(
             "delta_viz.node", f"scenario:={spec.scenario}", f"law:={spec.law}",
-            "recorders:=1")
+            "recorders:=1", *robot)
     with ProcessSet(domain, spec.logs, extra_env=env) as procs:
         # No use_sim_time for controller and trajectory: their time is the stamps of the
         # messages they take, and rclpy's /clock reader would cost the simulator two
@@ -179,12 +184,12 @@ def run_one(domain: int, spec: RunSpec, prefix: str, extra_params: list[str],
                 prio["controller"], *extra_params),
             "trajectory": node_argv(
                 "delta_traj.node", f"scenario:={spec.scenario}", "recorders:=1",
-                prio["trajectory"]),
+                prio["trajectory"], *robot),
             "simulator": node_argv(
                 "delta_sim.node", "mode:=lockstep", f"steps:={spec.steps}",
                 f"expected_subscribers:={3 + len(argvs)}", "recorders:=1",
                 "lockstep_timeout:=30.0",
-                prio["simulator"]),
+                prio["simulator"], *robot),
         })
         sim = started["simulator"]
         tail = ProgressTail(spec.logs / "simulator.log", prefix)
@@ -241,14 +246,16 @@ def run_graph(args: argparse.Namespace) -> int:
             print(f"delta_experiment: ROS domain {domain}, discovery on localhost only",
                   flush=True)
             for i, (scenario, law) in enumerate(pairs, 1):
-                steps = steps_for(scenario, args.settle, args.max_steps)
+                steps = steps_for(scenario, args.settle, args.max_steps,
+                                  getattr(args, "robot", None))
                 name = f"{scenario}_{law}"
                 spec = RunSpec(scenario, law, steps, run_dir / "bags" / name,
                                run_dir / "logs" / name)
                 prefix = f"[{i}/{len(pairs)}] {scenario} {law}:"
                 print(f"{prefix} starting {steps} steps", flush=True)
                 wall = run_one(domain, spec, prefix, [], env, priorities,
-                               visualizer=getattr(args, "visualizer", True))
+                               visualizer=getattr(args, "visualizer", True),
+                               robot_config=getattr(args, "robot_config", ""))
                 print(f"{prefix} done, {steps / 1000:.2f} s simulated in {wall:.1f} s wall "
                       f"({steps / 1000 / wall:.2f}x real time incl. start-up)", flush=True)
                 bags.append(spec.bag)

@@ -21,6 +21,7 @@ of the fractional order (``tdcios`` → ``tdcfos``) is additive in points of the
 
 from __future__ import annotations
 
+import functools
 import math
 import multiprocessing
 import os
@@ -213,11 +214,14 @@ def _quiet_worker() -> None:
 
 def run_tasks(tasks: Sequence[EpisodeTask], workers: int = 2,
               progress: Callable[[str], None] | None = None,
-              what: str = "episodes") -> list[EpisodeOutcome]:
+              what: str = "episodes",
+              robot: RobotConfig | None = None) -> list[EpisodeOutcome]:
     """Run ``tasks`` on ``workers`` processes (1: in this process); results in task order.
 
     ``progress`` gets a line every few episodes: done/total, episodes per second, ETA.
+    ``robot`` is the robot the tasks' overrides apply to (default: robot.yaml).
     """
+    run_task = functools.partial(run_episode_task, robot_base=robot)
     total = len(tasks)
     started = time.monotonic()
     outcomes: list[EpisodeOutcome] = []
@@ -233,7 +237,7 @@ def run_tasks(tasks: Sequence[EpisodeTask], workers: int = 2,
 
     if workers <= 1 or total <= 2:  # a pool costs more than it saves on one or two runs
         for i, task in enumerate(tasks, 1):
-            outcomes.append(run_episode_task(task))
+            outcomes.append(run_task(task))
             report(i)
         return outcomes
     # fork: workers start in milliseconds and need no ``if __name__ == "__main__"`` guard in
@@ -241,7 +245,7 @@ def run_tasks(tasks: Sequence[EpisodeTask], workers: int = 2,
     context = multiprocessing.get_context("fork")
     with ProcessPoolExecutor(max_workers=min(workers, total), mp_context=context,
                              initializer=_quiet_worker) as pool:
-        for i, outcome in enumerate(pool.map(run_episode_task, tasks), 1):
+        for i, outcome in enumerate(pool.map(run_task, tasks), 1):
             outcomes.append(outcome)
             report(i)
     return outcomes
@@ -378,14 +382,17 @@ class SeedStudy:
 
 def seed_study(labels: Sequence[str], scenarios: Sequence[str],
                settings: StatisticsSettings | None = None,
-               progress: Callable[[str], None] | None = None) -> SeedStudy:
-    """Every (scenario, label) for every seed of ``settings``, headless."""
+               progress: Callable[[str], None] | None = None,
+               robot: RobotConfig | None = None) -> SeedStudy:
+    """Every (scenario, label) for every seed of ``settings``, headless, on ``robot``
+    (default: robot.yaml)."""
     settings = settings or StatisticsSettings.from_config()
     tasks = [EpisodeTask(label, scenario, seed, settings.noise_std_counts,
                          settings.initial_offset_std)
              for scenario in scenarios for label in labels for seed in settings.seed_values]
     started = time.monotonic()
-    done = run_tasks(tasks, settings.worker_count(), progress, what="seeded episodes")
+    done = run_tasks(tasks, settings.worker_count(), progress, what="seeded episodes",
+                     robot=robot)
     outcomes: dict[tuple[str, str], list[EpisodeOutcome]] = {}
     for outcome in done:
         outcomes.setdefault((outcome.task.scenario, outcome.task.label), []).append(outcome)

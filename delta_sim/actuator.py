@@ -14,9 +14,14 @@ Signal path of one joint (vectorised over the three joints)::
             --gear--> tau_out = eta N tau_m                  (efficiency, both directions)
     joint:  tau_joint = tau_out - (F_c tanh(qd / v_s) + b qd)  (Coulomb + viscous)
 
+With ``friction.static`` (F_s) and ``friction.stribeck_velocity`` (v_st) set, the Coulomb
+term becomes the Stribeck curve ``(F_c + (F_s - F_c) exp(-(qd / v_st)^2)) tanh(qd / v_s)``:
+breakaway at F_s, falling to F_c once moving.
+
 The rotor and gear inertia reflected through the gear, ``N^2 (J_m + J_g)``, is part of
-the upper-arm link inertia in the PyBullet model (``delta_sim.model``). Inductance is
-neglected (electrical time constant L/R ~ 0.1 ms, below the 1 ms step).
+the upper-arm link inertia in the PyBullet model (``delta_sim.model``) for a rigid gear.
+This is the ideal actuator; the current loop, torque ripple and the compliant gear with
+backlash are in ``delta_sim.drivetrain``.
 """
 
 from __future__ import annotations
@@ -49,6 +54,8 @@ class ActuatorParams:
     coulomb: float             # F_c, N m
     viscous: float             # b, N m s / rad
     smoothing_velocity: float  # v_s, rad/s
+    static: float | None = None             # F_s, N m (None: Coulomb only)
+    stribeck_velocity: float | None = None  # v_st, rad/s
 
     @classmethod
     def from_config(cls, robot: RobotConfig | Mapping[str, Any]) -> ActuatorParams:
@@ -67,6 +74,8 @@ class ActuatorParams:
             coulomb=fric.coulomb,
             viscous=fric.viscous,
             smoothing_velocity=fric.smoothing_velocity,
+            static=fric.static,
+            stribeck_velocity=fric.stribeck_velocity,
         )
 
     @property
@@ -153,11 +162,31 @@ class ActuatorModel:
             fric.append(-(fc * math.tanh(qd_i / vel) + b * qd_i))
         return current, out, fric
 
+    @property
+    def breakaway_torque(self) -> float:
+        """F_s with a Stribeck curve, else F_c (N m): the largest dry-friction torque."""
+        p = self.params
+        return p.coulomb if p.static is None else p.static
+
+    def friction_list(self, qd: Sequence[float]) -> list[float]:
+        """Joint friction torque per joint (N m) on Python floats, Stribeck included."""
+        p = self.params
+        fc, b, vel = p.coulomb, p.viscous, p.smoothing_velocity
+        if p.static is None or p.stribeck_velocity is None:
+            return [-(fc * math.tanh(v / vel) + b * v) for v in qd]
+        rise, v_st = p.static - fc, p.stribeck_velocity
+        return [-((fc + rise * math.exp(-(v / v_st) ** 2)) * math.tanh(v / vel) + b * v)
+                for v in qd]
+
     def friction_torque(self, qd: ArrayLike) -> FloatArray:
-        """Joint friction torque (N m), acting against ``qd``: ``-(F_c tanh(qd/v_s) + b qd)``."""
+        """Joint friction torque (N m), acting against ``qd``: ``-(F_c tanh(qd/v_s) + b qd)``,
+        with the Stribeck curve in place of ``F_c`` when it is configured."""
         p = self.params
         qd = np.asarray(qd, dtype=float)
-        return -(p.coulomb * np.tanh(qd / p.smoothing_velocity) + p.viscous * qd)
+        dry = p.coulomb
+        if p.static is not None and p.stribeck_velocity is not None:
+            dry = p.coulomb + (p.static - p.coulomb) * np.exp(-(qd / p.stribeck_velocity) ** 2)
+        return -(dry * np.tanh(qd / p.smoothing_velocity) + p.viscous * qd)
 
 
 class IncrementalEncoder:

@@ -217,6 +217,7 @@ class SimulatorNode:
         state = self.plant.step(torque)
         if state.fault and not self.fault:
             self.fault = f"step {k + 1}: {state.fault}"
+            self.plant.clear_pending_commands()  # the drive disables now, not d steps later
             self.diag.count(PLANT_FAULTS)
             self.diag.set_status(LEVEL_ERROR, f"safe state (zero torque): {self.fault}")
             self.log.error(f"plant fault, safe state (zero torque) from now on: {self.fault}")

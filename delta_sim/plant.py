@@ -15,7 +15,9 @@ model, the solver settings and the actuator model.
 from __future__ import annotations
 
 import argparse
+import collections
 import contextlib
+import dataclasses
 import math
 import os
 import time
@@ -35,6 +37,7 @@ from delta_common.robot_config import (
 )
 from delta_common.timebase import step_time
 from delta_sim.actuator import ActuatorModel, IncrementalEncoder
+from delta_sim.drivetrain import Drivetrain
 from delta_sim.model import (
     MassModel,
     ModelHandles,
@@ -51,6 +54,8 @@ FloatArray = NDArray[np.float64]
 
 #: PyBullet step of 1 ms expressed in integer nanoseconds (delta_common.timebase).
 _NS_PER_S = 1_000_000_000
+#: Largest ``h sqrt(k / M)`` of the arm's mode on a compliant gear per physics step.
+ARM_OMEGA_H = 0.5
 
 
 class PlantError(RuntimeError):
@@ -73,6 +78,10 @@ class FrictionStiffnessError(PlantError, ValueError):
     """The Coulomb friction smoothing is too sharp for the explicit 1 ms step."""
 
 
+class GearStiffnessError(PlantError, ValueError):
+    """The gear's arm-side mode is too fast for the physics step: more substeps needed."""
+
+
 class PlantDivergedError(PlantError):
     """The physics state became non-finite; the run cannot go on."""
 
@@ -81,10 +90,15 @@ class PlantDivergedError(PlantError):
 class MeasuredState:
     """What the plant reports after a reset or a step.
 
-    ``q`` is what a controller may use (encoder angles); the rest is ground truth.
-    ``tau_applied`` is the joint torque the actuators delivered (gear output, after drive
-    limits and efficiency) during the step that ended at ``t``; ``tau_friction`` the joint
-    friction torque of that step. ``fault`` is empty unless a limit was violated at ``t``.
+    ``q`` is what a controller may use (encoder angles, measured on the motor side: motor
+    angle / N, ``encoder.delay_steps`` old); the rest is ground truth. ``q_true`` is the
+    arm's angle, ``q_motor`` the motor-side angle / N (equal to ``q_true`` for a rigid
+    gear). ``tau_applied`` is the joint torque the actuators delivered to the arm (gear
+    output, after drive limits, current loop, ripple and efficiency; the gear torque of a
+    compliant gear), the mean over the step that ended at ``t``; ``tau_friction`` the joint
+    friction torque of that step; ``current`` the drive's actual motor current (A, mean
+    over the step, after the current loop). ``fault`` is empty unless a limit was violated
+    at ``t``.
     """
 
     t: float
@@ -97,6 +111,7 @@ class MeasuredState:
     k: int = 0
     tau_friction: FloatArray = field(default_factory=lambda: np.zeros(3))
     current: FloatArray = field(default_factory=lambda: np.zeros(3))
+    q_motor: FloatArray = field(default_factory=lambda: np.zeros(3))
 
 
 # --------------------------------------------------------------------------------------
@@ -176,6 +191,19 @@ class DeltaPlant:
         self.q_upper = cfg.joint_limits.upper
         self.max_velocity = cfg.joint_limits.max_velocity
         self.closure_tolerance = cfg.simulation.closure_fault_tolerance
+        self.substeps = cfg.simulation.substeps
+        self.physics_step = self.period / self.substeps
+        self.drivetrain = Drivetrain(cfg, self.physics_step)
+        # A compliant gear carries the reflected rotor inertia on its motor side, not in
+        # the arm link (delta_sim.drivetrain).
+        self.arm_masses = (dataclasses.replace(self.masses, reflected_inertia=0.0)
+                           if self.drivetrain.compliant else self.masses)
+        self.command_delay = cfg.actuation.command_delay_steps
+        self.encoder_delay = cfg.encoder.delay_steps
+        self._ideal_physics = (self.substeps == 1 and self.drivetrain.ideal
+                               and self.actuator.params.static is None)
+        self._pending: collections.deque[list[float]] = collections.deque()
+        self._readings: collections.deque[FloatArray] = collections.deque()
         self._gui = gui
         if gui and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
             # PyBullet's GUI client calls exit() when it finds no X server: refuse first.
@@ -183,7 +211,7 @@ class DeltaPlant:
         self._client = pb.connect(pb.GUI if gui else pb.DIRECT)
         if self._client < 0:
             raise PlantError("cannot connect to a PyBullet physics server")
-        self._urdf = UrdfFile(self.geometry, self.masses)
+        self._urdf = UrdfFile(self.geometry, self.arm_masses)
         self._handles: ModelHandles | None = None
         self._k = 0
         self._state: MeasuredState | None = None
@@ -227,7 +255,7 @@ class DeltaPlant:
         sim = self.config.simulation
         pb.resetSimulation(physicsClientId=c)
         pb.setPhysicsEngineParameter(
-            fixedTimeStep=self.period, numSubSteps=0,
+            fixedTimeStep=self.physics_step, numSubSteps=0,
             numSolverIterations=sim.solver_iterations,
             solverResidualThreshold=sim.solver_residual_threshold,
             erp=sim.erp, physicsClientId=c)
@@ -262,6 +290,7 @@ class DeltaPlant:
         if self._client < 0:
             raise PlantError("the plant is closed")
         self._check_friction_stiffness(q0)
+        self._check_gear_stiffness(q0)
         h = self._handles = self._build_world()
         c, body = self._client, h.body
         values = np.concatenate([pose.q, pose.elbow_a, pose.elbow_b, pose.plate])
@@ -270,12 +299,21 @@ class DeltaPlant:
         self._payload_on = False
         self._update_payload(0.0)
         self.encoder.home(q0)
+        self.drivetrain.reset(q0.tolist())
+        self._pending = collections.deque([0.0, 0.0, 0.0] for _ in range(self.command_delay))
+        self._readings = collections.deque()
         self._k = 0
         self._fault = ""
         self._diverged = False
         zeros = [0.0, 0.0, 0.0]
         self._state = self._read_state(zeros, zeros, zeros)
         return self._state
+
+    def clear_pending_commands(self) -> None:
+        """Drop the commands waiting in the delay line (a drive disabled at once): zero
+        torque from the next step on."""
+        for pending in self._pending:
+            pending[:] = [0.0, 0.0, 0.0]
 
     def _check_friction_stiffness(self, q0: FloatArray) -> None:
         """Refuse a Coulomb smoothing so sharp that explicit stepping would chatter.
@@ -285,12 +323,32 @@ class DeltaPlant:
         ``h F_c / (v_s lambda_min(M)) < 2``.
         """
         p = self.actuator.params
-        lam = float(np.linalg.eigvalsh(joint_space_inertia(self.geometry, self.masses, q0))[0])
-        ratio = self.period * (p.coulomb / p.smoothing_velocity + p.viscous) / lam
+        lam = float(np.linalg.eigvalsh(joint_space_inertia(self.geometry, self.arm_masses,
+                                                           q0))[0])
+        slope = self.actuator.breakaway_torque / p.smoothing_velocity + p.viscous
+        ratio = self.physics_step * slope / lam
         if ratio >= 1.9:
             raise FrictionStiffnessError(
                 f"friction.smoothing_velocity {p.smoothing_velocity} rad/s is too sharp for "
-                f"a {self.period * 1e3:g} ms step (h*slope/M = {ratio:.2f}, must be < 1.9)")
+                f"a {self.physics_step * 1e3:g} ms physics step (h*slope/M = {ratio:.2f}, "
+                "must be < 1.9)")
+
+    def _check_gear_stiffness(self, q0: FloatArray) -> None:
+        """Refuse a gear so stiff that the arm's mode on it is not resolved by the physics
+        step: ``h sqrt(k / lambda_min(M_arm)) <= ARM_OMEGA_H`` (the arm is stepped
+        explicitly against the gear torque of the step's start)."""
+        k = self.config.gear.stiffness
+        if k is None:
+            return
+        lam = float(np.linalg.eigvalsh(joint_space_inertia(self.geometry, self.arm_masses,
+                                                           q0))[0])
+        omega_h = self.physics_step * math.sqrt(k / lam)
+        if omega_h > ARM_OMEGA_H:
+            needed = math.ceil(self.substeps * omega_h / ARM_OMEGA_H)
+            raise GearStiffnessError(
+                f"gear.stiffness {k:g} N m/rad: the arm mode sqrt(k/M) = "
+                f"{math.sqrt(k / lam):.0f} rad/s needs simulation.substeps >= {needed} "
+                f"(h*omega = {omega_h:.2f} > {ARM_OMEGA_H})")
 
     # ---- stepping ------------------------------------------------------------------
 
@@ -327,27 +385,77 @@ class DeltaPlant:
             raise PlantDivergedError(f"the plant diverged earlier ({self._fault}); reset it")
         h, c = self._handles, self._client
         t_k = step_time(self._k, self.period_ns)
-        current, tau_out, tau_fric = self.actuator.joint_torques(tau_list, self._qd)
+        if self._pending:
+            self._pending.append(tau_list)
+            tau_list = self._pending.popleft()
         self._update_payload(t_k)
-        pb.setJointMotorControlArray(
-            h.body, self._shoulders, pb.TORQUE_CONTROL,
-            forces=[tau_out[0] + tau_fric[0], tau_out[1] + tau_fric[1], tau_out[2] + tau_fric[2]],
-            physicsClientId=c)
-        force = self.disturbances.force(t_k)
-        if force is not None:
-            # The plate frame never rotates (prismatic joints), so link frame = task frame.
-            pb.applyExternalForce(h.body, h.plate, force, (0.0, 0.0, 0.0), pb.LINK_FRAME,
-                                  physicsClientId=c)
-        pb.stepSimulation(physicsClientId=c)
+        if self._ideal_physics:
+            current, tau_out, tau_fric = self.actuator.joint_torques(tau_list, self._qd)
+            pb.setJointMotorControlArray(
+                h.body, self._shoulders, pb.TORQUE_CONTROL,
+                forces=[tau_out[0] + tau_fric[0], tau_out[1] + tau_fric[1],
+                        tau_out[2] + tau_fric[2]],
+                physicsClientId=c)
+            force = self.disturbances.force(t_k)
+            if force is not None:
+                # The plate frame never rotates (prismatic joints), so link frame = task frame.
+                pb.applyExternalForce(h.body, h.plate, force, (0.0, 0.0, 0.0), pb.LINK_FRAME,
+                                      physicsClientId=c)
+            pb.stepSimulation(physicsClientId=c)
+        else:
+            current, tau_out, tau_fric = self._substeps(tau_list, t_k)
         self._k += 1
         self._state = self._read_state(tau_out, tau_fric, current)
         return self._state
+
+    def _substeps(self, tau_cmd: list[float], t_k: float
+                  ) -> tuple[list[float], list[float], list[float]]:
+        """``simulation.substeps`` physics steps with the command held; the step's means of
+        current, arm torque and friction torque."""
+        h, c = self._handles, self._client
+        assert h is not None
+        m = self.substeps
+        q = self._q_arm
+        qd = self._qd
+        sums = [[0.0] * 3 for _ in range(3)]
+        for j in range(m):
+            current, tau_out, tau_fric = self._actuate(tau_cmd, q, qd)
+            pb.setJointMotorControlArray(
+                h.body, self._shoulders, pb.TORQUE_CONTROL,
+                forces=[tau_out[0] + tau_fric[0], tau_out[1] + tau_fric[1],
+                        tau_out[2] + tau_fric[2]],
+                physicsClientId=c)
+            force = self.disturbances.force(t_k + j * self.physics_step)
+            if force is not None:
+                pb.applyExternalForce(h.body, h.plate, force, (0.0, 0.0, 0.0), pb.LINK_FRAME,
+                                      physicsClientId=c)
+            pb.stepSimulation(physicsClientId=c)
+            for total, part in zip(sums, (current, tau_out, tau_fric), strict=True):
+                total[0] += part[0]
+                total[1] += part[1]
+                total[2] += part[2]
+            if j + 1 < m:
+                js = pb.getJointStates(h.body, self._shoulders, physicsClientId=c)
+                q = [js[0][0], js[1][0], js[2][0]]
+                qd = [js[0][1], js[1][1], js[2][1]]
+        if m == 1:
+            return sums[0], sums[1], sums[2]
+        return ([v / m for v in sums[0]], [v / m for v in sums[1]], [v / m for v in sums[2]])
+
+    def _actuate(self, tau_cmd: list[float], q: list[float], qd: list[float]
+                 ) -> tuple[list[float], list[float], list[float]]:
+        """``(current, tau_arm, tau_friction)`` of one physics step."""
+        if self.drivetrain.ideal:
+            current, tau_out, _ = self.actuator.joint_torques(tau_cmd, qd)
+        else:
+            current, tau_out = self.drivetrain.step(tau_cmd, q, qd)
+        return current, tau_out, self.actuator.friction_list(qd)
 
     def _read_state(self, tau_out: list[float], tau_fric: list[float],
                     current: list[float]) -> MeasuredState:
         assert self._handles is not None
         js = pb.getJointStates(self._handles.body, self._joints6, physicsClientId=self._client)
-        q = [js[0][0], js[1][0], js[2][0]]
+        self._q_arm = q = [js[0][0], js[1][0], js[2][0]]
         self._qd = qd = [js[0][1], js[1][1], js[2][1]]
         plate = [js[3][0], js[4][0], js[5][0]]
         fault = self._check(q, qd, plate)
@@ -355,11 +463,16 @@ class DeltaPlant:
         if fault and not self._fault:
             self._fault = f"t={t:.3f} s: {fault}"
         q_true = np.array(q)
-        q_meas = q_true if self._diverged else self.encoder.measure(q_true)
+        q_motor = np.array(self.drivetrain.phi) if self.drivetrain.compliant else q_true
+        q_meas = q_motor if self._diverged else self.encoder.measure(q_motor)
+        if self.encoder_delay:
+            self._readings.append(q_meas)
+            q_meas = (self._readings.popleft() if len(self._readings) > self.encoder_delay
+                      else self._readings[0])
         return MeasuredState(t=t, q=q_meas, q_true=q_true, qd_true=np.array(qd),
                              tau_applied=np.array(tau_out), plate=np.array(plate),
                              fault=fault, k=self._k, tau_friction=np.array(tau_fric),
-                             current=np.array(current))
+                             current=np.array(current), q_motor=q_motor)
 
     def _check(self, q: list[float], qd: list[float], plate: list[float]) -> str:
         """Empty string, or a one-line description of the first violated limit."""
