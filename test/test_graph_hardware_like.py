@@ -5,10 +5,10 @@ command delay holds in realtime.
   compliant gear with backlash, Stribeck, ripple, encoder noise, 4 physics substeps) run
   by the real simulator, controller and trajectory nodes gives the headless run bit for
   bit: the simulator pairs each command with its step by stamp, then the plant queues it.
-* Realtime: a probe answers every state with a square wave of torque; with
-  ``actuation.command_delay_steps = d`` the applied torque (the effort of
-  ``/joint_states``) rises no earlier than d + 1 steps after the command's stamp, and
-  exactly then when the command arrived in time.
+* Realtime: a probe answers every state with a torque whose value encodes the step it
+  answers; with ``actuation.command_delay_steps = d`` the applied torque (the effort of
+  ``/joint_states``) of state j is always a command of step j - d - 1 or older, and exactly
+  that one when the answer made its step.
 """
 
 from __future__ import annotations
@@ -33,8 +33,10 @@ HARDWARE_LIKE = config_path("robot_hardware_like")
 STEPS = 400
 DOMAINS = range(40, 50)
 DELAY = 2
-HALF_PERIOD = 40      # steps of each level of the probe's square wave
-PULSE = 0.1           # N m
+CODE_UNIT = 1e-4      # N m per step code of the probe's torques
+CODE_RANGE = 500      # codes 1..500 (up to 0.05 N m)
+PERIOD_NS = 5 * MS    # the realtime run's step
+REALTIME_STEPS = 600
 
 
 @pytest.fixture(scope="module")
@@ -76,28 +78,36 @@ def test_hardware_like_lockstep_equals_headless(lockstep_run) -> None:
     assert np.all(record.tau_applied[1] == 0.0) and np.any(record.tau[0] != 0.0)
 
 
-def _square_wave(probe: GraphProbe, state: JointState) -> None:
-    stamp = header_stamp_ns(state)
-    level = PULSE if (stamp // MS // HALF_PERIOD) % 2 else 0.0
-    probe.effort_pub.publish(joint_state(stamp, effort=(level, level, level)))
+def _stamp_coded(probe: GraphProbe, state: JointState) -> None:
+    """Answer state k with a torque that encodes k (alternating sign: no net drift)."""
+    step = header_stamp_ns(state) // PERIOD_NS
+    level = (-1.0) ** step * CODE_UNIT * (1 + step % CODE_RANGE)
+    probe.effort_pub.publish(joint_state(header_stamp_ns(state), effort=(level,) * 3))
 
 
 @pytest.fixture(scope="module")
 def realtime_run(tmp_path_factory):
+    """A realtime simulator on a 5 ms step (sampling_period is a robot key): the probe in
+    the test process has 5 ms to answer each state, so that on a loaded machine some of
+    its answers still make their step; the plant is sluggish (gravity and Coulomb
+    friction off, viscous 1 N m s/rad) and the arms hardly move."""
     logs = tmp_path_factory.mktemp("delay_realtime")
     robot = load_robot()
     robot["gravity"] = 0.0
+    robot["sampling_period"] = PERIOD_NS / 1e9
+    robot["friction"]["coulomb"] = 0.0
+    robot["friction"]["viscous"] = 1.0
     robot["actuation"]["command_delay_steps"] = DELAY
     path = logs / "robot_delayed.yaml"
     path.write_text(yaml.safe_dump(robot))
     with lease_domain_id(DOMAINS) as domain:
-        probe = GraphProbe(domain, ((qos.JOINT_STATES, JointState),), answer=_square_wave,
+        probe = GraphProbe(domain, ((qos.JOINT_STATES, JointState),), answer=_stamp_coded,
                            name="delay_probe")
         try:
             with ProcessSet(domain, logs) as procs:
                 procs.start("simulator", node_argv(
-                    "delta_sim.node", "mode:=realtime", "steps:=1200",
-                    "expected_subscribers:=2", "watchdog_timeout:=0.1",
+                    "delta_sim.node", "mode:=realtime", f"steps:={REALTIME_STEPS}",
+                    "expected_subscribers:=2", "watchdog_timeout:=0.5",
                     f"robot_config:={path}"))
                 wait_until(lambda: not procs["simulator"].running(), 120, "the simulator")
                 assert procs["simulator"].returncode == 0, \
@@ -109,14 +119,19 @@ def realtime_run(tmp_path_factory):
 
 
 def test_command_delay_holds_in_realtime(realtime_run) -> None:
-    states = realtime_run
+    """The effort of state j is the torque applied during step j - 1, i.e. eta times the
+    command the drive latched d steps before; its value names the step it answered. So
+    j - (that step) is d + 1 when the answer made its step, more when it came late, and
+    never less."""
     eta = load_robot_config().gear.efficiency
     lags = []
-    for rise in range(HALF_PERIOD, 1200 - 2 * HALF_PERIOD, 2 * HALF_PERIOD):
-        after = [s // MS for s in sorted(states) if s // MS > rise
-                 and abs(states[s].effort[0] - eta * PULSE) < 1e-12]
-        if after:
-            lags.append(after[0] - rise)
-    assert len(lags) >= 10, lags
-    assert min(lags) == DELAY + 1, lags     # in time: applied d steps after its own step
-    assert all(lag >= DELAY + 1 for lag in lags), lags
+    for stamp, state in realtime_run.items():
+        code = abs(state.effort[0]) / eta / CODE_UNIT
+        if code < 0.5:
+            continue                                 # zero torque: start or watchdog
+        answered = round(code) - 1                   # step % CODE_RANGE of the command
+        step = stamp // PERIOD_NS
+        lags.append((step - answered) % CODE_RANGE)
+    assert len(lags) > 0.8 * REALTIME_STEPS, len(lags)
+    assert min(lags) == DELAY + 1, sorted(lags)[:20]
+    assert np.mean(np.array(lags) == DELAY + 1) > 0.1  # not a lucky one-off
