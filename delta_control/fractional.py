@@ -224,14 +224,26 @@ class StreamingGL:
         return self._result_view
 
     def push_difference(
-        self, minuend: NDArray[np.float64], subtrahend: NDArray[np.float64]
+        self,
+        minuend: NDArray[np.float64],
+        subtrahend: NDArray[np.float64],
+        *,
+        missing: int = 0,
     ) -> NDArray[np.float64]:
         """Append the sample ``minuend - subtrahend`` (e.g. ``e = q_d - q``), computed in
         place in the history, and evaluate like :meth:`push`.
 
+        ``missing``: samples of the grid that never arrived before this one (a gap of
+        ``missing + 1`` periods); they are filled on the straight line from the newest
+        sample to this one, so the fixed-``h`` weights of eq. 24 see every sample at its
+        time (only the last ``window`` fills are written: older ones fall out of the
+        memory anyway).
+
         Returns the stored sample (a view of the history row, valid until the next push);
         the derivatives are in :meth:`latest`. Shapes are the caller's responsibility.
         """
+        if missing > 0:
+            self._fill_gap(np.subtract(minuend, subtrahend), missing)
         position = self._position + 1
         if position == self._window:
             position = 0
@@ -241,6 +253,17 @@ class StreamingGL:
         np.copyto(self._rows_high[position], newest)
         np.dot(self._weights, self._windows[position], out=self._result)
         return newest
+
+    def _fill_gap(self, target: NDArray[np.float64], missing: int) -> None:
+        last = self._rows_low[self._position].copy()
+        step = (target - last) / (missing + 1)
+        for j in range(max(1, missing - self._window + 1), missing + 1):
+            position = self._position + 1
+            if position == self._window:
+                position = 0
+            self._position = position
+            np.add(last, j * step, out=self._rows_low[position])
+            np.copyto(self._rows_high[position], self._rows_low[position])
 
     def _coerce(self, sample: ArrayLike) -> NDArray[np.float64]:
         value = np.asarray(sample, dtype=np.float64)

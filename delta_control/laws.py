@@ -26,6 +26,20 @@ reference ``q_d, q̇_d, q̈_d``. How TDCIOS and TDC form ``ė`` (eq. 7) is the p
   behind ``q̇_d``; through the TDE's integral action this becomes a position bias of about
   ``(h/2) q̇_d`` (docs/control.md). The first wave's results used this form.
 
+What eq. 5 takes as ``τ_{t-L}`` is ``tde_torque`` (:data:`TORQUE_SOURCES`): ``applied``
+(default) the torque applied during the last period (the plant's report, passed as
+``tau_applied``, else the last command sent, zero past ``command_timeout``) plus the part
+of the law's torque that was not delivered, carried up to ``tde_carry · torque_limit``,
+and commands clipped to ``torque_limit``; ``commanded`` the law's own last torque (the
+paper's literal form, unclipped). Without saturation, late commands or missed samples the
+two are the same numbers (:mod:`delta_control.tde`).
+
+Samples carry stamps: :meth:`ControlLaw.step` (answer a sample) and
+:meth:`ControlLaw.observe` (only record it: a state the node will not answer) take them in
+stamp order; a gap of more than one period is filled on the straight line in every history
+(positions, the error of ``ė``, the GL history) and the TDE holds ``N̂`` for the two samples
+whose second difference spans the gap (docs/control.md says why).
+
 Public API (other packages code against these names)::
 
     params = ControllerParams.from_ros_params_file(path=None)   # config/controller.yaml
@@ -33,6 +47,8 @@ Public API (other packages code against these names)::
     law = make_law("tdcfos", params)                             # | "tdcios" | "tdc"
     law.reset(q0)
     tau = law.step(q_meas, q_d, qd_d, qdd_d)                     # one sample, (3,) N·m
+    tau = law.step(q, q_d, qd_d, qdd_d, tau_applied=effort, stamp_ns=stamp)
+    law.observe(q, q_d, qd_d, qdd_d, tau_applied=effort, stamp_ns=stamp)  # no answer
     law.diagnostics                                              # (9,) [s, N̂, u]
 
 No rclpy import here.
@@ -54,8 +70,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from delta_common import config as shared_config
+from delta_common import robot_config
 from delta_control.fractional import StreamingGL
-from delta_control.tde import TimeDelayEstimator
+from delta_control.tde import TORQUE_SOURCES, TimeDelayEstimator
 
 __all__ = [
     "DIAGNOSTIC_NAMES",
@@ -63,6 +80,7 @@ __all__ = [
     "JOINTS",
     "LAW_NAMES",
     "NODE_NAME",
+    "TORQUE_SOURCES",
     "ControlLaw",
     "ControllerInputError",
     "ControllerParameterError",
@@ -102,7 +120,7 @@ class ControllerInputError(ValueError):
     """A control step got a badly shaped or non-finite input (or produced NaN/inf)."""
 
 
-_VECTOR_FIELDS = ("k_d", "k_p", "m_bar", "tdc_k_d", "tdc_k_p")
+_VECTOR_FIELDS = ("k_d", "k_p", "m_bar", "tdc_k_d", "tdc_k_p", "torque_limit")
 
 
 @functools.lru_cache(maxsize=8)
@@ -167,6 +185,14 @@ class ControllerParams:
         tdc_k_p: proportional gain of the TDC baseline (eq. 8), 1/s².
         edot_source: how TDCIOS and TDC form ``ė`` (eq. 7), one of :data:`EDOT_SOURCES`;
             TDCFOS ignores it (its GL operators always differentiate the sampled ``e``).
+        tde_torque: ``τ_{t-L}`` of eq. 5, one of :data:`TORQUE_SOURCES`.
+        torque_limit: drive torque limit per joint, N·m, for ``τ_{t-L}`` when the plant
+            reports no torque; default robot.yaml's drive limit
+            (:attr:`delta_common.robot_config.RobotConfig.drive_torque_limit`).
+        command_timeout: s, the plant's command watchdog: a period that starts more than
+            this after the last command is taken as zero torque (same fallback).
+        tde_carry: the undelivered part of the law's torque carried into ``τ_{t-L}`` is
+            clipped to ``tde_carry · torque_limit`` (>= 0; 0: the applied torque alone).
 
     Raises:
         ControllerParameterError: naming the first bad parameter.
@@ -182,6 +208,10 @@ class ControllerParams:
     tdc_k_d: Any = None
     tdc_k_p: Any = None
     edot_source: str | None = None
+    tde_torque: str | None = None
+    torque_limit: Any = None
+    command_timeout: Any = None
+    tde_carry: Any = None
 
     FIELD_NAMES: ClassVar[tuple[str, ...]] = (
         "law",
@@ -194,6 +224,10 @@ class ControllerParams:
         "tdc_k_d",
         "tdc_k_p",
         "edot_source",
+        "tde_torque",
+        "torque_limit",
+        "command_timeout",
+        "tde_carry",
     )
 
     def __post_init__(self) -> None:
@@ -201,6 +235,10 @@ class ControllerParams:
         if missing:
             defaults = _file_parameters(_default_file())
             for name in missing:
+                if name == "torque_limit" and name not in defaults:
+                    limit = robot_config.as_robot_config().drive_torque_limit
+                    object.__setattr__(self, name, [limit] * JOINTS)
+                    continue
                 if name not in defaults:
                     raise ControllerParameterError(
                         name, f"not given and missing from {_default_file()}"
@@ -219,6 +257,20 @@ class ControllerParams:
                 "edot_source", f"must be one of {', '.join(EDOT_SOURCES)}, got {source!r}"
             )
         set_field("edot_source", source.strip().lower())
+        torque = self.tde_torque
+        if not isinstance(torque, str) or torque.strip().lower() not in TORQUE_SOURCES:
+            raise ControllerParameterError(
+                "tde_torque", f"must be one of {', '.join(TORQUE_SOURCES)}, got {torque!r}"
+            )
+        set_field("tde_torque", torque.strip().lower())
+        timeout = _real("command_timeout", self.command_timeout)
+        if timeout <= 0.0:
+            raise ControllerParameterError("command_timeout", f"must be > 0, got {timeout}")
+        set_field("command_timeout", timeout)
+        carry = _real("tde_carry", self.tde_carry)
+        if carry < 0.0:
+            raise ControllerParameterError("tde_carry", f"must be >= 0, got {carry}")
+        set_field("tde_carry", carry)
         for name in _VECTOR_FIELDS:
             set_field(name, _positive_vector(name, getattr(self, name)))
         lam = _real("lambda_order", self.lambda_order)
@@ -302,7 +354,9 @@ class ControlLaw(ABC):
     """Common state and interface: TDE (eq. 5), torque (eq. 27), diagnostics.
 
     ``step`` before any ``reset`` resets on its first measurement (robot at rest there).
-    After a :class:`ControllerInputError` the law re-arms the same way on the next step.
+    After a :class:`ControllerInputError` raised for a non-finite input or torque the law
+    re-arms the same way on the next step; a sample out of stamp order or with a bad
+    ``tau_applied`` is refused without touching the law's state.
     """
 
     name: ClassVar[str] = ""
@@ -320,7 +374,13 @@ class ControlLaw(ABC):
         self._u = self._diagnostics[2 * JOINTS : 3 * JOINTS]
         self._diagnostics_view = self._diagnostics.view()
         self._diagnostics_view.flags.writeable = False
-        self._tde = TimeDelayEstimator(params.m_bar, self.period, JOINTS, self._n_hat)
+        self._tde = TimeDelayEstimator(
+            params.m_bar, self.period, JOINTS, self._n_hat,
+            torque_source=params.tde_torque, torque_limit=params.torque_limit,
+            command_timeout=params.command_timeout,
+            carry_limit=params.tde_carry * params.torque_limit)
+        self._period_ns = max(1, round(self.period * 1e9))
+        self._last_stamp_ns: int | None = None
         self._e = np.zeros(JOINTS, dtype=np.float64)
         self._edot = np.zeros(JOINTS, dtype=np.float64)
         self._e_previous = np.zeros(JOINTS, dtype=np.float64)
@@ -336,6 +396,7 @@ class ControlLaw(ABC):
         if not np.all(np.isfinite(q)):
             raise ControllerInputError(f"q0 must be finite, got {q}")
         self._tde.reset(q)
+        self._last_stamp_ns = None
         self._diagnostics[:] = 0.0
         self._e[:] = 0.0
         self._edot[:] = 0.0
@@ -352,12 +413,58 @@ class ControlLaw(ABC):
         q_d: NDArray[np.float64],
         qd_d: NDArray[np.float64],
         qdd_d: NDArray[np.float64],
+        tau_applied: NDArray[np.float64] | None = None,
+        stamp_ns: int | None = None,
     ) -> NDArray[np.float64]:
         """One sample: measured position and reference in, joint torque (N·m, new array) out.
 
+        ``tau_applied``: the torque applied during the period that ended at this sample, as
+        the plant reports it (``/joint_states`` effort), or None (module doc).
+        ``stamp_ns``: the sample's stamp; None means one period after the previous sample.
+        A stamp more than one period after the previous one is a gap (module doc).
+
         Raises:
-            ControllerInputError: an input is not 3 finite numbers.
+            ControllerInputError: an input is not 3 finite numbers, or the stamp is not
+                after the previous sample's.
         """
+        return self._sample(q_meas, q_d, qd_d, qdd_d, tau_applied, stamp_ns, True).copy()
+
+    def observe(
+        self,
+        q_meas: NDArray[np.float64],
+        q_d: NDArray[np.float64],
+        qd_d: NDArray[np.float64],
+        qdd_d: NDArray[np.float64],
+        tau_applied: NDArray[np.float64] | None = None,
+        stamp_ns: int | None = None,
+    ) -> None:
+        """Take a sample that no command will answer (a realtime node that wakes to a
+        backlog answers only the newest state): the law steps exactly as in :meth:`step`,
+        so its memory (the running sum of eq. 27, the error histories) follows every
+        sample in stamp order, but the command is not sent (the command the plant holds
+        stays the last one sent). Same arguments and errors as :meth:`step`."""
+        self._sample(q_meas, q_d, qd_d, qdd_d, tau_applied, stamp_ns, False)
+
+    def _sample(
+        self, q_meas: Any, q_d: Any, qd_d: Any, qdd_d: Any, tau_applied: Any,
+        stamp_ns: int | None, sent: bool,
+    ) -> NDArray[np.float64]:
+        q_meas, q_d, qd_d, qdd_d, applied = self._inputs(q_meas, q_d, qd_d, qdd_d, tau_applied)
+        periods = self._periods(stamp_ns)
+        if not self._armed:
+            self.reset(q_meas)
+        self._tde.update(q_meas, applied, periods)
+        self._track_errors(q_meas, q_d, qd_d, periods)
+        self._desired_acceleration(q_meas, q_d, qd_d, qdd_d)
+        tau = self._tde.torque(self._u, sent)
+        if not math.isfinite(np.dot(self._tde.torque_law, self._tde.torque_law)):
+            self._fail(q_meas, q_d, qd_d, qdd_d)
+        self._advance_stamp(stamp_ns)
+        return tau
+
+    def _inputs(
+        self, q_meas: Any, q_d: Any, qd_d: Any, qdd_d: Any, tau_applied: Any
+    ) -> tuple[Vector, Vector, Vector, Vector, Vector | None]:
         shape = (JOINTS,)
         if type(q_meas) is not np.ndarray or q_meas.shape != shape:
             q_meas = _vector_input(q_meas, "q_meas")
@@ -367,14 +474,36 @@ class ControlLaw(ABC):
             qd_d = _vector_input(qd_d, "qd_d")
         if type(qdd_d) is not np.ndarray or qdd_d.shape != shape:
             qdd_d = _vector_input(qdd_d, "qdd_d")
-        if not self._armed:
-            self.reset(q_meas)
-        self._tde.update(q_meas)
-        self._desired_acceleration(q_meas, q_d, qd_d, qdd_d)
-        tau = self._tde.torque(self._u)
-        if not math.isfinite(np.dot(tau, tau)):
-            self._fail(q_meas, q_d, qd_d, qdd_d)
-        return tau.copy()
+        if tau_applied is not None:
+            if type(tau_applied) is not np.ndarray or tau_applied.shape != shape:
+                tau_applied = _vector_input(tau_applied, "tau_applied")
+            if not math.isfinite(np.dot(tau_applied, tau_applied)):
+                raise ControllerInputError(f"tau_applied must be finite, got {tau_applied}")
+        return q_meas, q_d, qd_d, qdd_d, tau_applied
+
+    def _periods(self, stamp_ns: int | None) -> int:
+        """Sampling periods from the previous sample to the one stamped ``stamp_ns``."""
+        last = self._last_stamp_ns
+        if stamp_ns is None or last is None or not self._armed:
+            return 1
+        periods = (stamp_ns - last + self._period_ns // 2) // self._period_ns
+        if periods < 1:
+            raise ControllerInputError(
+                f"sample stamped {stamp_ns} ns is not after the previous one ({last} ns): "
+                "samples must come in stamp order"
+            )
+        return int(periods)
+
+    def _advance_stamp(self, stamp_ns: int | None) -> None:
+        if stamp_ns is not None:
+            self._last_stamp_ns = int(stamp_ns)
+        elif self._last_stamp_ns is not None:
+            self._last_stamp_ns += self._period_ns
+
+    def _track_errors(self, q_meas: Vector, q_d: Vector, qd_d: Vector, periods: int) -> None:
+        """Advance the law's error history by one sample (``periods`` after the last):
+        ``e`` and ``ė`` (:meth:`_errors`) for TDCIOS and TDC; TDCFOS keeps a GL history."""
+        self._errors(q_meas, q_d, qd_d, periods)
 
     @abstractmethod
     def _desired_acceleration(
@@ -384,17 +513,18 @@ class ControlLaw(ABC):
         qd_d: NDArray[np.float64],
         qdd_d: NDArray[np.float64],
     ) -> None:
-        """Write ``s`` and ``u`` of this sample (``self._s``, ``self._u``)."""
+        """Write ``s`` and ``u`` of this sample (``self._s``, ``self._u``), after
+        :meth:`_track_errors` has taken the sample into the error history."""
 
-    def _errors(
-        self, q_meas: NDArray[np.float64], q_d: NDArray[np.float64], qd_d: NDArray[np.float64]
-    ) -> None:
+    def _errors(self, q_meas: Vector, q_d: Vector, qd_d: Vector, periods: int) -> None:
         """``e = q_d - q`` (eq. 6) and ``ė`` (eq. 7) as ``edot_source`` says.
 
         ``sampled_error``: ``ė_k = (e_k - e_{k-1}) / h`` (GL order 1, eq. 24), with the error
         before the first sample taken equal to the first one (robot at rest, as TDCFOS's
-        GL history); ``reference_velocity``: ``ė = q̇_d - q̇`` with the backward-difference
-        ``q̇`` of the TDE (:attr:`TimeDelayEstimator.velocity`).
+        GL history); after a gap of ``periods`` the difference is over the real interval,
+        ``periods · h`` (the missing errors on the straight line). ``reference_velocity``:
+        ``ė = q̇_d - q̇`` with the backward-difference ``q̇`` of the TDE
+        (:attr:`TimeDelayEstimator.velocity`, over the real interval too).
         """
         e, edot = self._e, self._edot
         np.subtract(q_d, q_meas, out=e)
@@ -403,7 +533,8 @@ class ControlLaw(ABC):
                 np.copyto(self._e_previous, e)
                 self._first_sample = False
             np.subtract(e, self._e_previous, out=edot)
-            np.multiply(edot, 1.0 / self.period, out=edot)
+            np.multiply(edot, 1.0 / self.period if periods == 1 else 1.0 / (periods * self.period),
+                        out=edot)
             np.copyto(self._e_previous, e)
         else:
             np.subtract(qd_d, self._tde.velocity, out=edot)
@@ -446,21 +577,26 @@ class TDCFOSLaw(ControlLaw):
         derivatives = self._gl.latest()
         self._d_surface = derivatives[0]  # D^{1-λ} e
         self._d_law = derivatives[1]  # D^{1+λ} e
+        self._e_newest = self._e
 
     def _reset_law(self) -> None:
         self._gl.reset(0.0)
 
-    def _desired_acceleration(
-        self, q_meas: Vector, q_d: Vector, qd_d: Vector, qdd_d: Vector
-    ) -> None:
+    def _track_errors(self, q_meas: Vector, q_d: Vector, qd_d: Vector, periods: int) -> None:
         if self._first_sample:
             # The robot sat at rest before the start: constant error history.
             np.subtract(q_d, q_meas, out=self._e)
             if not np.all(np.isfinite(self._e)):
-                self._fail(q_meas, q_d, qd_d, qdd_d)
+                self._fail(q_meas, q_d, qd_d, np.zeros(JOINTS))
             self._gl.reset(self._e)
             self._first_sample = False
-        e = self._gl.push_difference(q_d, q_meas)  # e = q_d - q (eq. 6), in the history
+        # e = q_d - q (eq. 6), in the history; a gap is filled on the straight line.
+        self._e_newest = self._gl.push_difference(q_d, q_meas, missing=periods - 1)
+
+    def _desired_acceleration(
+        self, q_meas: Vector, q_d: Vector, qd_d: Vector, qdd_d: Vector
+    ) -> None:
+        e = self._e_newest
         s, u, switch = self._s, self._u, self._switch
         np.multiply(self._k_d, e, out=s)
         np.add(s, self._d_surface, out=s)  # eq. 26
@@ -484,7 +620,6 @@ class TDCIOSLaw(ControlLaw):
     def _desired_acceleration(
         self, q_meas: Vector, q_d: Vector, qd_d: Vector, qdd_d: Vector
     ) -> None:
-        self._errors(q_meas, q_d, qd_d)
         s, u, switch, edot = self._s, self._u, self._switch, self._edot
         np.multiply(self._k_d, self._e, out=s)
         np.add(s, edot, out=s)  # s = ė + k_d e
@@ -511,7 +646,6 @@ class TDCLaw(ControlLaw):
     def _desired_acceleration(
         self, q_meas: Vector, q_d: Vector, qd_d: Vector, qdd_d: Vector
     ) -> None:
-        self._errors(q_meas, q_d, qd_d)
         u, term = self._u, self._switch
         np.copyto(self._s, self._e)
         np.multiply(self._k_d, self._edot, out=u)

@@ -95,7 +95,8 @@ def run_headless(args: argparse.Namespace) -> int:
                   flush=True)
             np.savez_compressed(run_dir / f"{scenario}_{label}.npz", t=record.t, q=record.q,
                                 q_true=record.q_true, q_d=record.q_d, tau=record.tau,
-                                tau_applied=record.tau_applied, plate=record.plate,
+                                tau_applied=record.tau_applied, tau_drive=record.tau_drive,
+                                plate=record.plate,
                                 plate_d=record.plate_d)
     table = write_results(run_dir, results, extra, label="sim headless")
     print()

@@ -7,7 +7,8 @@ message (``test_lockstep_equals_headless``):
     for k in 0 .. n-1:
         t_k = step_time(k)                          # delta_common.timebase
         q_d, qd_d, qdd_d = reference.sample(t_k)    # trajectory node: /reference
-        tau_k = law.step(state_k.q, q_d, qd_d, qdd_d)   # controller node: /effort_command
+        tau_k = law.step(state_k.q, q_d, qd_d, qdd_d,   # controller node: /effort_command
+                         tau_applied=state_k.tau_drive)  # /joint_states effort
         state_{k+1} = plant.step(tau_k)             # simulator node: /joint_states
 """
 
@@ -48,7 +49,8 @@ class EpisodeRecord:
     q_true: NDArray[np.float64]
     q_d: NDArray[np.float64]
     tau: NDArray[np.float64]        # commanded joint torque
-    tau_applied: NDArray[np.float64]
+    tau_applied: NDArray[np.float64]  # gear output torque of the step that ended at row k
+    tau_drive: NDArray[np.float64]  # drive torque (before gear losses) of that step: effort
     plate: NDArray[np.float64]      # true plate position, task frame
     plate_d: NDArray[np.float64]    # desired plate position
     wall_time_s: float = 0.0
@@ -77,17 +79,25 @@ def run_episode(law_name: str, scenario: str, *,
                 params: ControllerParams | None = None, seed: int = 0,
                 settle_s: float = DEFAULT_SETTLE_S, max_steps: int | None = None,
                 disturbances: Mapping[str, Any] | None = None,
-                initial_offset: NDArray[np.float64] | None = None) -> EpisodeRecord:
+                initial_offset: NDArray[np.float64] | None = None,
+                torque_limit: Any = "drive") -> EpisodeRecord:
     """Run one law on one scenario on the PyBullet plant; return every sample.
 
     ``robot_cfg`` is a :class:`RobotConfig` or a mapping shaped like ``robot.yaml`` (parsed
     here; the shipped file when None). ``initial_offset`` (rad, ``(3,)``) starts the robot
     at rest that far from the path's first point (the seeded statistics use it); ``None``
-    starts it on the path.
+    starts it on the path. ``torque_limit``: the law's ``torque_limit`` (docs/control.md);
+    ``"drive"`` (default) sets it to this plant's drive limit
+    (:attr:`RobotConfig.drive_torque_limit`), as a controller configured for the robot it
+    drives; None keeps ``params``'s own.
     """
     robot = as_robot_config(robot_cfg)
     scenarios_cfg = scenarios_cfg or load_scenarios()
     params = params or ControllerParams.from_ros_params_file()
+    if isinstance(torque_limit, str) and torque_limit == "drive":
+        params = params.replace(torque_limit=robot.drive_torque_limit)
+    elif torque_limit is not None:
+        params = params.replace(torque_limit=torque_limit)
     trajectory = PickAndPlaceTrajectory.from_config(scenarios_cfg, scenario)
     law = make_law(law_name, params)
     n = round((trajectory.duration + settle_s) / robot.sampling_period) + 1
@@ -109,6 +119,7 @@ def run_episode(law_name: str, scenario: str, *,
     q_d = np.empty((n, 3))
     tau = np.empty((n, 3))
     tau_applied = np.empty((n, 3))
+    tau_drive = np.empty((n, 3))
     plate = np.empty((n, 3))
     fault = ""
     started = time.perf_counter()
@@ -116,13 +127,14 @@ def run_episode(law_name: str, scenario: str, *,
     for k in range(n):
         t_k = step_time(k)
         qk_d, qdk_d, qddk_d = reference.sample(t_k)
-        tau_k = law.step(state.q, qk_d, qdk_d, qddk_d)
+        tau_k = law.step(state.q, qk_d, qdk_d, qddk_d, tau_applied=state.tau_drive)
         t[k] = t_k
         q[k] = state.q
         q_true[k] = state.q_true
         q_d[k] = qk_d
         tau[k] = tau_k
         tau_applied[k] = state.tau_applied
+        tau_drive[k] = state.tau_drive
         plate[k] = state.plate
         state = plant.step(tau_k)
         if getattr(state, "fault", ""):
@@ -133,4 +145,5 @@ def run_episode(law_name: str, scenario: str, *,
     plate_d = trajectory.cartesian(t[:steps])[0]
     plant.close() if hasattr(plant, "close") else None
     return EpisodeRecord(scenario, law_name, t[:steps], q[:steps], q_true[:steps], q_d[:steps],
-                         tau[:steps], tau_applied[:steps], plate[:steps], plate_d, wall, fault)
+                         tau[:steps], tau_applied[:steps], tau_drive[:steps], plate[:steps],
+                         plate_d, wall, fault)

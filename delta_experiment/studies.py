@@ -211,7 +211,9 @@ def _summarise(record: Any, label: str, period: float, torque_limit: float) -> E
         rmse_true_norm=float(m_true.rmse_norm), error_true_max=float(m_true.mae_max),
         tv_per_s=tv, hf_share=share, hf_rms=hf_rms,
         tau_rms=np.sqrt(np.mean(record.tau**2, axis=0)),
-        saturated_share=float(np.mean(np.any(np.abs(record.tau) > torque_limit, axis=1))),
+        # At (the law clips its command to the drive's limit, docs/control.md) or beyond.
+        saturated_share=float(np.mean(np.any(np.abs(record.tau) >= torque_limit * (1 - 1e-9),
+                                             axis=1))),
         tau_peak=float(np.max(np.abs(record.tau))),
     )
 

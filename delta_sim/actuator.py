@@ -10,13 +10,20 @@ Signal path of one joint (vectorised over the three joints)::
             --current limit--> |i| <= i_peak
             --voltage limit--> R i + K_e N qd  in [-V_s, V_s]  (available torque falls
                                                                 with speed: back-EMF)
-            --motor--> tau_m = K_t i
+            --motor--> tau_m = K_t i     (drive torque N tau_m: what 0x6077 reports)
             --gear--> tau_out = eta N tau_m                  (efficiency, both directions)
     joint:  tau_joint = tau_out - (F_c tanh(qd / v_s) + b qd)  (Coulomb + viscous)
 
 With ``friction.static`` (F_s) and ``friction.stribeck_velocity`` (v_st) set, the Coulomb
 term becomes the Stribeck curve ``(F_c + (F_s - F_c) exp(-(qd / v_st)^2)) tanh(qd / v_s)``:
 breakaway at F_s, falling to F_c once moving.
+
+The *drive torque* is the motor torque in joint units before the gear's losses, ``N K_t i``:
+what a CiA 402 drive reports as "torque actual value" (0x6077), scaled by the ratio, and
+what the simulator publishes as ``/joint_states`` effort. For the ideal actuator it is
+reported as the command clipped to the drive's envelope (:meth:`ActuatorModel.drive_torque`):
+exactly ``tau_cmd`` while the current limit is not reached, so a controller that feeds it
+back (docs/control.md) sees its own command bit for bit when nothing saturates.
 
 The rotor and gear inertia reflected through the gear, ``N^2 (J_m + J_g)``, is part of
 the upper-arm link inertia in the PyBullet model (``delta_sim.model``) for a rigid gear.
@@ -98,6 +105,8 @@ class ActuatorModel:
         self._amps_per_cmd = 1.0 / (p.ratio * p.torque_constant)  # what the drive assumes
         self._emf_per_joint_speed = p.torque_constant * p.ratio   # V per joint rad/s
         self._out_per_amp = p.torque_per_amp
+        self.drive_per_amp = p.torque_constant * p.ratio
+        """Drive torque per ampere of motor current, ``N K_t`` (N m / A, before the gear)."""
 
     @classmethod
     def from_config(cls, robot: RobotConfig | Mapping[str, Any]) -> ActuatorModel:
@@ -130,24 +139,37 @@ class ActuatorModel:
         """Joint torque at the gear output (N m), before joint friction."""
         return self._out_per_amp * self.motor_current(tau_cmd, qd)
 
+    def drive_torque(self, tau_cmd: ArrayLike, qd: ArrayLike) -> FloatArray:
+        """Drive torque (N m, joint units, before the gear's losses) for the command.
+
+        ``tau_cmd`` itself where the drive reaches the commanded current, else the limit it
+        was clipped to times ``N K_t`` (the same decision as :meth:`motor_current`).
+        """
+        lower, upper = self.current_bounds(qd)
+        tau = np.asarray(tau_cmd, dtype=float)
+        i_cmd = self._amps_per_cmd * tau
+        clipped = np.minimum(np.maximum(i_cmd, lower), upper)
+        return np.where(clipped == i_cmd, tau, self.drive_per_amp * clipped)
+
     def torque_envelope(self, qd: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """Least and greatest gear-output torque (N m) available at joint speed ``qd``."""
         lower, upper = self.current_bounds(qd)
         return self._out_per_amp * lower, self._out_per_amp * upper
 
     def joint_torques(self, tau_cmd: Sequence[float], qd: Sequence[float]
-                      ) -> tuple[list[float], list[float], list[float]]:
-        """``(current, tau_out, tau_friction)`` per joint, the plant's per-step fast path.
+                      ) -> tuple[list[float], list[float], list[float], list[float]]:
+        """``(current, tau_out, tau_friction, tau_drive)`` per joint, the per-step fast path.
 
-        The same arithmetic as :meth:`motor_current`, :meth:`output_torque` and
-        :meth:`friction_torque`, on Python floats (NumPy costs microseconds per call on
-        3-vectors, and the plant steps at 1 kHz).
+        The same arithmetic as :meth:`motor_current`, :meth:`output_torque`,
+        :meth:`friction_torque` (Coulomb) and :meth:`drive_torque`, on Python floats (NumPy
+        costs microseconds per call on 3-vectors, and the plant steps at 1 kHz).
         """
         p = self.params
         v_s, r, i_pk = p.supply_voltage, p.resistance, p.peak_current
         amps, emf_k, out_k = self._amps_per_cmd, self._emf_per_joint_speed, self._out_per_amp
         fc, b, vel = p.coulomb, p.viscous, p.smoothing_velocity
-        current, out, fric = [], [], []
+        drive_k = self.drive_per_amp
+        current, out, fric, drive = [], [], [], []
         for tau_i, qd_i in zip(tau_cmd, qd, strict=True):
             emf = emf_k * qd_i
             supply_hi = (v_s - emf) / r
@@ -156,11 +178,13 @@ class ActuatorModel:
             lo = max(-i_pk, supply_lo)
             if lo > hi:
                 lo, hi = supply_lo, supply_hi
-            amp = min(max(amps * tau_i, lo), hi)
+            demand = amps * tau_i
+            amp = min(max(demand, lo), hi)
             current.append(amp)
             out.append(out_k * amp)
             fric.append(-(fc * math.tanh(qd_i / vel) + b * qd_i))
-        return current, out, fric
+            drive.append(tau_i if amp == demand else drive_k * amp)
+        return current, out, fric, drive
 
     @property
     def breakaway_torque(self) -> float:

@@ -97,8 +97,13 @@ class MeasuredState:
     output, after drive limits, current loop, ripple and efficiency; the gear torque of a
     compliant gear), the mean over the step that ended at ``t``; ``tau_friction`` the joint
     friction torque of that step; ``current`` the drive's actual motor current (A, mean
-    over the step, after the current loop). ``fault`` is empty unless a limit was violated
-    at ``t``.
+    over the step, after the current loop). ``tau_drive`` is the drive torque of that step
+    in joint units, before the gear's losses, what a drive reports as 0x6077 and the
+    simulator publishes as ``/joint_states`` effort (a controller may use it, the TDE's
+    ``τ_{t-L}``): for the ideal actuator the command (after the command delay) clipped to
+    the drive's envelope, so bit for bit the command where it was not clipped
+    (``ActuatorModel.drive_torque``); with the current loop ``N K_t`` times the mean
+    current. ``fault`` is empty unless a limit was violated at ``t``.
     """
 
     t: float
@@ -112,6 +117,7 @@ class MeasuredState:
     tau_friction: FloatArray = field(default_factory=lambda: np.zeros(3))
     current: FloatArray = field(default_factory=lambda: np.zeros(3))
     q_motor: FloatArray = field(default_factory=lambda: np.zeros(3))
+    tau_drive: FloatArray = field(default_factory=lambda: np.zeros(3))
 
 
 # --------------------------------------------------------------------------------------
@@ -306,7 +312,7 @@ class DeltaPlant:
         self._fault = ""
         self._diverged = False
         zeros = [0.0, 0.0, 0.0]
-        self._state = self._read_state(zeros, zeros, zeros)
+        self._state = self._read_state(zeros, zeros, zeros, zeros)
         return self._state
 
     def clear_pending_commands(self) -> None:
@@ -390,7 +396,8 @@ class DeltaPlant:
             tau_list = self._pending.popleft()
         self._update_payload(t_k)
         if self._ideal_physics:
-            current, tau_out, tau_fric = self.actuator.joint_torques(tau_list, self._qd)
+            current, tau_out, tau_fric, tau_drive = self.actuator.joint_torques(tau_list,
+                                                                                self._qd)
             pb.setJointMotorControlArray(
                 h.body, self._shoulders, pb.TORQUE_CONTROL,
                 forces=[tau_out[0] + tau_fric[0], tau_out[1] + tau_fric[1],
@@ -403,23 +410,27 @@ class DeltaPlant:
                                       physicsClientId=c)
             pb.stepSimulation(physicsClientId=c)
         else:
-            current, tau_out, tau_fric = self._substeps(tau_list, t_k)
+            current, tau_out, tau_fric, tau_drive = self._substeps(tau_list, t_k)
         self._k += 1
-        self._state = self._read_state(tau_out, tau_fric, current)
+        self._state = self._read_state(tau_out, tau_fric, current, tau_drive)
         return self._state
 
     def _substeps(self, tau_cmd: list[float], t_k: float
-                  ) -> tuple[list[float], list[float], list[float]]:
+                  ) -> tuple[list[float], list[float], list[float], list[float]]:
         """``simulation.substeps`` physics steps with the command held; the step's means of
-        current, arm torque and friction torque."""
+        current, arm torque and friction torque, and the drive torque (the command itself
+        where no substep clipped it, as in the single step; else ``N K_t`` x mean current)."""
         h, c = self._handles, self._client
         assert h is not None
         m = self.substeps
         q = self._q_arm
         qd = self._qd
         sums = [[0.0] * 3 for _ in range(3)]
+        unclipped = [True, True, True]
         for j in range(m):
-            current, tau_out, tau_fric = self._actuate(tau_cmd, q, qd)
+            current, tau_out, tau_fric, drive = self._actuate(tau_cmd, q, qd)
+            for i in range(3):
+                unclipped[i] = unclipped[i] and drive[i] == tau_cmd[i]
             pb.setJointMotorControlArray(
                 h.body, self._shoulders, pb.TORQUE_CONTROL,
                 forces=[tau_out[0] + tau_fric[0], tau_out[1] + tau_fric[1],
@@ -439,20 +450,27 @@ class DeltaPlant:
                 q = [js[0][0], js[1][0], js[2][0]]
                 qd = [js[0][1], js[1][1], js[2][1]]
         if m == 1:
-            return sums[0], sums[1], sums[2]
-        return ([v / m for v in sums[0]], [v / m for v in sums[1]], [v / m for v in sums[2]])
+            means = sums
+        else:
+            means = [[v / m for v in sums[0]], [v / m for v in sums[1]], [v / m for v in sums[2]]]
+        per_amp = self.actuator.drive_per_amp
+        tau_drive = [tau_cmd[i] if unclipped[i] else per_amp * means[0][i] for i in range(3)]
+        return means[0], means[1], means[2], tau_drive
 
     def _actuate(self, tau_cmd: list[float], q: list[float], qd: list[float]
-                 ) -> tuple[list[float], list[float], list[float]]:
-        """``(current, tau_arm, tau_friction)`` of one physics step."""
+                 ) -> tuple[list[float], list[float], list[float], list[float]]:
+        """``(current, tau_arm, tau_friction, tau_drive)`` of one physics step (the drive
+        torque: the command where the ideal drive did not clip it, else ``N K_t i``)."""
         if self.drivetrain.ideal:
-            current, tau_out, _ = self.actuator.joint_torques(tau_cmd, qd)
+            current, tau_out, _, drive = self.actuator.joint_torques(tau_cmd, qd)
         else:
             current, tau_out = self.drivetrain.step(tau_cmd, q, qd)
-        return current, tau_out, self.actuator.friction_list(qd)
+            per_amp = self.actuator.drive_per_amp
+            drive = [per_amp * i for i in current]
+        return current, tau_out, self.actuator.friction_list(qd), drive
 
     def _read_state(self, tau_out: list[float], tau_fric: list[float],
-                    current: list[float]) -> MeasuredState:
+                    current: list[float], tau_drive: list[float]) -> MeasuredState:
         assert self._handles is not None
         js = pb.getJointStates(self._handles.body, self._joints6, physicsClientId=self._client)
         self._q_arm = q = [js[0][0], js[1][0], js[2][0]]
@@ -472,7 +490,8 @@ class DeltaPlant:
         return MeasuredState(t=t, q=q_meas, q_true=q_true, qd_true=np.array(qd),
                              tau_applied=np.array(tau_out), plate=np.array(plate),
                              fault=fault, k=self._k, tau_friction=np.array(tau_fric),
-                             current=np.array(current), q_motor=q_motor)
+                             current=np.array(current), q_motor=q_motor,
+                             tau_drive=np.array(tau_drive))
 
     def _check(self, q: list[float], qd: list[float], plate: list[float]) -> str:
         """Empty string, or a one-line description of the first violated limit."""

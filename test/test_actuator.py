@@ -47,6 +47,28 @@ def test_drive_current_limit_caps_torque(act: ActuatorModel) -> None:
     assert out[2] == pytest.approx(p.efficiency * 0.5)
 
 
+def test_drive_torque_is_the_command_bit_for_bit_until_the_limit(act: ActuatorModel) -> None:
+    """What the plant reports as delivered (0x6077, before the gear's losses): the command
+    itself inside the envelope (a current round trip tau/(N K_t) * K_t N would not be), the
+    clipped current times N K_t outside it, and at speed the back-EMF bound."""
+    p = act.params
+    rng = np.random.default_rng(7)
+    tau = rng.uniform(-2.0, 2.0, 1000)  # inside the 2.256 N*m limit at rest
+    drive = act.drive_torque(tau, np.zeros_like(tau))
+    assert np.array_equal(drive, tau)
+    round_trip = act.motor_current(tau, np.zeros_like(tau)) * p.torque_constant * p.ratio
+    assert not np.array_equal(round_trip, tau)  # why the command is reported, not i*K_t*N
+    limit = p.peak_current * p.torque_constant * p.ratio
+    np.testing.assert_allclose(act.drive_torque([50.0, -50.0], [0.0, 0.0]), [limit, -limit],
+                               rtol=1e-15)
+    qd = 0.8 * p.supply_voltage / (p.torque_constant * p.ratio)
+    upper = act.current_bounds([qd])[1][0]
+    assert act.drive_torque([10.0], [qd])[0] == pytest.approx(
+        upper * p.torque_constant * p.ratio, rel=1e-15)
+    assert act.drive_torque([10.0], [qd])[0] * p.efficiency == pytest.approx(
+        act.output_torque([10.0], [qd])[0], rel=1e-12)
+
+
 def test_available_torque_falls_with_speed_back_emf(act: ActuatorModel) -> None:
     p = act.params
     no_load = p.supply_voltage / (p.torque_constant * p.ratio)  # joint rad/s
@@ -81,10 +103,11 @@ def test_fast_path_equals_vector_path(act: ActuatorModel) -> None:
     for _ in range(200):
         tau = rng.normal(0.0, 1.0, 3)
         qd = rng.normal(0.0, 40.0, 3)
-        current, out, fric = act.joint_torques(tau.tolist(), qd.tolist())
+        current, out, fric, drive = act.joint_torques(tau.tolist(), qd.tolist())
         np.testing.assert_allclose(current, act.motor_current(tau, qd), rtol=1e-13, atol=1e-15)
         np.testing.assert_allclose(out, act.output_torque(tau, qd), rtol=1e-13, atol=1e-15)
         np.testing.assert_allclose(fric, act.friction_torque(qd), rtol=1e-13, atol=1e-15)
+        np.testing.assert_array_equal(drive, act.drive_torque(tau, qd))
 
 
 @pytest.mark.parametrize(("section", "key", "value"), [

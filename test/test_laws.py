@@ -97,13 +97,15 @@ def run(request: pytest.FixtureRequest, params: ControllerParams) -> tuple[str, 
 def test_defaults_are_table_2_and_come_from_the_ros_params_file(params: ControllerParams) -> None:
     data = yaml.safe_load(config_path("controller").read_text())
     ros = data["delta_controller"]["ros__parameters"]
-    assert set(ControllerParams.FIELD_NAMES) <= set(ros)
+    # torque_limit alone is derived (robot.yaml's drive limit, test_tde_applied.py).
+    assert set(ControllerParams.FIELD_NAMES) - {"torque_limit"} <= set(ros)
     np.testing.assert_array_equal(params.k_d, [1800.474] * 3)
     np.testing.assert_array_equal(params.k_p, [5.461] * 3)
     np.testing.assert_array_equal(params.m_bar, [0.001] * 3)
     assert params.lambda_order == 0.1
     assert params.sampling_period == H
-    assert params.to_ros_parameters() == {key: ros[key] for key in ControllerParams.FIELD_NAMES}
+    from_file = {key: ros[key] for key in ControllerParams.FIELD_NAMES if key in ros}
+    assert {k: v for k, v in params.to_ros_parameters().items() if k in ros} == from_file
     defaults = ControllerParams()
     np.testing.assert_array_equal(defaults.tdc_k_p, params.tdc_k_p)
     assert defaults.gl_memory == params.gl_memory
@@ -224,7 +226,9 @@ def test_reset_reproduces_the_same_torques(name: str, params: ControllerParams) 
 
 
 def _record(name: str, params: ControllerParams, steps: int = 300) -> dict:
-    law = make_law(name, params)
+    """The literal equations (``tde_torque: commanded``: τ_{t-L} is the previous torque,
+    nothing clipped); what ``applied`` changes is tested in test_tde_applied.py."""
+    law = make_law(name, params.replace(tde_torque="commanded"))
     rng = np.random.default_rng(11)
     q_meas = Q0 + np.cumsum(1e-4 * rng.normal(size=(steps, 3)), axis=0)
     refs = [reference(k * H) for k in range(steps)]
@@ -382,7 +386,9 @@ def test_table_2_gains_need_a_small_m_bar_over_m_ratio(params: ControllerParams)
     error, never in NaN torques handed out."""
     with np.errstate(all="ignore"):
         try:
-            log = closed_loop("tdcfos", params.replace(m_bar=0.005), seconds=1.0)
+            # The loop itself (no drive limit: the law's clip would bound the oscillation).
+            log = closed_loop("tdcfos", params.replace(m_bar=0.005, tde_torque="commanded"),
+                              seconds=1.0)
         except ControllerInputError:
             return
     assert np.all(np.isfinite(log["tau"]))
