@@ -92,6 +92,18 @@ def stamp_ns(raw: bytes | bytearray | memoryview) -> int:
     return join_stamp(*_STAMP.unpack_from(raw, _ENCAPSULATION_BYTES))
 
 
+def peek_stamp_ns(raw: bytes | bytearray | memoryview) -> int | None:
+    """:func:`stamp_ns` for bytes of unknown origin: None unless they start with the
+    little-endian CDR header and hold a whole stamp (then only a full decode can tell).
+    O(1): what a node reads first to reject a message by its stamp (issue 13)."""
+    if len(raw) < STAMP_SPAN[1] or raw[0:2] != CDR_LE:
+        return None
+    sec, nanosec = _STAMP.unpack_from(raw, _ENCAPSULATION_BYTES)
+    if nanosec >= 1_000_000_000:
+        return None
+    return join_stamp(sec, nanosec)
+
+
 def write_stamp(buffer: bytearray, stamp_ns_value: int) -> None:
     """Write a stamp (ns) into a serialized stamped message in place."""
     _STAMP.pack_into(buffer, _ENCAPSULATION_BYTES, *split_stamp(stamp_ns_value))

@@ -297,3 +297,48 @@ class LoopDiagnostics:
 def status_values(report: DiagnosticArray, index: int = 0) -> dict[str, str]:
     """The key/values of ``report.status[index]`` as a dict (for tests and analysis)."""
     return {kv.key: kv.value for kv in report.status[index].values}
+
+
+class RejectionLog:
+    """Rejected input, counted on ``/diagnostics`` and logged at most once a period.
+
+    A flood of bad messages must not cost a log line each (issue 13): :meth:`reject` bumps
+    the node's counter (an integer) and keeps the latest reason; a line ``rejected
+    <topic>: <reason> (<n> since the last line)`` is written for the first rejection and
+    then at most once per ``period_s`` per topic. ``detail`` is formatted only when a line
+    is written, so a caller can pass a constant reason and a number (a stamp) and pay
+    nothing per message for text.
+    """
+
+    def __init__(self, logger: Any, diagnostics: LoopDiagnostics, period_s: float = 1.0,
+                 clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
+        self.logger = logger
+        self.diagnostics = diagnostics
+        self.period_ns = int(period_s * 1e9)
+        self._clock_ns = clock_ns
+        # topic -> [rejections since the last line, reason, detail, next line due (ns)]
+        self._topics: dict[str, list[Any]] = {}
+        self.lines = 0
+
+    def reject(self, topic: str, reason: str, detail: Any = None,
+               counter: str = REJECTED) -> None:
+        """Count one rejected message of ``topic`` (``counter``: the diagnostics key)."""
+        self.diagnostics.count(counter)
+        entry = self._topics.get(topic)
+        if entry is None:
+            entry = self._topics[topic] = [0, "", None, 0]
+        entry[0] += 1
+        entry[1] = reason
+        entry[2] = detail
+        now = self._clock_ns()
+        if now >= entry[3]:
+            self._write(topic, entry)
+            entry[3] = now + self.period_ns
+
+    def _write(self, topic: str, entry: list[Any]) -> None:
+        count, reason, detail = entry[0], entry[1], entry[2]
+        text = reason if detail is None else f"{reason} ({detail})"
+        more = f" ({count} since the last line)" if count > 1 else ""
+        self.logger.warning(f"rejected {topic}: {text}{more}")
+        entry[0] = 0
+        self.lines += 1

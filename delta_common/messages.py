@@ -19,6 +19,7 @@ diagnostics instead of acting on the message.
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -137,12 +138,14 @@ class TopicCodec:
     """Layout, fallback and validator of one hot topic.
 
     ``layout`` is the graph's own byte layout of the topic (``pack`` for publishing);
-    ``wanted`` the slots of the layout that :meth:`decode` returns, checked finite under
-    ``label``; ``msg_type``, ``problem`` and ``values_of`` the fallback for bytes of any
-    other layout: deserialized, checked, and the same values read from the message.
+    ``wanted`` the slots of the layout that :meth:`decode` returns (a slice, or indices),
+    checked finite under ``label`` (one label, or one name per value); ``msg_type``,
+    ``problem`` and ``values_of`` the fallback for bytes of any other layout:
+    deserialized, checked, and the same values read from the message.
     """
 
-    def __init__(self, layout: FixedLayout, wanted: slice, label: str, msg_type: Any,
+    def __init__(self, layout: FixedLayout, wanted: slice | Sequence[int],
+                 label: str | Sequence[str], msg_type: Any,
                  problem: Callable[[Any], str | None],
                  values_of: Callable[[Any], tuple[float, ...]]) -> None:
         self.layout = layout
@@ -152,14 +155,25 @@ class TopicCodec:
         self.problem = problem
         self.values_of = values_of
         self.pack = layout.pack
+        if isinstance(wanted, slice):
+            self._pick: Callable[[tuple[float, ...]], tuple[float, ...]] = \
+                operator.itemgetter(wanted)
+        else:
+            getter = operator.itemgetter(*wanted)
+            self._pick = getter if len(wanted) > 1 else lambda v: (getter(v),)
 
     def decode(self, raw: bytes) -> Decoded:
         """``(stamp_ns, values, reason)`` of a serialized message; ``values`` is None and
         ``reason`` the one-line cause when the message must be rejected."""
         layout = self.layout
         if layout.matches(raw):
-            values = layout.unpack(raw)[self.wanted]
-            reason = first_non_finite(values, self.label)
+            values = self._pick(layout.unpack(raw))
+            label = self.label
+            if isinstance(label, str):
+                reason = first_non_finite(values, label)
+            else:
+                reason = next((f"{name} is not finite ({v})" for name, v in
+                               zip(label, values, strict=True) if not math.isfinite(v)), None)
             return stamp_ns(raw), None if reason else values, reason
         try:
             msg = deserialize_message(raw, self.msg_type)
@@ -169,11 +183,23 @@ class TopicCodec:
         return header_stamp_ns(msg), None if reason else self.values_of(msg), reason
 
 
+def _positions_and_efforts(msg: JointState) -> tuple[float, ...]:
+    return (*msg.position, *msg.effort) if len(msg.effort) else tuple(msg.position)
+
+
 def joint_states_codec() -> TopicCodec:
-    """``/joint_states``: position, velocity, effort per joint; decodes the positions."""
-    return TopicCodec(joint_state_layout(JOINT_NAMES), slice(0, N_JOINTS), "position",
-                      JointState, lambda m: joint_state_problem(m, fields=("position",)),
-                      lambda m: tuple(m.position))
+    """``/joint_states``: position, velocity, effort per joint; decodes the positions and,
+    when the sample has them, the efforts: ``q_1..3`` or ``q_1..3, effort_1..3``.
+
+    The effort is the drive torque of the period that ended at the stamp, before the gear's
+    losses (the simulator's, a CAN drive's 0x6077 "torque actual"): what the TDE takes as
+    ``τ_{t-L}`` (docs/control.md). A sample without efforts is fine (positions only)."""
+    n = N_JOINTS
+    wanted = (*range(n), *range(2 * n, 3 * n))
+    labels = (*(f"position[{i}]" for i in range(n)), *(f"effort[{i}]" for i in range(n)))
+    return TopicCodec(joint_state_layout(JOINT_NAMES), wanted, labels, JointState,
+                      lambda m: joint_state_problem(m, fields=("position",)),
+                      _positions_and_efforts)
 
 
 def effort_command_codec() -> TopicCodec:

@@ -13,8 +13,17 @@ labels say the same.
 
 Parameters default to ``config/controller.yaml`` (the one source of truth) and are declared
 with types, ranges and descriptions; ``--params-file config/controller.yaml`` works.
-In both timing modes a state waits for the reference of its stamp; in ``realtime`` a
-state older than the newest answered one is dropped as stale (counted).
+
+Every state enters the law in stamp order with its effort (the drive torque of the period
+that ended at its stamp, the TDE's ``τ_{t-L}``, docs/control.md). In both timing modes a
+state waits for the reference of its stamp. In ``lockstep`` every state is answered; in
+``realtime`` a backlog (the node was late) is taken in stamp order and only its newest
+state is answered, the older ones are observed (:meth:`ControlLaw.observe`: the law's
+memory follows them, no command is sent). A state older than the last one taken is
+stale (counted). Intake is bounded: at most :data:`MAX_TAKES_PER_WAKE` messages per topic
+per wake-up (decoded in place, a few µs each), rejections are counted on ``/diagnostics``
+and logged at most once a second: a flood on ``/joint_states`` or ``/reference`` cannot
+stall the loop.
 """
 
 from __future__ import annotations
@@ -27,7 +36,7 @@ from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory
 
 from delta_common import qos
-from delta_common.diagnostics import REJECTED, LoopDiagnostics
+from delta_common.diagnostics import REJECTED, LoopDiagnostics, RejectionLog
 from delta_common.discovery import wait_for_matched, wait_for_subscribers
 from delta_common.fast_loop import FastLoop, freeze_heap
 from delta_common.messages import (
@@ -45,6 +54,7 @@ from delta_control.laws import (
     DIAGNOSTIC_NAMES,
     EDOT_SOURCES,
     LAW_NAMES,
+    TORQUE_SOURCES,
     ControllerInputError,
     ControllerParameterError,
     ControllerParams,
@@ -54,6 +64,12 @@ from delta_control.laws import (
 NODE_NAME = "delta_controller"
 STALE = "stale messages"
 LAW_ERRORS = "law errors"
+OBSERVED = "observed states"
+#: Messages taken per topic per wake-up before the node answers what it has (issue 13).
+MAX_TAKES_PER_WAKE = 64
+#: States kept waiting for their reference; beyond this the oldest are dropped (a gap the
+#: law fills on the time grid).
+MAX_BACKLOG = 200
 STATE_LAYOUT = ("stamp_s", *DIAGNOSTIC_NAMES)
 #: A state stamped further ahead of the newest reference (or answer) is rejected: it could
 #: never be paired, and would wait in memory for ever.
@@ -97,6 +113,23 @@ def controller_param_specs(defaults: ControllerParams | None = None) -> tuple[Pa
                   "the lambda -> 0 limit of TDCFOS); reference_velocity = analytic qd_d minus "
                   "backward-difference qd (eq. 7 literally)", choices=EDOT_SOURCES,
                   read_only=True),
+        ParamSpec("tde_torque", d["tde_torque"], "what the TDE (eq. 5) takes as tau_{t-L}: "
+                  "applied = the torque applied in the last period (the state's effort, else "
+                  "the last command sent, zero past command_timeout) plus the undelivered "
+                  "torque carried up to tde_carry*torque_limit, commands clipped to "
+                  "torque_limit; commanded = the law's own last torque (eq. 5 literally)",
+                  choices=TORQUE_SOURCES, read_only=True),
+        ParamSpec("torque_limit", d["torque_limit"], "drive torque limit per joint (default "
+                  "robot.yaml's peak_current*torque_constant*ratio): commands are clipped to "
+                  "it (tde_torque applied)", length=3, range=positive, unit="N*m",
+                  read_only=True),
+        ParamSpec("command_timeout", d["command_timeout"], "the plant's command watchdog: "
+                  "a state without effort in a period that starts this long after the last "
+                  "command sent is taken as zero torque", range=(1e-4, 10.0), unit="s",
+                  read_only=True),
+        ParamSpec("tde_carry", d["tde_carry"], "bound of the undelivered torque carried "
+                  "into tau_{t-L}, in torque_limits (0: the applied torque alone)",
+                  range=(0.0, 1e6), read_only=True),
         ParamSpec("mode", "lockstep", "timing mode", choices=("lockstep", "realtime"),
                   read_only=True),
         ParamSpec("recorders", 0, "extra readers (recorders) every output topic must have before "
@@ -138,74 +171,116 @@ class ControllerNode:
                                                      qos.data_qos(max(depth, 100)), raw=True)
         self.cmd_layout = effort_command_codec().layout
         self.ctl_layout = float_array_layout(STATE_LAYOUT)
-        self.diag = LoopDiagnostics(node, counters=(REJECTED, STALE, LAW_ERRORS),
+        self.diag = LoopDiagnostics(node, counters=(REJECTED, STALE, LAW_ERRORS, OBSERVED),
                                     warn_counters=(REJECTED, LAW_ERRORS))
         self.diag.set_value("law", self.p.law)
         self.diag.set_value("mode", self.p.mode)
+        self.rejections = RejectionLog(self.log, self.diag)
         self.references: dict[int, tuple[float, ...]] = {}
+        # stamp -> (positions and, if the sample has them, efforts; time taken)
         self.states: dict[int, tuple[tuple[float, ...], int]] = {}
-        self.last_answered_ns = -1
+        self.last_answered_ns = -1  # the newest stamp the law has taken (answered or observed)
         self.newest_reference_ns = -1
         self.armed = False
+        self.realtime = self.p.mode == "realtime"
 
     # -- intake -----------------------------------------------------------------------------
     def take_references(self) -> None:
-        while (raw := self.loop.take(self.ref_sub)) is not None:
+        for _ in range(MAX_TAKES_PER_WAKE):
+            raw = self.loop.take(self.ref_sub)
+            if raw is None:
+                return
             stamp, values, reason = _REFERENCE.decode(raw)
             if reason:
-                self._reject("/reference", reason)
+                self.rejections.reject(qos.REFERENCE, reason)
                 continue
             if stamp <= self.last_answered_ns:
-                self.diag.count(STALE)
+                self.rejections.reject(qos.REFERENCE, "stale stamp", stamp, counter=STALE)
                 continue
             self.newest_reference_ns = max(self.newest_reference_ns, stamp)
             self.references[stamp] = values
             if len(self.references) > 1000:  # a reference nobody asks for: drop the oldest
                 del self.references[min(self.references)]
 
-    def take_states(self) -> None:
-        while (raw := self.loop.take(self.joint_sub)) is not None:
-            stamp, q, reason = _JOINT_STATES.decode(raw)
-            if reason:
-                self._reject("/joint_states", reason)
-                continue
-            basis = max(self.last_answered_ns, self.newest_reference_ns)
-            if basis >= 0 and stamp > basis + MAX_STAMP_AHEAD_NS:  # rogue or corrupt stamp
-                self._reject("/joint_states", f"stamp {stamp} ns is more than "
-                             f"{MAX_STAMP_AHEAD_NS / 1e9:g} s ahead of the references")
-                continue
-            if stamp <= self.last_answered_ns or stamp in self.states:
-                self.diag.count(STALE)
-                self.log.warning(f"stale /joint_states stamp {stamp} ns (answered up to "
-                                 f"{self.last_answered_ns} ns)", throttle_duration_sec=1.0)
-                continue
-            self.states[stamp] = (q, time.perf_counter_ns())
-            if self.p.mode == "realtime":  # answer only the newest state
-                for old in [s for s in self.states if s < stamp]:
-                    del self.states[old]
-                    self.diag.count(STALE)
+    def _state_stamp_problem(self, stamp: int) -> tuple[str, str] | None:
+        """Why a state stamped ``stamp`` cannot be taken (reason, counter), O(1)."""
+        if stamp <= self.last_answered_ns or stamp in self.states:
+            return "stale stamp (already taken)", STALE
+        basis = max(self.last_answered_ns, self.newest_reference_ns)
+        if basis >= 0 and stamp > basis + MAX_STAMP_AHEAD_NS:  # rogue or corrupt stamp
+            return (f"stamp more than {MAX_STAMP_AHEAD_NS / 1e9:g} s ahead of the "
+                    "references", REJECTED)
+        return None
 
-    def _reject(self, topic: str, reason: str) -> None:
-        self.diag.count(REJECTED)
-        self.log.warning(f"rejected {topic}: {reason}", throttle_duration_sec=1.0)
+    def take_states(self) -> None:
+        for _ in range(MAX_TAKES_PER_WAKE):
+            raw = self.loop.take(self.joint_sub)
+            if raw is None:
+                return
+            # Content first (the graph's layout is read in place, a few µs; a count that
+            # does not depend on which of two same-stamped messages came first), then the
+            # stamp.
+            stamp, values, reason = _JOINT_STATES.decode(raw)
+            if reason:
+                self.rejections.reject(qos.JOINT_STATES, reason)
+                continue
+            problem = self._state_stamp_problem(stamp)
+            if problem is not None:
+                self.rejections.reject(qos.JOINT_STATES, problem[0], stamp, counter=problem[1])
+                continue
+            self.states[stamp] = (values, time.perf_counter_ns())
+            if len(self.states) > MAX_BACKLOG:
+                oldest = min(self.states)
+                del self.states[oldest]
+                self.rejections.reject(qos.JOINT_STATES, "backlog full, oldest dropped",
+                                       oldest, counter=STALE)
 
     # -- answer -----------------------------------------------------------------------------
     def answer_ready(self) -> None:
-        for stamp in sorted(self.states):
+        """Lockstep: answer every state in stamp order while its reference is here.
+        Realtime: of the states whose reference is here, answer the newest and observe
+        the older ones in stamp order (a state older than it without its reference is
+        dropped: a gap the law fills)."""
+        stamps = sorted(self.states)
+        if not self.realtime:
+            for stamp in stamps:
+                ref = self.references.pop(stamp, None)
+                if ref is None:
+                    return  # wait for the reference of this stamp (it is published ahead)
+                values, taken_ns = self.states.pop(stamp)
+                self.answer(stamp, values, ref, taken_ns)
+            return
+        newest = next((s for s in reversed(stamps) if s in self.references), None)
+        if newest is None:
+            return
+        for stamp in stamps:
+            if stamp > newest:
+                break
+            values, taken_ns = self.states.pop(stamp)
             ref = self.references.pop(stamp, None)
-            if ref is None:
-                return  # wait for the reference of this stamp (it is published ahead)
-            q, taken_ns = self.states.pop(stamp)
-            self.answer(stamp, q, ref, taken_ns)
+            if stamp == newest:
+                self.answer(stamp, values, ref, taken_ns)
+            elif ref is not None:
+                self.answer(stamp, values, ref, taken_ns, send=False)
+            else:
+                self.diag.count(STALE)
 
-    def answer(self, stamp: int, q: tuple[float, ...], ref: tuple[float, ...],
-               taken_ns: int) -> None:
-        """One law step for the state stamped ``stamp``; latency = take to publish."""
+    def answer(self, stamp: int, values: tuple[float, ...], ref: tuple[float, ...],
+               taken_ns: int, send: bool = True) -> None:
+        """One law step for the state stamped ``stamp``; latency = take to publish.
+        ``send=False``: the state is only observed (an older state of a realtime backlog)."""
+        q = values[0:3]
+        effort = values[3:6] if len(values) == 6 else None
         if not self.armed:
             self.law.reset(q)
             self.armed = True
         try:
-            tau = self.law.step(q, ref[0:3], ref[3:6], ref[6:9])
+            if send:
+                tau = self.law.step(q, ref[0:3], ref[3:6], ref[6:9], tau_applied=effort,
+                                    stamp_ns=stamp)
+            else:
+                self.law.observe(q, ref[0:3], ref[3:6], ref[6:9], tau_applied=effort,
+                                 stamp_ns=stamp)
         except ControllerInputError as exc:
             self.diag.count(LAW_ERRORS)
             self.log.error(f"law step failed at {stamp} ns: {exc}", throttle_duration_sec=1.0)
@@ -213,6 +288,9 @@ class ControllerNode:
         self.last_answered_ns = stamp
         for old in [s for s in self.references if s <= stamp]:
             del self.references[old]
+        if not send:
+            self.diag.count(OBSERVED)
+            return
         self.cmd_pub.publish(self.cmd_layout.pack(tau.tolist(), stamp))
         self.state_pub.publish(self.ctl_layout.pack(
             [stamp_to_seconds(stamp), *self.law.diagnostics.tolist()]))

@@ -1,8 +1,11 @@
 """``delta_simulator``: the PyBullet Delta plant behind the graph's topics (a thin shell).
 
 Publishes ``/joint_states`` (measured, quantised positions; encoder-difference velocities;
-effort = joint torque applied during the previous step), ``/platform_pose`` (true plate
-position, task frame) and, in lockstep, ``/clock``. Takes ``/effort_command``.
+effort = drive torque of the previous step, before the gear's losses, as a drive's 0x6077
+"torque actual" reports it: the command itself unless the drive clipped it),
+``/platform_pose`` (true plate position, task frame) and, in lockstep, ``/clock``. Takes
+``/effort_command``: a command is rejected by its stamp before it is decoded, rejections
+are counted on ``/diagnostics`` and logged at most once a second.
 
 Timing modes (ARCHITECTURE.md):
 
@@ -36,9 +39,15 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
 from delta_common import qos
-from delta_common.cdr import stamp_ns
+from delta_common.cdr import peek_stamp_ns
 from delta_common.config import load_scenarios
-from delta_common.diagnostics import LEVEL_ERROR, REJECTED, WATCHDOG_TRIPS, LoopDiagnostics
+from delta_common.diagnostics import (
+    LEVEL_ERROR,
+    REJECTED,
+    WATCHDOG_TRIPS,
+    LoopDiagnostics,
+    RejectionLog,
+)
 from delta_common.discovery import wait_for_matched, wait_for_subscribers
 from delta_common.fast_loop import FastLoop, freeze_heap
 from delta_common.messages import (
@@ -96,6 +105,11 @@ SIMULATOR_PARAMS = (
 _EFFORT_COMMAND = effort_command_codec()
 
 
+def _stamp_or_unknown(raw: bytes) -> int:
+    """The stamp of a command read in place, -1 when the bytes do not say (O(1))."""
+    stamp = peek_stamp_ns(raw)
+    return -1 if stamp is None else stamp
+
 
 @contextlib.contextmanager
 def _quiet_stderr() -> Iterator[None]:
@@ -111,8 +125,22 @@ def _quiet_stderr() -> Iterator[None]:
         os.close(saved)
 
 
+#: Reasons of a rejection by stamp alone (constants: no text is built per message).
+NOT_AWAITED = "stamp does not answer the step awaited"
+IN_THE_FUTURE = "stamp is in the future of the plant"
+NOT_NEWER = "stamp is not newer than the command held"
+#: Messages taken per wake-up of the realtime loop before it looks at the clock again: a
+#: flood on /effort_command delays the step by at most one such batch (issue 13).
+MAX_TAKES_PER_WAKE = 32
+
+
 class CommandGate:
-    """Validation and watchdog of effort commands (ROS-free logic of both modes)."""
+    """Validation and watchdog of effort commands (ROS-free logic of both modes).
+
+    :meth:`offer` reads the stamp first (O(1), :func:`~delta_common.cdr.peek_stamp_ns`)
+    and decodes only a command that could be applied, so a flood of commands with wrong
+    stamps costs a few microseconds each. In realtime it keeps the newest valid command.
+    """
 
     def __init__(self, watchdog_ns: int) -> None:
         self.watchdog_ns = watchdog_ns
@@ -120,23 +148,36 @@ class CommandGate:
         self.stamp_ns: int | None = None
         self.tripped = False
         self.last_reason = ""
+        self.last_stamp_ns: int | None = None  # stamp of the last message offered
 
     def offer(self, raw: bytes, *, expected_ns: int | None = None,
               newest_allowed_ns: int | None = None) -> str | None:
-        """Accept a serialized command as the one to apply, or return why it is rejected."""
-        stamp, values, reason = _EFFORT_COMMAND.decode(raw)
-        if reason is None and expected_ns is not None and stamp != expected_ns:
-            reason = f"stamp {stamp} ns does not answer step {expected_ns} ns"
-        if reason is None and newest_allowed_ns is not None and stamp > newest_allowed_ns:
-            reason = f"stamp {stamp} ns is in the future (plant at {newest_allowed_ns} ns)"
-        if reason is None and self.stamp_ns is not None and stamp <= self.stamp_ns \
-                and expected_ns is None:
-            reason = f"stamp {stamp} ns is not newer than the last command"
+        """Accept a serialized command as the one to apply, or return why it is rejected
+        (a constant string for a rejection by stamp; :attr:`last_stamp_ns` has the stamp)."""
+        stamp = peek_stamp_ns(raw)
+        self.last_stamp_ns = stamp
+        reason = None if stamp is None else self._stamp_problem(stamp, expected_ns,
+                                                                newest_allowed_ns)
+        if reason is None:
+            stamp, values, reason = _EFFORT_COMMAND.decode(raw)
+            self.last_stamp_ns = stamp
+            if reason is None:
+                reason = self._stamp_problem(stamp, expected_ns, newest_allowed_ns)
         if reason is not None:
             self.last_reason = reason
             return reason
         self.torque[:] = values
         self.stamp_ns = stamp
+        return None
+
+    def _stamp_problem(self, stamp: int, expected_ns: int | None,
+                       newest_allowed_ns: int | None) -> str | None:
+        if expected_ns is not None:
+            return None if stamp == expected_ns else NOT_AWAITED
+        if newest_allowed_ns is not None and stamp > newest_allowed_ns:
+            return IN_THE_FUTURE
+        if self.stamp_ns is not None and stamp <= self.stamp_ns:
+            return NOT_NEWER
         return None
 
     def torque_at(self, now_ns: int) -> tuple[np.ndarray, bool]:
@@ -191,6 +232,7 @@ class SimulatorNode:
                                               PLANT_FAULTS),
                                     warn_counters=(WATCHDOG_TRIPS, REJECTED, MISSED_CYCLES))
         self.diag.set_value("mode", self.p.mode)
+        self.rejections = RejectionLog(self.log, self.diag)
         self.fault = ""
         self.prev_q: list[float] | None = None
 
@@ -202,7 +244,9 @@ class SimulatorNode:
         rate = 1e9 / self.period_ns
         qd = [(a - b) * rate for a, b in zip(q, prev, strict=True)] if prev else [0.0] * 3
         self.prev_q = q
-        self.state_pub.publish(self.state_layout.pack(q + qd + state.tau_applied.tolist(),
+        # effort = the drive torque of the step that ended now, before the gear's losses:
+        # what a CiA 402 drive reports as 0x6077 (docs/control.md); the TDE's τ_{t-L}.
+        self.state_pub.publish(self.state_layout.pack(q + qd + state.tau_drive.tolist(),
                                                       stamp))
         # The state first: it is on the lockstep critical path (each publish costs tens of
         # µs per matched reader in Fast DDS here, docs/benchmarks.md); pose and clock after.
@@ -223,11 +267,9 @@ class SimulatorNode:
             self.log.error(f"plant fault, safe state (zero torque) from now on: {self.fault}")
         return state
 
-    def _reject(self, raw: bytes, stamp: int, reason: str | None = None) -> None:
-        self.diag.count(REJECTED)
-        reason = reason or _EFFORT_COMMAND.decode(raw)[2] or \
-            f"stamp {stamp} ns is not the step awaited"
-        self.log.warning(f"rejected /effort_command: {reason}", throttle_duration_sec=1.0)
+    def _reject(self, raw: bytes, stamp: int | None, reason: str = NOT_AWAITED) -> None:
+        """Count a rejected command; at most one log line a second (RejectionLog)."""
+        self.rejections.reject(qos.EFFORT_COMMAND, reason, f"stamp {stamp} ns")
 
     def progress(self, k: int, started: float) -> None:
         steps = self.p.steps
@@ -266,7 +308,7 @@ class SimulatorNode:
             while True:
                 try:
                     msg = self.loop.wait_for_stamp(self.cmd_sub, stamp, timeout,
-                                                   stamp_of=stamp_ns,
+                                                   stamp_of=_stamp_or_unknown,
                                                    on_other=self._reject)
                 except TimeoutError:
                     self.log.error(f"lockstep: no /effort_command for step {k} (stamp "
@@ -278,7 +320,7 @@ class SimulatorNode:
                 reason = self.gate.offer(msg, expected_ns=stamp)
                 if reason is None:
                     break
-                self._reject(msg, stamp, reason)
+                self._reject(msg, self.gate.last_stamp_ns, reason)
             state = self.apply(k, self.gate.torque)
             self.diag.tick()
             if (k + 1) % PROGRESS_EVERY_STEPS == 0:
@@ -311,13 +353,16 @@ class SimulatorNode:
         for k in range(steps):
             next_tick += period
             answered = False
-            while True:  # take commands until this step's deadline
-                while (msg := self.loop.take(self.cmd_sub)) is not None:
+            while True:  # take commands until this step's deadline, a batch at a time
+                for _ in range(MAX_TAKES_PER_WAKE):
+                    msg = self.loop.take(self.cmd_sub)
+                    if msg is None:
+                        break
                     reason = self.gate.offer(msg, newest_allowed_ns=stamp)
                     if reason is None:
                         answered = answered or self.gate.stamp_ns == stamp
                     else:
-                        self._reject(msg, -1, reason)
+                        self._reject(msg, self.gate.last_stamp_ns, reason)
                 remaining = next_tick - time.perf_counter_ns()
                 if remaining <= 0:
                     break

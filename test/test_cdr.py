@@ -170,11 +170,16 @@ def test_effort_command_codec_rejects_with_a_reason(raw: bytes, reason: str) -> 
 def test_joint_states_and_reference_codecs() -> None:
     states = joint_states_codec()
     raw = states.layout.pack([0.1, 0.2, 0.3, 1, 2, 3, 4, 5, 6], STAMP)
-    assert states.decode(raw) == (STAMP, (0.1, 0.2, 0.3), None)
+    assert states.decode(raw) == (STAMP, (0.1, 0.2, 0.3, 4, 5, 6), None)  # q and efforts
     bridge_like = JointState(name=list(JOINT_NAMES), position=[0.1, 0.2, 0.3])  # no velocity
     assert states.decode(serialize_message(bridge_like))[1:] == ((0.1, 0.2, 0.3), None)
+    with_effort = JointState(name=list(JOINT_NAMES), position=[0.1, 0.2, 0.3],
+                             effort=[4.0, 5.0, 6.0])
+    assert states.decode(serialize_message(with_effort))[1:] == ((0.1, 0.2, 0.3, 4, 5, 6), None)
     nan = states.layout.pack([0.1, math.nan, 0.3, 1, 2, 3, 4, 5, 6], STAMP)
     assert states.decode(nan) == (STAMP, None, "position[1] is not finite (nan)")
+    inf = states.layout.pack([0.1, 0.2, 0.3, 1, 2, 3, 4, math.inf, 6], STAMP)
+    assert states.decode(inf) == (STAMP, None, "effort[1] is not finite (inf)")
     reference = reference_codec()
     values = [float(i) for i in range(9)]
     assert reference.decode(reference.layout.pack(values, STAMP)) == (STAMP, tuple(values), None)

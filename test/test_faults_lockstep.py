@@ -215,9 +215,9 @@ def test_rogue_traffic_changed_nothing(rogue_run) -> None:
     record = run_episode("tdcfos", "scenario1", max_steps=steps)
     n = len(record.q)
     q_graph = np.array([states[k * MS].position for k in range(n)])
-    tau_applied = np.array([states[k * MS].effort for k in range(n)])
+    tau_drive = np.array([states[k * MS].effort for k in range(n)])  # effort = drive torque
     assert np.abs(q_graph - record.q).max() < 1e-9
-    assert np.abs(tau_applied - record.tau_applied).max() < 1e-9
+    assert np.abs(tau_drive - record.tau_drive).max() < 1e-9
 
 
 def test_dead_controller_stops_lockstep_simulator(rogue_run) -> None:
@@ -246,10 +246,11 @@ def test_simulator_without_controller_stops_at_startup() -> None:
 BAD_STEPS = 10  # steps answered with four bad commands before the good one
 
 
-def peak_joint_torque(robot: dict) -> float:
-    """Joint-side peak torque of a drive: i_peak * K_t * N * eta (delta_sim.actuator)."""
+def peak_drive_torque(robot: dict) -> float:
+    """Peak drive torque at the joint, before the gear's losses: i_peak * K_t * N (what
+    /joint_states effort reports, delta_sim.actuator; the gear delivers eta times that)."""
     motor, gear = robot["motor"], robot["gear"]
-    return motor["peak_current"] * motor["torque_constant"] * gear["ratio"] * gear["efficiency"]
+    return motor["peak_current"] * motor["torque_constant"] * gear["ratio"]
 
 
 def _rogue_controller(probe: GraphProbe, state: JointState) -> None:
@@ -291,8 +292,8 @@ def rogue_controller_run(tmp_path_factory):
 
 
 def test_torque_clamped_to_motor_limit(rogue_controller_run) -> None:
-    peak = peak_joint_torque(load_robot())
-    assert 1.9 < peak < 1.95  # 8 A * 0.0235 N*m/A * 12 * 0.85
+    peak = peak_drive_torque(load_robot())
+    assert 2.25 < peak < 2.26  # 8 A * 0.0235 N*m/A * 12
     states = rogue_controller_run["probe"].by_stamp(qos.JOINT_STATES)
     effort = np.array([m.effort for m in states.values()])
     assert np.all(np.isfinite(effort))

@@ -146,9 +146,9 @@ def test_two_hosts_equal_one_host(two_host_run) -> None:
     assert sorted(states) == [k * 1_000_000 for k in range(STEPS + 1)]
     record = run_episode("tdcfos", "scenario1", max_steps=STEPS)
     q = np.array([states[k * 1_000_000][0] for k in range(STEPS)])
-    tau_applied = np.array([states[k * 1_000_000][1] for k in range(STEPS)])
+    tau_drive = np.array([states[k * 1_000_000][1] for k in range(STEPS)])  # effort
     assert np.abs(q - record.q).max() < 1e-9
-    assert np.abs(tau_applied - record.tau_applied).max() < 1e-9
+    assert np.abs(tau_drive - record.tau_drive).max() < 1e-9
     assert np.ptp(record.q, axis=0).max() > 0.05  # the robot moved
 
 

@@ -55,14 +55,14 @@ def test_lockstep_equals_headless(graph_run) -> None:
     messages = graph_run.messages
     states = messages["/joint_states"]
     q_graph = np.array([states[s].position for s in stamps])
-    tau_applied_graph = np.array([states[s].effort for s in stamps])
+    tau_drive_graph = np.array([states[s].effort for s in stamps])  # effort = drive torque
     tau_graph = np.array([messages["/effort_command"][s].effort for s in stamps])
     poses = messages["/platform_pose"]
     plate_graph = np.array([[poses[s].point.x, poses[s].point.y, poses[s].point.z]
                             for s in stamps])
     assert np.abs(q_graph - record.q).max() < 1e-9
     assert np.abs(tau_graph - record.tau).max() < 1e-9
-    assert np.abs(tau_applied_graph - record.tau_applied).max() < 1e-9
+    assert np.abs(tau_drive_graph - record.tau_drive).max() < 1e-9
     assert np.abs(plate_graph - record.plate).max() < 1e-9
     # The run moved: the comparison is not between two robots at rest.
     assert np.ptp(record.q, axis=0).max() > 0.05

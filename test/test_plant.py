@@ -210,6 +210,10 @@ def test_torque_goes_through_the_actuator_model(plant: DeltaPlant) -> None:
     plant.reset(Q_A)
     state = plant.step([0.1, -0.2, 5.0])
     np.testing.assert_allclose(state.tau_applied, [eta * 0.1, eta * -0.2, cap], rtol=1e-12)
+    # The drive torque (/joint_states effort, 0x6077): the command itself where the drive
+    # delivered it, the limit where it clipped (before the gear's losses).
+    assert state.tau_drive[0] == 0.1 and state.tau_drive[1] == -0.2
+    assert state.tau_drive[2] == pytest.approx(cap / eta, rel=1e-12)
     state = plant.step(np.zeros(3))
     assert np.all(state.tau_friction * state.qd_true <= 0.0)    # friction opposes motion
     assert np.any(state.tau_friction != 0.0)

@@ -21,12 +21,12 @@ import numpy as np
 import pytest
 
 from delta_common.config import load_robot
+from delta_common.robot_config import as_robot_config
 from delta_control.fractional import StreamingGL
 from delta_control.laws import (
     ControllerInputError,
     ControllerParameterError,
     ControllerParams,
-    drive_torque_limit,
     make_law,
 )
 from delta_control.tde import TimeDelayEstimator
@@ -51,7 +51,7 @@ def test_torque_limit_defaults_to_the_drive_limit_of_robot_yaml() -> None:
     motor = ROBOT["motor"]
     expected = motor["peak_current"] * motor["torque_constant"] * ROBOT["gear"]["ratio"]
     np.testing.assert_allclose(params.torque_limit, [expected] * 3, rtol=1e-15)
-    assert drive_torque_limit() == pytest.approx(expected, rel=1e-15)
+    assert as_robot_config().drive_torque_limit == pytest.approx(expected, rel=1e-15)
     assert params.tde_torque == "applied"
     assert params.tde_carry >= 0.0
     # The controller's belief about the plant's watchdog is the simulator's default.
@@ -111,7 +111,7 @@ def _saturation_run(law: str, amps: float, **changes: object):
 
 def _new_saturation_run(law: str, amps: float, **changes: object):
     cfg = _robot_with_peak_current(amps)
-    limit = drive_torque_limit(cfg)
+    limit = as_robot_config(cfg).drive_torque_limit
     params = ControllerParams(torque_limit=limit, **changes)
     law_object = make_law(law, params)
     sums, delayed = [], []
@@ -268,11 +268,10 @@ def test_estimator_holds_n_hat_while_the_second_difference_spans_a_gap() -> None
 def _recorded_inputs(law: str, steps: int) -> list[tuple]:
     """An input sequence from the real plant: (q, q_d, q̇_d, q̈_d, drive torque) per step."""
     record = run_episode(law, "scenario1", max_steps=steps)
-    from delta_traj.kinematics import DeltaGeometry
-    from delta_traj.trajectory import JointReference, PickAndPlaceTrajectory
-
     from delta_common.config import load_scenarios
     from delta_common.timebase import step_time
+    from delta_traj.kinematics import DeltaGeometry
+    from delta_traj.trajectory import JointReference, PickAndPlaceTrajectory
 
     reference = JointReference(DeltaGeometry.from_config(ROBOT),
                                PickAndPlaceTrajectory.from_config(load_scenarios(), "scenario1"))
