@@ -193,7 +193,7 @@ class VisualizerNode:
         if reason is not None or values is None:
             self._reject(qos.JOINT_STATES, reason or "no positions")
             return None
-        return stamp, values
+        return stamp, values[:3]  # positions (the codec adds the efforts when present)
 
     def reference_of(self, raw: bytes) -> tuple[int, tuple[float, ...]] | None:
         """``(stamp_ns, q_d)`` of a serialized ``/reference`` (None: rejected)."""

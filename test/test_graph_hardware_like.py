@@ -73,7 +73,7 @@ def test_hardware_like_lockstep_equals_headless(lockstep_run) -> None:
     np.testing.assert_array_equal(np.array([states[s].position for s in stamps]), record.q)
     np.testing.assert_array_equal(np.array([commands[s].effort for s in stamps]), record.tau)
     np.testing.assert_array_equal(np.array([states[s].effort for s in stamps]),
-                                  record.tau_applied)
+                                  record.tau_drive)  # effort = drive torque (0x6077)
     # The delay line is in effect: the applied torque lags the command.
     assert np.all(record.tau_applied[1] == 0.0) and np.any(record.tau[0] != 0.0)
 
@@ -119,14 +119,14 @@ def realtime_run(tmp_path_factory):
 
 
 def test_command_delay_holds_in_realtime(realtime_run) -> None:
-    """The effort of state j is the torque applied during step j - 1, i.e. eta times the
-    command the drive latched d steps before; its value names the step it answered. So
+    """The effort of state j is the drive torque of step j - 1, i.e. the command the drive
+    latched d steps before (before the gear's losses); its value names the step it
+    answered. So
     j - (that step) is d + 1 when the answer made its step, more when it came late, and
     never less."""
-    eta = load_robot_config().gear.efficiency
     lags = []
     for stamp, state in realtime_run.items():
-        code = abs(state.effort[0]) / eta / CODE_UNIT
+        code = abs(state.effort[0]) / CODE_UNIT
         if code < 0.5:
             continue                                 # zero torque: start or watchdog
         answered = round(code) - 1                   # step % CODE_RANGE of the command
