@@ -278,3 +278,17 @@ def test_encoder_delay_reports_the_count_of_d_steps_ago() -> None:
     np.testing.assert_array_equal(late[:delay], np.broadcast_to(now[0], (delay, 3)))
     np.testing.assert_array_equal(_field(late_states, "q_true"), _field(_run(BASE, torques),
                                                                          "q_true"))
+
+
+# ------------------------------------------------------------------------ drive torque
+
+def test_drive_torque_is_the_actual_current_before_gear_losses() -> None:
+    ideal = _run(BASE, np.full((3, 3), -0.3))
+    np.testing.assert_array_equal(ideal[-1].tau_drive, np.full(3, -0.3))   # as commanded
+    lagged = _run(BASE.with_overrides({"motor.current_loop_bandwidth_hz": 200.0}),
+                  np.full((3, 3), -0.3))
+    per_amp = BASE.gear.ratio * BASE.motor.torque_constant
+    for s in lagged[1:]:
+        np.testing.assert_allclose(s.tau_drive, per_amp * s.current, rtol=1e-15)
+        np.testing.assert_allclose(s.tau_applied, ETA * s.tau_drive, rtol=1e-12)
+    assert np.all(np.abs(lagged[1].tau_drive) < 0.5 * 0.3)              # still rising
