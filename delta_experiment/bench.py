@@ -329,13 +329,18 @@ class GraphVariant:
     recorder_only: bool = False
     #: Node start order (None: the runner's, delta_experiment.graph.START_ORDER).
     start_order: tuple[str, ...] | None = None
+    #: Run delta_visualizer (/robot_markers), as delta_experiment does.
+    visualizer: bool = True
 
 
 #: ``default`` is the graph as ``delta_experiment`` starts it (delta_experiment.graph: the
 #: large-SHM Fast DDS profile, ``recorders:=1`` with the recorder); the transport variants
 #: use Fast DDS's builtin transports instead of the profile.
 GRAPH_VARIANTS: dict[str, GraphVariant] = {
-    "default": GraphVariant("as delta_experiment runs it (large-SHM Fast DDS profile)"),
+    "default": GraphVariant("as delta_experiment runs it (large-SHM Fast DDS profile, "
+                            "delta_visualizer)"),
+    "no_visualizer": GraphVariant("without delta_visualizer (/robot_markers): the runner "
+                                  "before issue 18", visualizer=False),
     "fastdds_defaults": GraphVariant("Fast DDS defaults (no profile)", large_shm_profile=False),
     "shm": GraphVariant("FASTDDS_BUILTIN_TRANSPORTS=SHM", {"FASTDDS_BUILTIN_TRANSPORTS": "SHM"},
                         large_shm_profile=False),
@@ -463,9 +468,12 @@ def run_lockstep_once(domain: int, out_dir: Path, steps: int, recorder: bool,
                                      prio["trajectory"], *variant.trajectory),
             "simulator": _node_argv(
                 "delta_sim.node", "mode:=lockstep", f"steps:={steps}",
-                f"expected_subscribers:={3 if recorder else 2}", "lockstep_timeout:=30.0",
-                *recorders, prio["simulator"], *variant.simulator),
+                f"expected_subscribers:={2 + int(recorder) + int(variant.visualizer)}",
+                "lockstep_timeout:=30.0", *recorders, prio["simulator"], *variant.simulator),
         }
+        if variant.visualizer:  # normal scheduling, as in the runner
+            argvs["visualizer"] = _node_argv("delta_viz.node", "scenario:=scenario1",
+                                             "law:=tdcfos", *recorders)
         if recorder:
             argvs["recorder"] = _node_argv(
                 "delta_bag.recorder_node", f"bag_path:={out_dir / 'bag'}",
@@ -602,7 +610,7 @@ def bench_graph(args: argparse.Namespace, figures: dict[str, Any]) -> dict[str, 
         rows.append([key, summary["steady_rtf_median"], f"{min(rtf):.3f}-{max(rtf):.3f}",
                      summary["start_to_done_rtf_median"], f"{summary['ratio_to_headless']:.4f}",
                      *(f"{cpu.get(n, math.nan):.0f}" for n in
-                       ("simulator", "controller", "trajectory", "recorder")),
+                       ("simulator", "controller", "trajectory", "recorder", "visualizer")),
                      f"{summary['cpu_us_per_step_total_median']:.0f}",
                      " / ".join(f"{r['load_average'][0]:.1f}" for r in group),
                      " / ".join(f"{r['other_cores']:.2f}" for r in group),
@@ -611,7 +619,8 @@ def bench_graph(args: argparse.Namespace, figures: dict[str, Any]) -> dict[str, 
     print_table(f"graph (lockstep, {steps / 1000:.0f} s simulated, steady window from step "
                 f"{WARMUP_STEPS}; headless {headless:.0f} steps/s)",
                 ["variant", "sim s / wall s (median)", "range", "start to done",
-                 "ratio to headless", "CPU us/step sim", "ctl", "traj", "rec", "total",
+                 "ratio to headless", "CPU us/step sim", "ctl", "traj", "rec", "viz",
+                 "total",
                  "load avg at start", "other processes [cores]",
                  "missing in bag: data / clock (worst run)"], rows)
     return out
@@ -761,15 +770,17 @@ def _diag_number(values: dict[str, str], key: str) -> float:
 #: Realtime variants: SCHED_FIFO priority of the simulator, controller and trajectory
 #: (0: normal scheduling); the recorder and this process keep normal scheduling.
 #: Realtime variants: the runner's ``--realtime-priority`` setting of each.
-REALTIME_VARIANTS: dict[str, tuple[str, str]] = {
-    "plain": ("off", "off"),         # normal scheduling, CPUs may halt when idle
-    "fifo": ("50", "off"),           # the runner's SCHED_FIFO layout (recorder at 40)
-    "fifo_idle_poll": ("50", "auto"),  # and idle CPUs poll (idle_polling)
+#: Third item: whether delta_visualizer (/robot_markers, normal scheduling) runs too.
+REALTIME_VARIANTS: dict[str, tuple[str, str, bool]] = {
+    "plain": ("off", "off", False),    # normal scheduling, CPUs may halt when idle
+    "fifo": ("50", "off", False),      # the runner's SCHED_FIFO layout (recorder at 40)
+    "fifo_idle_poll": ("50", "auto", False),  # and idle CPUs poll (idle_polling)
+    "fifo_markers": ("50", "off", True),  # fifo with the visualiser's markers on
 }
 
 
 def run_realtime_once(domain: int, out_dir: Path, args: argparse.Namespace,
-                      variant: tuple[str, str]) -> dict[str, Any]:
+                      variant: tuple[str, str, bool]) -> dict[str, Any]:
     """One realtime run of the graph with the listener; its figures (see the module doc)."""
     from delta_common.processes import ProcessSet
 
@@ -785,13 +796,14 @@ def run_realtime_once(domain: int, out_dir: Path, args: argparse.Namespace,
     steal_before = steal_ms()
     from delta_experiment.graph import start_in_order
 
-    priority, idle_poll = variant
+    priority, idle_poll, visualizer = variant
     listener: SampleListener | None = None
     try:
         with idle_polling(idle_poll) as polling, \
                 ProcessSet(domain, out_dir / "logs", extra_env=env) as procs:
             prio = _priorities(priority, "realtime")
-            readers = 3 + int(recorder)  # controller, trajectory, this listener, recorder
+            # controller, trajectory, this listener, recorder, visualiser
+            readers = 3 + int(recorder) + int(visualizer)
             argvs = {
                 "controller": _node_argv("delta_control.node", "law:=tdcfos",
                                          "mode:=realtime", prio["controller"]),
@@ -806,6 +818,9 @@ def run_realtime_once(domain: int, out_dir: Path, args: argparse.Namespace,
                 argvs["recorder"] = _node_argv(
                     "delta_bag.recorder_node", f"bag_path:={out_dir / 'bag'}",
                     "scenario:=scenario1", "law:=tdcfos", prio["recorder"])
+            if visualizer:
+                argvs["visualizer"] = _node_argv("delta_viz.node", "scenario:=scenario1",
+                                                 "law:=tdcfos")
             # The runner's order, and the listener last: DDS delivers to the readers in
             # the order they were matched, so the instrument does not delay the loop.
             sim = start_in_order(procs, argvs)["simulator"]
@@ -839,6 +854,7 @@ def run_realtime_once(domain: int, out_dir: Path, args: argparse.Namespace,
     faulted = "safe state" in sim.read_log()
     fig.update({
         "seconds": args.realtime_seconds, "recorder": recorder, "fifo_priority": priority,
+        "visualizer": visualizer,
         "idle_cpus_poll": polling,
         "large_shm_profile": bool(env),
         "listener_dds_threads_fifo": listener.fifo,
@@ -1268,7 +1284,8 @@ def build_parser() -> argparse.ArgumentParser:
                         default=list(REALTIME_VARIANTS),
                         help="comma-separated: plain (normal scheduling), fifo (the "
                         "runner's layout: simulator and controller SCHED_FIFO 50, trajectory "
-                        "49, recorder 40), fifo_idle_poll (and idle CPUs poll)")
+                        "49, recorder 40), fifo_idle_poll (and idle CPUs poll), "
+                        "fifo_markers (fifo with delta_visualizer's markers on)")
     parser.add_argument("--realtime-fastdds-defaults", action="store_true",
                         help="realtime nodes without the runner's large-SHM profile")
     parser.add_argument("--realtime-lookahead", type=int, default=20,

@@ -160,13 +160,14 @@ class _Scene:
         ax.set_xlim(centre[0] - half, centre[0] + half)
         ax.set_ylim(centre[1] - half, centre[1] + half)
         ax.set_zlim(centre[2] - half, centre[2] + half)
-        ax.set_box_aspect((1, 1, 1))
-        ax.view_init(elev=18, azim=-60)
+        ax.set_box_aspect((1, 1, 1), zoom=1.3)
+        ax.view_init(elev=14, azim=-60)
         ax.set_axis_off()
         self.fig.text(0.02, 0.95, track.title, fontsize=11)
         ax.legend(loc="upper right", fontsize=8, frameon=False)
-        self.arms = [ax.plot([], [], [], color="tab:orange", lw=3.5)[0] for _ in range(3)]
-        self.rods = [ax.plot([], [], [], color="tab:blue", lw=1.5)[0] for _ in range(6)]
+        # One line per colour, segments apart by NaN: 4 draws per frame instead of 11.
+        self.arms = ax.plot([], [], [], color="tab:orange", lw=3.5)[0]
+        self.rods = ax.plot([], [], [], color="tab:blue", lw=1.5)[0]
         self.plate = ax.plot([], [], [], color="tab:green", lw=2.5)[0]
         self.trail = ax.plot([], [], [], color="goldenrod", lw=1.5)[0]
         self.radius = g.plate_radius
@@ -187,8 +188,9 @@ class _Scene:
                              facecolor="tab:blue")
         self.fig.add_artist(self.bar)
         self.clock = self.fig.text(0.02, 0.905, "", fontsize=9)
-        self.warning = self.fig.text(0.02, 0.86, "", fontsize=9, color="tab:red")
-        self.animated = [*self.arms, *self.rods, self.plate, self.trail, self.cursor,
+        self.warning = self.fig.text(0.02, 0.86, "joint angles do not close the loops here",
+                                     fontsize=9, color="tab:red", visible=False)
+        self.animated = [self.arms, self.rods, self.plate, self.trail, self.cursor,
                          self.bar, self.clock, self.warning]
         for artist in self.animated:
             artist.set_animated(True)
@@ -196,34 +198,29 @@ class _Scene:
         self.background = self.canvas.copy_from_bbox(self.fig.bbox)
 
     def render(self, t: float, index: int) -> np.ndarray:
-        """The RGB pixels (HEIGHT, WIDTH, 3) of the frame at plant time ``t`` (sample
-        ``index``)."""
+        """The RGBA pixels (HEIGHT, WIDTH, 4) of the frame at plant time ``t`` (sample
+        ``index``); a view of the canvas, valid until the next call."""
         track, style = self.track, self.style
         try:
             pose = robot_pose(style, track.q[index])
         except (KinematicsError, ValueError):
             pose = None  # these angles do not close the loops: no robot in this frame
         nothing = ([], [], [])
-        for i, line in enumerate(self.arms):
-            line.set_data_3d(*(np.stack([pose.shoulders[i], pose.elbows[i]]).T
-                               if pose is not None else nothing))
-        for i in range(3):
-            for side in range(2):
-                self.rods[2 * i + side].set_data_3d(*(pose.rods[i, side].T
-                                                      if pose is not None else nothing))
         if pose is not None:
+            self.arms.set_data_3d(*_segments(np.stack([pose.shoulders, pose.elbows], axis=1)))
+            self.rods.set_data_3d(*_segments(pose.rods.reshape(6, 2, 3)))
             plate = np.vstack([pose.plate_triangle, pose.plate_triangle[:1]])
             self.plate.set_data_3d(*plate.T)
         else:
-            self.plate.set_data_3d(*nothing)
+            for line in (self.arms, self.rods, self.plate):
+                line.set_data_3d(*nothing)
         start = max(0, index - 2000)  # the last 2 s of the actual path
         trail, ok = plates_where_closed(style, track.q[start:index + 1:10])
         trail = trail[ok]
         if pose is not None:
             trail = np.vstack([trail, pose.plate])
         self.trail.set_data_3d(*trail.T)
-        self.warning.set_text("" if pose is not None else
-                              "joint angles do not close the loops here")
+        self.warning.set_visible(pose is None)
         self.cursor.set_xdata([track.t[index], track.t[index]])
         total = track.duration
         fraction = 0.0 if total <= 0 else min(max((t - track.t[0]) / total, 0.0), 1.0)
@@ -231,10 +228,18 @@ class _Scene:
         self.clock.set_text(f"t = {t:5.2f} / {total:.2f} s  (x{self.speed:g})")
         self.canvas.restore_region(self.background)
         for artist in self.animated:
-            (artist.axes or self.fig).draw_artist(artist)
+            if artist.get_visible():
+                (artist.axes or self.fig).draw_artist(artist)
         self.canvas.blit(self.fig.bbox)
-        rgba = np.asarray(self.canvas.buffer_rgba())
-        return np.ascontiguousarray(rgba[:, :, :3])
+        return np.asarray(self.canvas.buffer_rgba())
+
+
+def _segments(ends: FloatArray) -> FloatArray:
+    """x, y, z rows of line segments ``ends`` (n, 2, 3) joined by NaN breaks (one line)."""
+    n = ends.shape[0]
+    out = np.full((n, 3, 3), np.nan)
+    out[:, :2] = ends
+    return out.reshape(-1, 3).T
 
 
 def _write_mp4(frames: Any, path: Path, fps: float, ffmpeg: str) -> None:
@@ -242,7 +247,7 @@ def _write_mp4(frames: Any, path: Path, fps: float, ffmpeg: str) -> None:
 
     os.environ.setdefault("IMAGEIO_FFMPEG_EXE", ffmpeg)
     writer = imageio_ffmpeg.write_frames(str(path), (WIDTH, HEIGHT), fps=fps, codec="libx264",
-                                         pix_fmt_in="rgb24", pix_fmt_out="yuv420p",
+                                         pix_fmt_in="rgba", pix_fmt_out="yuv420p",
                                          macro_block_size=16, ffmpeg_log_level="error",
                                          output_params=["-preset", "veryfast", "-crf", "28"])
     writer.send(None)  # start ffmpeg
@@ -256,7 +261,8 @@ def _write_mp4(frames: Any, path: Path, fps: float, ffmpeg: str) -> None:
 def _write_gif(frames: Any, path: Path, fps: float) -> None:
     from PIL import Image
 
-    images = [Image.fromarray(f).quantize(colors=64, method=Image.Quantize.MEDIANCUT)
+    images = [Image.fromarray(f[:, :, :3]).quantize(colors=64,
+                                                     method=Image.Quantize.MEDIANCUT)
               for f in frames]
     if not images:
         raise AnimationError("no frame to write")
