@@ -65,6 +65,7 @@ from typing import Any
 
 import numpy as np
 
+from delta_bag.topics import GRAPH_TOPICS, VISUAL_TOPICS
 from delta_common.cdr import stamp_ns
 
 #: Domain IDs of the benchmark's graphs (tests and the runner use others).
@@ -473,7 +474,8 @@ def run_lockstep_once(domain: int, out_dir: Path, steps: int, recorder: bool,
         }
         if variant.visualizer:  # normal scheduling, as in the runner
             argvs["visualizer"] = _node_argv("delta_viz.node", "scenario:=scenario1",
-                                             "law:=tdcfos", *recorders)
+                                             "law:=tdcfos", "reference_source:=scenario",
+                                             *recorders)
         if recorder:
             argvs["recorder"] = _node_argv(
                 "delta_bag.recorder_node", f"bag_path:={out_dir / 'bag'}",
@@ -519,7 +521,10 @@ def run_lockstep_once(domain: int, out_dir: Path, steps: int, recorder: bool,
         # Steps whose sample is missing from the bag, over the 1 kHz data topics (a variant
         # must not look faster by losing data); /clock is keep-last 10 and counted apart.
         "bag_missing": {t: max(0, steps - n) for t, n in bag_counts.items()
-                        if t != "/diagnostics" and not (t == "/clock" and not n)}
+                        if t in GRAPH_TOPICS and t != "/diagnostics"
+                        and not (t == "/clock" and not n)},
+        # The visual topics (delta_viz): one /robot_description, markers at their rate.
+        "bag_visual": {t: n for t, n in bag_counts.items() if t in VISUAL_TOPICS}
         if recorder else {},
         "progress": [[m.step, m.log_s] for m in marks],
         "pids": pids,
@@ -820,7 +825,7 @@ def run_realtime_once(domain: int, out_dir: Path, args: argparse.Namespace,
                     "scenario:=scenario1", "law:=tdcfos", prio["recorder"])
             if visualizer:
                 argvs["visualizer"] = _node_argv("delta_viz.node", "scenario:=scenario1",
-                                                 "law:=tdcfos")
+                                                 "law:=tdcfos", "reference_source:=scenario")
             # The runner's order, and the listener last: DDS delivers to the readers in
             # the order they were matched, so the instrument does not delay the loop.
             sim = start_in_order(procs, argvs)["simulator"]

@@ -167,9 +167,11 @@ def run_one(domain: int, spec: RunSpec, prefix: str, extra_params: list[str],
     robot = [f"robot_config:={Path(robot_config).resolve()}"] if robot_config else []
     argvs: dict[str, list[str]] = {}
     if visualizer:
+        # The reference from the scenario, not /reference: one delivery per step fewer
+        # for the trajectory node (docs/visualization.md).
         argvs["visualizer"] = node_argv(
             "delta_viz.node", f"scenario:={spec.scenario}", f"law:={spec.law}",
-            "recorders:=1", *robot)
+            "reference_source:=scenario", "recorders:=1", *robot)
     with ProcessSet(domain, spec.logs, extra_env=env) as procs:
         # No use_sim_time for controller and trajectory: their time is the stamps of the
         # messages they take, and rclpy's /clock reader would cost the simulator two

@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import IntEnum
 from functools import cached_property
@@ -48,6 +48,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from delta_common.robot_config import RobotConfig, as_robot_config
+from delta_common.timebase import stamp_to_seconds
 from delta_traj.kinematics import DeltaGeometry, KinematicsError, forward
 
 FloatArray = NDArray[np.float64]
@@ -390,6 +391,27 @@ class MarkerFrame:
     rmse: FloatArray | None    # running RMSE per joint (rad)
 
 
+class ScenarioReference:
+    """``stamp_ns -> q_d`` of a scenario computed as delta_trajectory does, without its topic.
+
+    Trajectory time is ``stamp - origin`` with ``origin`` the first stamp asked for (the
+    trajectory node's rule: the first ``/joint_states`` sample it sees), through
+    :meth:`delta_traj.trajectory.JointReference.sample_tuple`, so the angles are the ones
+    the trajectory node publishes for that stamp, to the bit, as long as both saw the same
+    first sample (the runner makes the simulator wait for this node's reader too). It
+    spares the trajectory node one delivery of ``/reference`` per step (docs/visualization.md).
+    """
+
+    def __init__(self, reference: Any) -> None:
+        self.reference = reference  # a delta_traj.trajectory.JointReference
+        self.origin_ns: int | None = None
+
+    def __call__(self, stamp_ns: int) -> tuple[float, ...]:
+        if self.origin_ns is None:
+            self.origin_ns = stamp_ns
+        return self.reference.sample_tuple(stamp_to_seconds(stamp_ns - self.origin_ns))[0]
+
+
 class DeltaMarkers:
     """Turns the stream of states (and references) into marker frames at ``rate_hz``.
 
@@ -409,7 +431,8 @@ class DeltaMarkers:
 
     def __init__(self, style: SceneStyle, *, rate_hz: float = 30.0,
                  trail_duration_s: float = 2.0, desired_path: FloatArray | None = None,
-                 law: str = "", scenario: str = "", hold_s: float = 0.2) -> None:
+                 law: str = "", scenario: str = "", hold_s: float = 0.2,
+                 reference_of: Callable[[int], Sequence[float]] | None = None) -> None:
         self.style = style
         self.frames = FrameClock(rate_hz)
         self.trail_clock = FrameClock(TRAIL_RATE_HZ)
@@ -417,6 +440,9 @@ class DeltaMarkers:
         self.references = ReferenceBook()
         self.rmse = RunningRmse()
         self.hold_ns = round(hold_s * NS_PER_S)
+        #: ``stamp_ns -> q_d`` computed here instead of the references added (then no state
+        #: waits): see :class:`ScenarioReference`.
+        self.reference_of = reference_of
         self.rejected = 0
         self.last_rejection = ""
         self._waiting: deque[tuple[int, tuple[float, float, float], int]] = deque()
@@ -453,7 +479,8 @@ class DeltaMarkers:
         waiting, book = self._waiting, self.references
         while waiting:
             stamp, angles, taken = waiting[0]
-            if not (book.has(stamp) or book.newest > stamp or now_ns - taken >= self.hold_ns):
+            if self.reference_of is None and not (
+                    book.has(stamp) or book.newest > stamp or now_ns - taken >= self.hold_ns):
                 break
             waiting.popleft()
             try:
@@ -480,7 +507,8 @@ class DeltaMarkers:
         new_frame = self.frames.is_new(stamp_ns)
         # The frame's pose may raise (loops do not close): before anything is changed.
         pose = robot_pose(self.style, angles) if new_frame else None
-        q_d = self.references.take(stamp_ns)
+        q_d = (self.references.take(stamp_ns) if self.reference_of is None
+               else self.reference_of(stamp_ns))
         error = None
         if q_d is not None:
             error = (q_d[0] - angles[0], q_d[1] - angles[1], q_d[2] - angles[2])
@@ -569,7 +597,22 @@ def plate_task_position(style: SceneStyle, pose: RobotPose) -> FloatArray:
     return style.geometry.base_to_task(pose.plate)
 
 
-__all__ = ["DeltaMarkers", "FrameClock", "KinematicsError", "MarkerFrame", "MarkerKind",
-           "MarkerSpec", "ReferenceBook", "RobotPose", "RunningRmse", "SceneStyle", "Trail",
-           "planned_path", "plate_task_position", "robot_pose", "side_triangle",
-           "thin_polyline"]
+__all__ = [
+    "DeltaMarkers",
+    "FrameClock",
+    "KinematicsError",
+    "MarkerFrame",
+    "MarkerKind",
+    "MarkerSpec",
+    "ReferenceBook",
+    "RobotPose",
+    "RunningRmse",
+    "ScenarioReference",
+    "SceneStyle",
+    "Trail",
+    "planned_path",
+    "plate_task_position",
+    "robot_pose",
+    "side_triangle",
+    "thin_polyline",
+]

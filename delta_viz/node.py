@@ -15,10 +15,13 @@ Publishes
   the Foxglove layout's error plot; no topic of the loop carries the error).
 
 from ``/joint_states`` (measured angles: the simulator or the CAN bridge alike) and
-``/reference`` (paired by stamp). This node is off the 1 kHz critical path: nothing waits
-for it, it never wakes per message (it sleeps ``poll_period``, then takes every waiting
-message at once, like the recorder), and its subscriptions keep ``queue_depth`` samples,
-so a starved visualiser loses nothing and falls behind instead (docs/visualization.md).
+``/reference`` (paired by stamp; with ``reference_source:=scenario`` the reference is
+computed from the scenario instead, as delta_trajectory does, and ``/reference`` is not
+read: one delivery per step fewer for the trajectory node). This node is off the 1 kHz
+critical path: nothing waits for it, it never wakes per message (it sleeps
+``poll_period``, then takes every waiting message at once, like the recorder), and its
+subscriptions keep ``queue_depth`` samples, so a starved visualiser loses nothing and
+falls behind instead (docs/visualization.md).
 Bad messages (other layouts with wrong names or non-finite values, angles whose loops do
 not close) are counted as rejected on ``/diagnostics`` and skipped.
 """
@@ -52,8 +55,20 @@ from delta_common.ros_params import (
 from delta_common.stop import StopRequested
 from delta_common.timebase import stamp_to_seconds
 from delta_sim.model import build_urdf
-from delta_traj.trajectory import PickAndPlaceTrajectory, TrajectoryError, scenario_names
-from delta_viz.markers import DeltaMarkers, MarkerFrame, MarkerSpec, SceneStyle, planned_path
+from delta_traj.trajectory import (
+    JointReference,
+    PickAndPlaceTrajectory,
+    TrajectoryError,
+    scenario_names,
+)
+from delta_viz.markers import (
+    DeltaMarkers,
+    MarkerFrame,
+    MarkerSpec,
+    ScenarioReference,
+    SceneStyle,
+    planned_path,
+)
 
 NODE_NAME = "delta_visualizer"
 FRAME_ID = "base"
@@ -68,6 +83,11 @@ VISUALIZER_PARAMS = (
               "('' = none)", choices=("", "scenario1", "scenario2"), read_only=True),
     ParamSpec("law", "", "control law named in the text marker (e.g. tdcfos)",
               read_only=True),
+    ParamSpec("reference_source", "topic", "where q_d of the error and RMSE comes from: "
+              "'topic' = /reference (any trajectory source, one more reader of it), "
+              "'scenario' = computed from the scenario as delta_trajectory does (no "
+              "/reference reader: what delta_experiment uses)",
+              choices=("topic", "scenario"), read_only=True),
     ParamSpec("robot_config", "", "robot YAML the plant is built from (empty: "
               "config/robot.yaml)", read_only=True),
     ParamSpec("scenarios_config", "", "scenarios YAML (empty: config/scenarios.yaml)",
@@ -145,6 +165,11 @@ class VisualizerNode:
         robot_cfg = load_config(load_robot_config, "robot_config", self.p.robot_config)
         style = SceneStyle.from_config(robot_cfg)
         path = None
+        reference_of = None
+        if self.p.reference_source == "scenario" and not self.p.scenario:
+            raise ParameterValidationError("parameter 'reference_source': 'scenario' needs a "
+                                           "scenario (parameter 'scenario')",
+                                           "reference_source")
         if self.p.scenario:
             scenarios_cfg = load_config(load_scenarios, "scenarios_config", self.p.scenarios_config)
             if self.p.scenario not in scenario_names(scenarios_cfg):
@@ -157,10 +182,14 @@ class VisualizerNode:
                 raise ParameterValidationError(f"parameter 'scenario': {exc}",
                                                "scenario") from None
             path = planned_path(style.geometry, trajectory)
+            if self.p.reference_source == "scenario":
+                reference_of = ScenarioReference(
+                    JointReference(style.geometry, trajectory, check_step=None))
         self.urdf = build_urdf(robot_cfg)
         self.scene = DeltaMarkers(style, rate_hz=self.p.marker_rate,
                                   trail_duration_s=self.p.trail_duration, desired_path=path,
-                                  law=self.p.law, scenario=self.p.scenario)
+                                  law=self.p.law, scenario=self.p.scenario,
+                                  reference_of=reference_of)
         self.arrays = MarkerArrayBuilder()
         self.markers_pub = node.create_publisher(MarkerArray, qos.ROBOT_MARKERS,
                                                  qos.default_qos())
@@ -173,8 +202,10 @@ class VisualizerNode:
         depth = self.p.queue_depth
         self.state_sub = self.loop.create_subscription(JointState, qos.JOINT_STATES,
                                                        qos.data_qos(depth), raw=True)
-        self.ref_sub = self.loop.create_subscription(JointTrajectory, qos.REFERENCE,
-                                                     qos.data_qos(depth), raw=True)
+        self.ref_sub = None
+        if reference_of is None:
+            self.ref_sub = self.loop.create_subscription(JointTrajectory, qos.REFERENCE,
+                                                         qos.data_qos(depth), raw=True)
         self.state_codec = joint_states_codec()
         self.ref_codec = reference_codec()
         self.diag = LoopDiagnostics(node, counters=(REJECTED, FRAMES),
@@ -229,7 +260,7 @@ class VisualizerNode:
         """Every waiting reference, then every waiting state; publish the frames now due."""
         take = self.loop.take
         scene = self.scene
-        while (raw := take(self.ref_sub)) is not None:
+        while self.ref_sub is not None and (raw := take(self.ref_sub)) is not None:
             ref = self.reference_of(raw)
             if ref is None:
                 continue

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 from rosbags.highlevel import AnyReader
 
@@ -48,6 +49,16 @@ def test_graph_experiment_records_bags_and_prints_tables(tmp_path, capsys) -> No
     with AnyReader([run_dir / "bags" / "scenario1_tdcfos"]) as reader:
         counts = {c.topic: c.msgcount for c in reader.connections}
     assert counts["/robot_description"] == 1 and counts["/robot_markers"] >= 10
+    # The runner's visualiser computes q_d from the scenario (reference_source:=scenario):
+    # its running RMSE is that of the bag's /joint_states against /reference.
+    with AnyReader([run_dir / "bags" / "scenario1_tdcfos"]) as reader:
+        rows = [reader.deserialize(raw, c.msgtype).data for c, _, raw in
+                reader.messages([c for c in reader.connections
+                                 if c.topic == "/tracking_error"])]
+    last = rows[-1]
+    upto = series.stamps_ns <= round(last[0] * 1e9)
+    rmse = np.sqrt(np.mean(series.error[upto] ** 2, axis=0))
+    assert np.allclose(last[4:7], rmse, rtol=1e-9), (last[4:7], rmse)
     # --realtime-priority auto: every node under SCHED_FIFO where the kernel permits it
     # (each logs its policy), else normal scheduling, said once by the runner.
     logs = run_dir / "logs" / "scenario1_tdcfos"

@@ -212,3 +212,26 @@ def test_marker_messages_carry_the_specs(style, trajectory) -> None:
     assert (plate.pose.position.x, plate.pose.position.y, plate.pose.position.z) == \
         frames[-1].markers[5].position
     assert first.markers[0] is array.markers[0]  # the fixed base is converted once
+
+
+def test_scenario_reference_is_what_the_trajectory_node_publishes(style, trajectory) -> None:
+    """reference_source:=scenario: q_d of each stamp from the scenario, origin = the first
+    stamp asked for, as delta_trajectory computes it (JointReference.sample_tuple of the
+    stamp since its first state), so the RMSE is the same as with /reference."""
+    from delta_common.timebase import stamp_to_seconds
+    from delta_viz.markers import ScenarioReference
+
+    joint_reference = JointReference(style.geometry, trajectory, check_step=None)
+    of = ScenarioReference(joint_reference)
+    origin = 5 * MS
+    for k in (5, 6, 500, 2999, 5000):  # past the end, the path's last point
+        expected = joint_reference.sample_tuple(stamp_to_seconds(k * MS - origin))[0]
+        assert of(k * MS) == expected
+    q_d = _reference(style, trajectory, 300)
+    error = 1e-4 * np.ones((300, 3))
+    scene = DeltaMarkers(style, reference_of=ScenarioReference(joint_reference))
+    frames = []
+    for k in range(300):  # no reference added: nothing waits for one
+        scene.add_state(k * MS, q_d[k] - error[k], now_ns=0)
+        frames += scene.release(now_ns=0)
+    assert len(frames) == 9 and np.allclose(frames[-1].rmse, 1e-4, rtol=1e-6)
