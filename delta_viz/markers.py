@@ -14,7 +14,9 @@ markers show what the encoders say, over the simulator and over the CAN bridge a
 One frame holds, by namespace (``ns``, id 0 unless said):
 
 * ``base``: the base triangle, a closed line strip whose sides carry the three shoulder
-  axes (tangent to the circle of radius ``base_radius`` at the shoulders);
+  axes (tangent to the circle of radius ``base_radius`` at the shoulders); fixed, like
+  ``desired_path``: both go out with the first frame and once per :data:`FIXED_EVERY_S`
+  of plant time, and stay in the viewer in between (no lifetime);
 * ``upper_arms``: a line list shoulder -> elbow ``E_i = R u_i + L_a (cos q_i u_i - sin q_i z)``;
 * ``forearms``: a line list of the two rods of each parallelogram, ``parallelogram_width``
   apart along the shoulder axis ``v_i``, from ``E_i +- w/2 v_i`` to ``P + r u_i +- w/2 v_i``;
@@ -23,7 +25,7 @@ One frame holds, by namespace (``ns``, id 0 unless said):
   id 1 the plate triangle (sides through the forearm attachments ``P + r u_i``);
 * ``desired_path``: the scenario's planned plate path (line strip);
 * ``trail``: the actual plate path of the last ``trail_duration`` seconds (line strip,
-  sampled every 10 ms of plant time and ending at the plate now, alpha fading from old
+  sampled every 20 ms of plant time and ending at the plate now, alpha fading from old
   to new);
 * ``info``: a text with the law, the scenario, the plant time and the running RMSE per
   joint of ``e = q_d - q`` over every state paired with its reference (by stamp), in mrad.
@@ -53,8 +55,13 @@ from delta_traj.kinematics import DeltaGeometry, KinematicsError, forward
 
 FloatArray = NDArray[np.float64]
 NS_PER_S = 1_000_000_000
-#: Trail sampling (plant time): one plate position per 10 ms.
-TRAIL_RATE_HZ = 100.0
+#: Trail sampling (plant time): one plate position per 20 ms.
+TRAIL_RATE_HZ = 50.0
+#: The fixed markers (base triangle, desired path) go out with the first frame and then
+#: once per this many seconds of plant time: they persist in the viewers (no lifetime),
+#: and a viewer that joins or a bag that is seeked gets them back within this time.
+#: Sending them in every frame tripled the bytes and the conversion cost of a frame.
+FIXED_EVERY_S = 1.0
 #: References kept for pairing with states (they come ahead of them, by ~20 steps).
 REFERENCE_CAPACITY = 10_000
 #: A state stamped further ahead of the last one than this (plus twice the wall time
@@ -247,7 +254,7 @@ def thin_polyline(points: ArrayLike, min_step: float) -> FloatArray:
 
 
 def planned_path(geometry: DeltaGeometry, trajectory: Any, *, sample_period: float = 0.002,
-                 min_step: float = 0.002) -> FloatArray:
+                 min_step: float = 0.004) -> FloatArray:
     """The plate path of a :class:`delta_traj.trajectory.PickAndPlaceTrajectory`, base frame,
     thinned to vertices ``min_step`` apart."""
     t = np.arange(0.0, trajectory.duration + sample_period, sample_period)
@@ -400,16 +407,35 @@ class ScenarioReference:
     the trajectory node publishes for that stamp, to the bit, as long as both saw the same
     first sample (the runner makes the simulator wait for this node's reader too). It
     spares the trajectory node one delivery of ``/reference`` per step (docs/visualization.md).
+
+    The path's samples on the ``period_ns`` grid are computed once (a few ms for a
+    scenario), so a state costs a list lookup instead of an inverse kinematics (~10-20 µs);
+    stamps off the grid are computed as they come, and after the path's end the reference
+    is its (constant) last point.
     """
 
-    def __init__(self, reference: Any) -> None:
+    def __init__(self, reference: Any, period_ns: int) -> None:
         self.reference = reference  # a delta_traj.trajectory.JointReference
+        self.period_ns = int(period_ns)
+        self.duration_ns = math.ceil(reference.trajectory.duration * NS_PER_S)
+        count = self.duration_ns // self.period_ns + 1
+        self.table = [reference.sample_tuple(stamp_to_seconds(k * self.period_ns))[0]
+                      for k in range(count)]
+        self._end: tuple[float, ...] | None = None
         self.origin_ns: int | None = None
 
     def __call__(self, stamp_ns: int) -> tuple[float, ...]:
         if self.origin_ns is None:
             self.origin_ns = stamp_ns
-        return self.reference.sample_tuple(stamp_to_seconds(stamp_ns - self.origin_ns))[0]
+        since = stamp_ns - self.origin_ns
+        k, off = divmod(since, self.period_ns)
+        if off == 0 and 0 <= k < len(self.table):
+            return self.table[k]
+        if since > self.duration_ns:  # past the end: the last point, held (zero velocity)
+            if self._end is None:
+                self._end = self.reference.sample_tuple(stamp_to_seconds(since))[0]
+            return self._end
+        return self.reference.sample_tuple(stamp_to_seconds(since))[0]
 
 
 class DeltaMarkers:
@@ -430,7 +456,7 @@ class DeltaMarkers:
     """
 
     def __init__(self, style: SceneStyle, *, rate_hz: float = 30.0,
-                 trail_duration_s: float = 2.0, desired_path: FloatArray | None = None,
+                 trail_duration_s: float = 1.0, desired_path: FloatArray | None = None,
                  law: str = "", scenario: str = "", hold_s: float = 0.2,
                  reference_of: Callable[[int], Sequence[float]] | None = None) -> None:
         self.style = style
@@ -451,6 +477,7 @@ class DeltaMarkers:
         self._trail_pending: list[tuple[float, float, float]] = []
         self.title = " ".join(t for t in (law_title(law) if law else "", scenario) if t)
         self.fixed_markers = self._static_markers(desired_path)
+        self.fixed_clock = FrameClock(1.0 / FIXED_EVERY_S)
 
     # -- input -------------------------------------------------------------------------------
     def add_reference(self, stamp_ns: int, q_d: ArrayLike) -> None:
@@ -567,8 +594,9 @@ class DeltaMarkers:
         plate_outline = np.vstack([pose.plate_triangle, pose.plate_triangle[:1]])
         joints = np.vstack([pose.shoulders, pose.elbows])
         plate_diameter = 2.4 * g.plate_radius  # the URDF's plate visual (1.2 r)
+        fixed = self.fixed_markers if self.fixed_clock.due(stamp_ns) else []
         markers = [
-            *self.fixed_markers,
+            *fixed,
             MarkerSpec("upper_arms", MarkerKind.LINE_LIST, ORANGE, (s.upper_arm_width, 0, 0),
                        points=arms),
             MarkerSpec("forearms", MarkerKind.LINE_LIST, BLUE, (s.forearm_width, 0, 0),

@@ -77,7 +77,7 @@ FRAMES = "marker frames"
 VISUALIZER_PARAMS = (
     ParamSpec("marker_rate", 30.0, "marker arrays per second of plant time (sample stamps)",
               range=(1.0, 200.0), unit="Hz", read_only=True),
-    ParamSpec("trail_duration", 2.0, "seconds of plate path in the fading trail (0: none)",
+    ParamSpec("trail_duration", 1.0, "seconds of plate path in the fading trail (0: none)",
               range=(0.0, 60.0), unit="s", read_only=True),
     ParamSpec("scenario", "scenario1", "scenario whose planned path is drawn and named "
               "('' = none)", choices=("", "scenario1", "scenario2"), read_only=True),
@@ -184,7 +184,8 @@ class VisualizerNode:
             path = planned_path(style.geometry, trajectory)
             if self.p.reference_source == "scenario":
                 reference_of = ScenarioReference(
-                    JointReference(style.geometry, trajectory, check_step=None))
+                    JointReference(style.geometry, trajectory, check_step=None),
+                    robot_cfg.period_ns)
         self.urdf = build_urdf(robot_cfg)
         self.scene = DeltaMarkers(style, rate_hz=self.p.marker_rate,
                                   trail_duration_s=self.p.trail_duration, desired_path=path,

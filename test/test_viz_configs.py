@@ -64,7 +64,7 @@ def _published_namespaces() -> set[str]:
     for k in range(40):
         scene.add_state(k * 1_000_000, q, now_ns=0)
         frames += scene.release(now_ns=10**9)
-    return {m.ns for m in frames[-1].markers}
+    return {m.ns for f in frames for m in f.markers}
 
 
 def test_rviz_config_shows_the_markers_in_frame_base() -> None:

@@ -123,14 +123,18 @@ def test_frames_rmse_trail_and_text(style, trajectory) -> None:
     assert plate.kind is MarkerKind.CYLINDER
     assert np.allclose(plate.position, robot_pose(style, q[k]).plate, atol=1e-12)
     trail = by_ns[("trail", 0)]
-    assert len(trail.points) == 51  # 0.5 s at 100 Hz, then the plate now
+    assert len(trail.points) == 26  # 0.5 s at 50 Hz, then the plate now
     assert np.all(np.diff(trail.colors[:, 3]) > 0)  # fades from old to new
     assert np.allclose(trail.points[-1], plate.position)
     text = by_ns[("info", 0)].text
     assert "TDCFOS scenario1" in text
     assert "  ".join(f"{1e3 * v:.3f}" for v in expected_rmse) in text
-    assert {key[0] for key in by_ns} == {"base", "desired_path", "upper_arms", "forearms",
-                                         "joints", "plate", "trail", "info"}
+    assert {key[0] for key in by_ns} == {"upper_arms", "forearms", "joints", "plate",
+                                         "trail", "info"}
+    # The fixed markers: in the first frame and once per second of plant time.
+    with_fixed = [f.stamp_ns // MS for f in frames
+                  if {m.ns for m in f.markers} >= {"base", "desired_path"}]
+    assert with_fixed == [0, 1000]
 
 
 def test_states_wait_for_late_references_but_not_forever(style, trajectory) -> None:
@@ -197,6 +201,7 @@ def test_marker_messages_carry_the_specs(style, trajectory) -> None:
     scene = DeltaMarkers(style, desired_path=planned_path(style.geometry, trajectory))
     frames = _run(scene, q_d, q_d)
     builder = MarkerArrayBuilder()
+    frames = [f for f in frames if f.markers[0].ns == "base"] + frames[-1:]
     first = builder.build(frames[0], scene.fixed_markers)
     array = builder.build(frames[-1], scene.fixed_markers)
     assert len(array.markers) == len(frames[-1].markers)
@@ -207,11 +212,13 @@ def test_marker_messages_carry_the_specs(style, trajectory) -> None:
         got = np.array([[p.x, p.y, p.z] for p in marker.points]).reshape(-1, 3)
         assert np.array_equal(got, spec.points.reshape(-1, 3))
         assert marker.pose.orientation.w == 1.0
-    plate = to_marker(frames[-1].markers[5], frames[-1].stamp_ns)
+    (spec,) = [m for m in frames[-1].markers if (m.ns, m.id) == ("plate", 0)]
+    plate = to_marker(spec, frames[-1].stamp_ns)
     assert plate.ns == "plate" and plate.type == Marker.CYLINDER
     assert (plate.pose.position.x, plate.pose.position.y, plate.pose.position.z) == \
-        frames[-1].markers[5].position
-    assert first.markers[0] is array.markers[0]  # the fixed base is converted once
+        spec.position
+    again = builder.build(frames[0], scene.fixed_markers)
+    assert first.markers[0] is again.markers[0]  # the fixed base is converted once
 
 
 def test_scenario_reference_is_what_the_trajectory_node_publishes(style, trajectory) -> None:
@@ -222,14 +229,15 @@ def test_scenario_reference_is_what_the_trajectory_node_publishes(style, traject
     from delta_viz.markers import ScenarioReference
 
     joint_reference = JointReference(style.geometry, trajectory, check_step=None)
-    of = ScenarioReference(joint_reference)
+    of = ScenarioReference(joint_reference, MS)
     origin = 5 * MS
-    for k in (5, 6, 500, 2999, 5000):  # past the end, the path's last point
-        expected = joint_reference.sample_tuple(stamp_to_seconds(k * MS - origin))[0]
-        assert of(k * MS) == expected
+    # On the 1 ms grid (the table), off it, past the end (the path's last point, held).
+    for stamp in (5 * MS, 6 * MS, 500 * MS, 700 * MS + 123, 2760 * MS, 2761 * MS, 9000 * MS):
+        expected = joint_reference.sample_tuple(stamp_to_seconds(stamp - origin))[0]
+        assert of(stamp) == expected, stamp
     q_d = _reference(style, trajectory, 300)
     error = 1e-4 * np.ones((300, 3))
-    scene = DeltaMarkers(style, reference_of=ScenarioReference(joint_reference))
+    scene = DeltaMarkers(style, reference_of=ScenarioReference(joint_reference, MS))
     frames = []
     for k in range(300):  # no reference added: nothing waits for one
         scene.add_state(k * MS, q_d[k] - error[k], now_ns=0)

@@ -80,8 +80,11 @@ def test_markers_at_the_configured_rate_in_frame_base(bag) -> None:
         assert {m.header.frame_id for m in array.markers} == {"base"}
         assert len({_ns(m.header.stamp) for m in array.markers}) == 1
     namespaces = {m.ns for m in arrays[-1].markers}
-    assert namespaces == {"base", "upper_arms", "forearms", "joints", "plate",
-                          "desired_path", "trail", "info"}
+    assert namespaces == {"upper_arms", "forearms", "joints", "plate", "trail", "info"}
+    # The fixed markers (base triangle, desired path): first array, then once a second.
+    fixed = [i for i, a in enumerate(arrays) if {"base", "desired_path"} <= {m.ns for m in
+                                                                            a.markers}]
+    assert fixed == [0, len(arrays) - 1]  # at 0 s and 1 s of plant time
     text = next(m.text for m in arrays[-1].markers if m.ns == "info")
     assert "TDCFOS scenario1" in text and "RMSE [mrad]" in text
 
