@@ -83,29 +83,29 @@ class _Parser(argparse.ArgumentParser):
         raise _ArgumentError(message)
 
 
-def write_animations(tables: Sequence[object], args: argparse.Namespace) -> list[Path]:
-    """The animations asked for by ``--animate`` / ``--animate-per-scenario``."""
+def animation_jobs(tables: Sequence[object], args: argparse.Namespace) -> list[object]:
+    """The animations asked for by ``--animate`` / ``--animate-per-scenario``, checked."""
     from delta_common.robot_config import load_robot_config
-    from delta_viz.animation import AnimationError, RunTrack, animate_track, text_progress
+    from delta_viz.animation import AnimationError, AnimationJob, RunTrack
     from delta_viz.markers import SceneStyle
 
     style = SceneStyle.from_config(load_robot_config())
     folder = args.out if args.out is not None else Path.cwd()
-    written: list[Path] = []
+    jobs: list[object] = []
     for table in tables:
         runs = table.runs[:1] if args.animate_per_scenario else table.runs
         for result in runs:
             series = result.series
             name = f"animation_{series.scenario}_{series.law}".replace("/", "_")
-            progress = None if args.no_progress else text_progress(f"{PROG}: {name}")
+            job = AnimationJob(RunTrack.from_series(series, style), style, folder / name,
+                               fps=args.fps, speed=args.speed, fmt=args.animate_format,
+                               progress_label=None if args.no_progress else f"{PROG}: {name}")
             try:
-                written.append(animate_track(
-                    RunTrack.from_series(series, style), style, folder / name,
-                    fps=args.fps, speed=args.speed, fmt=args.animate_format,
-                    progress=progress))
+                job.check()
             except AnimationError as exc:
                 raise BagError(f"animation of {series.path}: {exc}") from None
-    return written
+            jobs.append(job)
+    return jobs
 
 
 def compare_report(tables: Sequence[object]) -> str:
@@ -134,6 +134,13 @@ def run(argv: Sequence[str] | None = None) -> int:
         analysed = time.perf_counter()
         report = compare_report(tables) if args.compare else markdown_report(tables)
         written: list[Path] = []
+        animations = None
+        if args.animate or args.animate_per_scenario:
+            from delta_viz.animation import BackgroundAnimations
+
+            # In a worker process while this one draws the figures (one core each).
+            animations = BackgroundAnimations(animation_jobs(tables, args),
+                                              background=not args.no_figures)
         if args.out is not None:
             try:
                 args.out.mkdir(parents=True, exist_ok=True)
@@ -152,8 +159,13 @@ def run(argv: Sequence[str] | None = None) -> int:
             except OSError as exc:
                 raise BagError(f"cannot write to {args.out}: {exc.strerror or exc}") from None
         figured = time.perf_counter()
-        if args.animate or args.animate_per_scenario:
-            written += write_animations(tables, args)
+        if animations is not None:
+            from delta_viz.animation import AnimationError
+
+            try:
+                written += animations.result()
+            except AnimationError as exc:
+                raise BagError(f"animation: {exc}") from None
     except BagError as exc:
         if args.debug:
             raise
@@ -171,7 +183,7 @@ def run(argv: Sequence[str] | None = None) -> int:
     if args.timing:
         done = time.perf_counter()
         print(f"timing: analysis {analysed - start:.3f} s, reports and figures "
-              f"{figured - analysed:.3f} s, animations {done - figured:.3f} s",
+              f"{figured - analysed:.3f} s, animations {done - figured:.3f} s more",
               file=sys.stderr)
     return 0
 

@@ -21,7 +21,7 @@ import math
 import os
 import shutil
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -332,3 +332,65 @@ def count_frames(path: str | os.PathLike[str]) -> int:
     import imageio_ffmpeg
 
     return int(imageio_ffmpeg.count_frames_and_secs(str(path))[0])
+
+
+@dataclass(frozen=True)
+class AnimationJob:
+    """One animation to write (picklable: it may run in another process)."""
+
+    track: RunTrack
+    style: SceneStyle
+    out: Path
+    fps: float = DEFAULT_FPS
+    speed: float = 1.0
+    fmt: str = "auto"
+    progress_label: str | None = None  # a progress bar on stderr under this label
+
+    def check(self) -> None:
+        """Raise :class:`AnimationError` now for what would fail later (fps, speed, format,
+        too few samples)."""
+        if len(self.track.t) < 2:
+            raise AnimationError("the run has fewer than 2 paired samples")
+        frame_times(self.track.duration, self.fps, self.speed)
+        if self.fmt not in FORMATS:
+            raise AnimationError(f"format must be one of {', '.join(FORMATS)}, "
+                                 f"not {self.fmt!r}")
+
+    def run(self) -> Path:
+        progress = None if self.progress_label is None else text_progress(self.progress_label)
+        return animate_track(self.track, self.style, self.out, fps=self.fps, speed=self.speed,
+                             fmt=self.fmt, progress=progress)
+
+
+def run_jobs(jobs: Sequence[AnimationJob]) -> list[Path]:
+    """Write the animations one after the other; the files written."""
+    return [job.run() for job in jobs]
+
+
+class BackgroundAnimations:
+    """Animations written by one worker process while the caller does something else (the
+    figures of ``delta_analyze``: both are single-threaded, and the machine has a core to
+    spare); :meth:`result` waits for them. ``spawn``, not ``fork``: the caller may hold DDS
+    threads (the runner). With one core, or ``background=False``, they run in
+    :meth:`result` instead."""
+
+    def __init__(self, jobs: Sequence[AnimationJob], background: bool = True) -> None:
+        self.jobs = list(jobs)
+        self._future: Any = None
+        self._pool: Any = None
+        if background and self.jobs and (os.cpu_count() or 1) > 1:
+            import concurrent.futures
+            import multiprocessing
+
+            self._pool = concurrent.futures.ProcessPoolExecutor(
+                max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+            self._future = self._pool.submit(run_jobs, self.jobs)
+
+    def result(self) -> list[Path]:
+        """The files written (:class:`AnimationError` as the jobs raised it)."""
+        if self._future is None:
+            return run_jobs(self.jobs)
+        try:
+            return self._future.result()
+        finally:
+            self._pool.shutdown()

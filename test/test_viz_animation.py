@@ -103,3 +103,18 @@ def test_bag_of_another_robot_is_refused_in_one_line(tmp_path, capsys) -> None:
                          "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err
     assert "no sample's joint angles close the loops" in err and "Traceback" not in err
+
+
+@pytest.mark.nodes  # starts a process (the worker)
+def test_animation_in_a_worker_beside_the_figures(bag, tmp_path, capfd) -> None:
+    """With figures, the animation is written by a worker process meanwhile (spawned);
+    its progress bar comes on the same stderr."""
+    assert analyze_main([str(bag), "--animate", "--out", str(tmp_path), "--fps", "4"]) == 0
+    captured = capfd.readouterr()
+    assert (tmp_path / "tracking_error_scenario1.png").exists()
+    path = tmp_path / "animation_scenario1_tdcfos.mp4"
+    if ffmpeg_executable() is None:
+        path = path.with_suffix(".gif")
+    assert f"wrote {path}" in captured.out
+    assert count_frames(path) == len(frame_times(1.999, 4.0, 1.0)) == 8
+    assert "] 8/8" in captured.err
