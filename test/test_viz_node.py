@@ -79,8 +79,9 @@ def test_markers_at_the_configured_rate_in_frame_base(bag) -> None:
     for array in arrays:
         assert {m.header.frame_id for m in array.markers} == {"base"}
         assert len({_ns(m.header.stamp) for m in array.markers}) == 1
-    namespaces = {m.ns for m in arrays[-1].markers}
-    assert namespaces == {"upper_arms", "forearms", "joints", "plate", "trail", "info"}
+    moving = {"upper_arms", "forearms", "joints", "plate", "trail", "info"}
+    assert {m.ns for m in arrays[-2].markers} == moving
+    assert {m.ns for a in arrays for m in a.markers} == moving | {"base", "desired_path"}
     # The fixed markers (base triangle, desired path): first array, then once a second.
     fixed = [i for i, a in enumerate(arrays) if {"base", "desired_path"} <= {m.ns for m in
                                                                             a.markers}]
