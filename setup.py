@@ -18,6 +18,7 @@ CONSOLE_SCRIPTS = [
     "delta_visualizer = delta_common.node_main:delta_visualizer",
     "delta_experiment = delta_experiment.cli:main",
     "delta_bench = delta_experiment.bench:main",
+    "delta_study = delta_experiment.study:main",
 ]
 
 setup(

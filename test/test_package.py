@@ -43,7 +43,8 @@ def test_layout_of_the_repository() -> None:
 
 def test_every_config_number_is_tagged_paper_or_assumption() -> None:
     number = re.compile(r":\s*\[?-?\d")
-    for name in ("robot.yaml", "scenarios.yaml", "experiment.yaml"):
+    for name in ("robot.yaml", "robot_hardware_like.yaml", "scenarios.yaml",
+                 "experiment.yaml"):
         for lineno, line in enumerate((REPO / "config" / name).read_text().splitlines(), 1):
             code = line.split("#", 1)[0]
             if number.search(code):

@@ -172,3 +172,20 @@ def test_no_runtime_module_reads_the_raw_robot_dict() -> None:
             if pattern.search(line):
                 offenders.append(f"{path.relative_to(REPO)}:{number}: {line.strip()}")
     assert not offenders, "\n".join(offenders)
+
+
+def test_the_hardware_like_profile_tags_every_effect_with_its_class() -> None:
+    """Every value that differs from robot.yaml says which catalogue class it is from."""
+    shipped = _flatten(load_robot_config().to_mapping())
+    path = config_path("robot_hardware_like")
+    hardware = _flatten(load_robot_config(path).to_mapping())
+    changed = {key for key in hardware if hardware[key] != shipped[key]}
+    assert {"actuation.command_delay_steps", "motor.current_loop_bandwidth_hz",
+            "gear.stiffness", "gear.backlash_deg", "friction.static", "motor.torque_ripple",
+            "encoder.noise_std_counts", "simulation.substeps"} <= changed
+    lines = path.read_text().splitlines()
+    for key in changed:
+        leaf = key.split(".")[-1]
+        line = next(line for line in lines if line.strip().startswith(f"{leaf}:"))
+        tag = line.split("[assumption", 1)
+        assert len(tag) == 2 and tag[1].startswith(":") and len(tag[1]) > 20, line
