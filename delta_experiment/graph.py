@@ -161,10 +161,14 @@ def run_one(domain: int, spec: RunSpec, prefix: str, extra_params: list[str],
     ``visualizer``: also run ``delta_visualizer`` (``/robot_markers`` and
     ``/robot_description`` in the bag, docs/visualization.md). ``robot_config`` (a robot
     YAML file, '' = the shipped one) goes to the simulator, the trajectory node and the
-    visualizer.
+    visualizer, and its drive limit to the controller's ``torque_limit``.
     """
     prio = {n: f"realtime_priority:={(priorities or {}).get(n, 0)}" for n in NODES}
     robot = [f"robot_config:={Path(robot_config).resolve()}"] if robot_config else []
+    # The controller knows no robot file: its torque_limit (docs/control.md) follows the
+    # drive of the robot the simulator runs, as run_episode does headless.
+    limit = load_robot_config(robot_config).drive_torque_limit if robot_config else None
+    torque_limit = [f"torque_limit:=[{limit!r}, {limit!r}, {limit!r}]"] if limit else []
     argvs: dict[str, list[str]] = {}
     if visualizer:
         # The reference from the scenario, not /reference: one delivery per step fewer
@@ -183,7 +187,7 @@ def run_one(domain: int, spec: RunSpec, prefix: str, extra_params: list[str],
                 f"scenario:={spec.scenario}", f"law:={spec.law}", prio["recorder"]),
             "controller": node_argv(
                 "delta_control.node", *variant(spec.law).ros_parameters(), "recorders:=1",
-                prio["controller"], *extra_params),
+                prio["controller"], *torque_limit, *extra_params),
             "trajectory": node_argv(
                 "delta_traj.node", f"scenario:={spec.scenario}", "recorders:=1",
                 prio["trajectory"], *robot),

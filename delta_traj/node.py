@@ -22,9 +22,9 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
 from delta_common import qos
-from delta_common.cdr import stamp_ns
+from delta_common.cdr import peek_stamp_ns
 from delta_common.config import load_scenarios
-from delta_common.diagnostics import REJECTED, LoopDiagnostics
+from delta_common.diagnostics import LoopDiagnostics, RejectionLog
 from delta_common.discovery import wait_for_subscribers
 from delta_common.fast_loop import FastLoop, freeze_heap
 from delta_common.messages import pose_layout, reference_codec
@@ -50,6 +50,8 @@ NODE_NAME = "delta_trajectory"
 #: every point up to it. A genuine stall of this node (states dropped from its queue)
 #: gives a jump that its own stall time covers.
 MAX_STAMP_JUMP_NS = 1_000_000_000
+#: States taken per wake-up before the loop waits again (a flood cannot hold the loop).
+MAX_TAKES_PER_WAKE = 64
 
 TRAJECTORY_PARAMS = (
     REALTIME_PRIORITY_PARAM,
@@ -101,6 +103,7 @@ class TrajectoryNode:
         self.ref_layout = reference_codec().layout
         self.pose_layout = pose_layout()
         self.diag = LoopDiagnostics(node)
+        self.rejections = RejectionLog(self.log, self.diag)
         self.diag.set_value("scenario", self.p.scenario)
         self.diag.set_value("duration [s]", f"{self.trajectory.duration:.4f}")
         self.origin_ns: int | None = None
@@ -129,17 +132,14 @@ class TrajectoryNode:
             self.log.info(f"{self.p.scenario}: trajectory of {self.trajectory.duration:.3f} s "
                           f"starts at plant time {stamp_ns} ns")
         elif stamp_ns < self.origin_ns:
-            self.diag.count(REJECTED)
-            self.log.warning(f"rejected /joint_states stamp {stamp_ns} ns before the origin",
-                             throttle_duration_sec=1.0)
+            self.rejections.reject(qos.JOINT_STATES, "stamp before the origin",
+                                   f"{stamp_ns} ns")
             return
         elif stamp_ns > self.next_ns + MAX_STAMP_JUMP_NS + \
                 2 * (time.monotonic_ns() - self.taken_wall_ns):
             # A rogue or corrupt stamp: following it would publish every point up to it.
-            self.diag.count(REJECTED)
-            self.log.warning(f"rejected /joint_states stamp {stamp_ns} ns: too far ahead of "
-                             f"the next reference ({self.next_ns} ns)",
-                             throttle_duration_sec=1.0)
+            self.rejections.reject(qos.JOINT_STATES, "stamp too far ahead of the next "
+                                   "reference", f"{stamp_ns} ns, next {self.next_ns} ns")
             return
         self.taken_wall_ns = time.monotonic_ns()
         horizon = stamp_ns + self.p.lookahead * self.period_ns
@@ -154,11 +154,16 @@ class TrajectoryNode:
             while True:
                 if not self.loop.wait(1.0):
                     continue
-                while (raw := self.loop.take(self.state_sub)) is not None:
-                    if len(raw) < 12:
-                        self.diag.count(REJECTED)
+                # A bounded batch per wake-up: a flood cannot hold the loop (issue 13).
+                for _ in range(MAX_TAKES_PER_WAKE):
+                    raw = self.loop.take(self.state_sub)
+                    if raw is None:
+                        break
+                    stamp = peek_stamp_ns(raw)
+                    if stamp is None:
+                        self.rejections.reject(qos.JOINT_STATES, "no stamp in the bytes")
                         continue
-                    self.on_state(stamp_ns(raw))
+                    self.on_state(stamp)
         except StopRequested:
             return 0
 
