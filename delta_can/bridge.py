@@ -1,77 +1,70 @@
-"""The CANopen CiA 402 drive bridge core: bus, NMT, PDO mapping, SYNC, safety (ROS-free).
+"""The CANopen CiA 402 drive bridge core: bus, NMT, PDO mapping, SYNC, fail-safes (ROS-free).
 
 :class:`DriveBridge` talks to three CiA 402 torque drives through python-can and the
 ``canopen`` library and offers the controller the simulator's interface: joint angles,
 velocities and applied torques in, joint torque commands out, at the 1 kHz SYNC rate.
-The ROS node (:mod:`delta_can.bridge_node`) is a thin shell around it.
+The ROS node (:mod:`delta_can.bridge_node`) is a thin shell around it; every setting is
+a field of :class:`delta_can.config.BridgeConfig` (defaults in config/can_bridge.yaml).
 
 Start-up (:meth:`DriveBridge.connect`, :meth:`DriveBridge.configure`):
 
-1. python-can bus from (interface, channel, bitrate, extra options); one
-   ``canopen.profiles.p402.BaseNode402`` per node ID, object dictionary from the EDS.
-2. Per drive, NMT PRE-OPERATIONAL, then by SDO: check the drive settings against
-   ``robot.yaml`` (0x6076 rated torque, 0x608F encoder resolution, 0x6091 gear ratio),
-   check 0x6502 supports cyclic synchronous torque, write 0x6060 = 10 (and read 0x6061
-   back), 0x6072 max torque, 0x6071 = 0, 0x1006 communication cycle period, and the PDO
-   mapping (transmission type 1, i.e. synchronous, every SYNC):
+1. python-can bus; one ``canopen.profiles.p402.BaseNode402`` per node ID, object
+   dictionary from the EDS.
+2. Per drive, NMT PRE-OPERATIONAL, then by SDO: identity 0x1018 (vendor / product against
+   ``vendor_id`` / ``product_code``), the drive settings against robot.yaml (0x6076 rated
+   torque, 0x608F encoder resolution, 0x6091 gear ratio; ``verify_drive_settings``), 0x6502
+   must support cyclic synchronous torque; 0x6060 = 10 (read back in 0x6061), 0x6071 = 0,
+   0x6072 = the peak clamp, 0x1006 = ``sync_period``, 0x1017 drive heartbeat, the
+   fail-safes 0x1016 (consumer of the bridge's heartbeat, ``consumer_heartbeat_time``) and
+   0x6007 (``abort_connection_option``, quick stop), and the PDO mapping
+   (:data:`delta_can.cia.RPDO_LAYOUT`, :data:`delta_can.cia.TPDO_LAYOUTS`). The per mille
+   of 0x6071 / 0x6077 are of the drive's own 0x6076 (an integer, mN*m): the bridge scales
+   with the value it reads, not with robot.yaml's. Then NMT OPERATIONAL.
 
-   ======  =========  ===================================================
-   PDO     COB-ID     content
-   ======  =========  ===================================================
-   RPDO1   0x200+id   controlword 0x6040 (16), target torque 0x6071 (16);
-                      transmission type ``rpdo_transmission_type`` (below)
-   TPDO1   0x180+id   statusword 0x6041 (16), position actual 0x6064 (32),
-                      mode display 0x6061 (8)
-   TPDO2   0x280+id   velocity actual 0x606C (32), torque actual 0x6077 (16)
-   ======  =========  ===================================================
-
-   (``pdo_layout="full"``, the default), or with ``pdo_layout="compact"`` one 8-byte
-   TPDO1 = statusword, position actual, torque actual per drive, the velocity then being
-   the bridge's difference of consecutive positions. Every other PDO disabled; then NMT
-   OPERATIONAL. Bus load (worst-case bit stuffing, :func:`bus_load`): full 1060 bit per
-   cycle, 106 % of 1 Mbit/s at 1 kHz, so a real 1 Mbit/s bus needs ``compact`` (745 bit,
-   75 %); the in-process and udp_multicast buses have no such limit.
-
-   ``rpdo_transmission_type`` 255 (default, asynchronous): the bridge sends RPDO1 as soon
-   as a command arrives and the drive applies it on arrival, so the command answering the
-   sample of SYNC k acts within cycle k (the least dead time; the simulator's lockstep has
-   none). 1 (synchronous): the drive applies it at the next SYNC, a full cycle of dead time
-   more, the classic CiA 402 CST timing; paper-gain TDC laws saturate with it (docs).
-
-Cycle (:meth:`DriveBridge.step`, every ``sync_period``; the realtime thread of
-:meth:`DriveBridge.start_realtime` calls it on the wall clock, tests call it directly):
+The cycle (:meth:`DriveBridge.step`, once per SYNC):
 
 1. safety checks on what arrived since the last SYNC (below);
-2. the CiA 402 state machine, non-blocking: one controlword per drive per cycle along
-   canopen's ``State402.TRANSITIONTABLE`` towards OPERATION ENABLED (fault reset by a
-   rising edge of bit 7), or quick stop when tripped;
-3. RPDO1 of every drive (controlword + target torque of the latest command), then SYNC
-   (canopen's ``SyncProducer.transmit``). The drives apply the RPDO data at this SYNC and
-   answer with TPDO1 + TPDO2 sampled at it; when all six have arrived the bridge emits a
-   :class:`JointFeedback` stamped with the plant time of that SYNC: ``k * sync_period``
-   with k the SYNC slot since :meth:`DriveBridge.start_realtime` (late slots skipped, so
-   the stamps follow the wall clock on the simulator's grid, delta_common.timebase), or
-   the ``stamp_ns`` given to :meth:`DriveBridge.step`.
+2. the CiA 402 state machine, non-blocking: one controlword per drive per cycle towards
+   OPERATION ENABLED, or the stop;
+3. RPDO1 of every drive (controlword + target torque), then, with ``sync_source:
+   bridge_thread``, SYNC; the bridge's heartbeat every ``heartbeat_period``. The drives
+   answer with their TPDOs sampled at the SYNC; when all have arrived the bridge emits a
+   :class:`JointFeedback` stamped ``k * sync_period`` (k the SYNC slot since the start,
+   late slots skipped: plant time on the wall clock, delta_common.timebase).
 
-Sending SYNC from the cycle itself (rather than ``SyncProducer.start``, a python-can
-periodic task) keeps RPDOs and SYNC in a fixed order and lets one clock drive both.
+Who runs the cycle (``sync_source``):
 
-Safety: commands are clamped to ``max_torque_permille`` (0x6072, also written to the
-drives); non-finite commands are rejected and counted. A statusword fault bit, an EMCY
-(any code but 0x00xx "error reset"), a drive leaving OPERATION ENABLED, a drive without
-TPDO for longer than ``tpdo_timeout``, or no command for longer than
-``command_watchdog`` (armed by the first command after start / reset) *trips* the bridge:
-every drive gets quick stop (controlword 0x0002) or zero torque (``fault_reaction``), the
-reason is kept for diagnostics and logged, and nothing moves again until
-:meth:`DriveBridge.request_reset` (the ROS ``~/reset`` service). Reset clears drive
-faults (fault-reset edge) and re-enables; the watchdog re-arms with the next command.
+* ``bridge_thread``: :meth:`start_realtime`'s thread sleeps to each slot and calls
+  :meth:`step`, which sends the SYNC itself after the RPDOs;
+* ``kernel``: ``bus.send_periodic`` sends SYNC (socketcan: the kernel's broadcast manager,
+  kernel timers, no Python in the loop; other interfaces: python-can's timer thread); the
+  bridge reacts to each SYNC it receives (the kernel's echo on socketcan, its own echo on
+  virtual and udp_multicast) and runs :meth:`step` from the receive thread: event-driven;
+* ``drive``: the drive ``sync_producer_node`` produces SYNC (0x1005 bit 30 and 0x1006,
+  written at :meth:`start_realtime`); the bridge reacts to it as with ``kernel``.
 
-Times: the TPDO timeout and the command watchdog count SYNC cycles (a TPDO or a command
-belongs to the cycle in which it arrived; its age at the next SYNC is the number of cycles
-since, times ``sync_period``), so a late bridge cycle on a loaded machine (an *overrun*,
-counted and logged) does not make the drives or the controller look late. ``now_ns`` of
-:meth:`step` (monotonic in realtime mode, the cycle's nominal time in tests) times the
-enable timeout and stamps the trip.
+With an external SYNC the RPDOs of a cycle follow its SYNC, so with a synchronous RPDO
+(transmission type 1) a command latches at the next SYNC: one cycle of delay (documented
+in docs/can_bridge.md); with 255 it acts on arrival in every mode.
+
+Safety: commands are clamped to ``max_torque_permille`` (0x6072) and the I2t limit
+(:mod:`delta_can.limits`); non-finite commands are rejected and counted. A trip latches
+until :meth:`reset`. Trips: a statusword fault bit, an EMCY, a drive leaving OPERATION
+ENABLED, TPDOs missing for ``tpdo_timeout`` or no command for ``command_watchdog`` (both
+counted in SYNC cycles), no cycle for ``stall_timeout`` on the wall clock (``stall``: a
+stalled host, a lost SYNC; a supervisor thread catches a cycle that never comes), a joint
+beyond robot.yaml's limits + ``joint_limit_margin`` or faster than ``velocity_limit``,
+bus-off (error frames, ``bus.state``; the TX queue is flushed), a drive's boot-up message
+(``drive_reboot``: it lost its configuration; :meth:`reset` configures it again), the
+drives not enabled within ``enable_timeout``, CAN sends failing. The reaction
+(``stop_reaction``): quick stop (controlword 0x0002, the drive's 0x605A reaction; the arms
+of a Delta then fall) confirmed by the statuswords, or ``hold`` for the trips that leave
+drives and feedback sound (``command_watchdog``, ``stall``): the bridge keeps the pose of
+the trip with its own PD. :meth:`close` (SIGINT/SIGTERM) quick-stops every drive, waits for
+the statuswords, reads each back by SDO (QUICK STOP ACTIVE or SWITCH ON DISABLED, else
+quick stop by SDO and read again), logs the outcome (:attr:`DriveBridge.stop_outcome`),
+then NMT PRE-OPERATIONAL. Commands and the stop share one lock with the RPDO send, so no
+command can follow a stop's quick stop.
 
 No rclpy import here.
 """
@@ -89,84 +82,82 @@ import struct
 import sys
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import can
 import canopen
 import numpy as np
-import yaml
 from canopen.profiles.p402 import BaseNode402, OperationMode, State402
 from numpy.typing import ArrayLike, NDArray
 
+from delta_can.cia import (
+    FAULT,
+    HEARTBEAT_COB_BASE,
+    NMT_STATE_BOOTUP,
+    NMT_STATE_OPERATIONAL,
+    OD_ABORT_CONNECTION,
+    OD_CONSUMER_HEARTBEAT,
+    OD_CONTROLWORD,
+    OD_CYCLE_PERIOD,
+    OD_ENCODER_RESOLUTION,
+    OD_ERROR_CODE,
+    OD_GEAR_RATIO,
+    OD_IDENTITY,
+    OD_MAX_TORQUE,
+    OD_MODE,
+    OD_MODE_DISPLAY,
+    OD_POSITION_ACTUAL,
+    OD_PRODUCER_HEARTBEAT,
+    OD_RATED_TORQUE,
+    OD_STATUSWORD,
+    OD_SUPPORTED_MODES,
+    OD_SYNC_COB_ID,
+    OD_TARGET_TORQUE,
+    OD_TORQUE_ACTUAL,
+    OD_VELOCITY_ACTUAL,
+    OPERATION_ENABLED,
+    RPDO_LAYOUT,
+    STATUSWORD_FAULT_BIT,
+    STOPPED_STATES,
+    SYNC_COB_ID,
+    SYNC_EVERY_CYCLE,
+    SYNC_GENERATE_BIT,
+    TPDO_LAYOUTS,
+    PdoLayout,
+    bus_load,
+    cia402_state,
+    controlword_towards_enabled,
+    error_code_text,
+    error_frame_classes,
+    error_frame_passive,
+    pdo_struct,
+)
+from delta_can.config import BridgeConfig, units_from_config
+from delta_can.limits import I2tLimiter, PoseHold, SoftStartRamp
 from delta_can.units import DriveUnits, UnitConversionError
-from delta_common.config import ConfigError
-from delta_common.robot_config import RobotConfig
+from delta_common.config import ConfigError, load_scenarios
+from delta_common.robot_config import RobotConfig, as_robot_config, load_robot_config
 from delta_common.timebase import step_stamp_ns
 
 logger = logging.getLogger("delta_can.bridge")
 
 FloatArray = NDArray[np.float64]
 
-# Object dictionary indices (CiA 301 / CiA 402).
-OD_CYCLE_PERIOD = 0x1006
-OD_ERROR_CODE = 0x603F
-OD_CONTROLWORD = 0x6040
-OD_STATUSWORD = 0x6041
-OD_MODE = 0x6060
-OD_MODE_DISPLAY = 0x6061
-OD_POSITION_ACTUAL = 0x6064
-OD_VELOCITY_ACTUAL = 0x606C
-OD_TARGET_TORQUE = 0x6071
-OD_MAX_TORQUE = 0x6072
-OD_RATED_TORQUE = 0x6076
-OD_TORQUE_ACTUAL = 0x6077
-OD_ENCODER_RESOLUTION = 0x608F
-OD_GEAR_RATIO = 0x6091
-OD_SUPPORTED_MODES = 0x6502
-
-PdoLayout = tuple[tuple[int, int, tuple[tuple[int, int], ...]], ...]
-#: The PDO mapping the bridge writes: (PDO number, COB-ID base, [(index, bits)]).
-RPDO_LAYOUT: PdoLayout = (
-    (1, 0x200, ((OD_CONTROLWORD, 16), (OD_TARGET_TORQUE, 16))),
-)
-TPDO_LAYOUTS: dict[str, PdoLayout] = {
-    "full": (
-        (1, 0x180, ((OD_STATUSWORD, 16), (OD_POSITION_ACTUAL, 32), (OD_MODE_DISPLAY, 8))),
-        (2, 0x280, ((OD_VELOCITY_ACTUAL, 32), (OD_TORQUE_ACTUAL, 16))),
-    ),
-    "compact": (
-        (1, 0x180, ((OD_STATUSWORD, 16), (OD_POSITION_ACTUAL, 32), (OD_TORQUE_ACTUAL, 16))),
-    ),
-}
-TPDO_LAYOUT = TPDO_LAYOUTS["full"]
-
-
-def frame_bits(data_bytes: int) -> int:
-    """Bits on the wire of a CAN 2.0A data frame, worst-case bit stuffing, with the IFS."""
-    stuffed = 34 + 8 * data_bytes  # SOF .. CRC, where stuffing applies
-    return 47 + 8 * data_bytes + (stuffed - 1) // 4
-
-
-def bus_load(layout: PdoLayout, drives: int = 3, period_s: float = 1e-3,
-             bitrate: int = 1_000_000) -> float:
-    """Fraction of the bus one cycle takes: SYNC + RPDO1 + the TPDOs of every drive."""
-    per_drive = sum(frame_bits(sum(b for _, b in e) // 8) for _, _, e in RPDO_LAYOUT)
-    per_drive += sum(frame_bits(sum(b for _, b in e) // 8) for _, _, e in layout)
-    return (frame_bits(0) + drives * per_drive) / (period_s * bitrate)
-#: Transmission type 1: synchronous, every SYNC (CiA 301).
-SYNC_EVERY_CYCLE = 1
-STATUSWORD_FAULT_BIT = 0x0008
-CW_FAULT_RESET = 0x0080
-OPERATION_ENABLED = "OPERATION ENABLED"
-QUICK_STOP_ACTIVE = "QUICK STOP ACTIVE"
-FAULT = "FAULT"
 #: GIL switch interval the realtime mode sets for the process (s); CPython's default is 5 ms.
 GIL_SWITCH_INTERVAL_S = 0.0002
 #: Consecutive cycles with a failed CAN send before the bridge trips.
 MAX_CONSECUTIVE_SEND_ERRORS = 3
+#: Trips after which ``stop_reaction: hold`` may hold the pose (drives and feedback sound).
+HOLDABLE_TRIPS = ("command_watchdog", "stall")
+#: The soft start may settle this long after its ramp (plus enable_timeout) before it trips.
+SOFT_START_SETTLE_S = 2.0
+#: How often the supervisor thread looks at the cycle (s, at most).
+SUPERVISOR_PERIOD_S = 0.005
+#: How often the supervisor reads ``bus.state`` (s).
+BUS_STATE_POLL_S = 0.1
 
 
 class BridgeError(RuntimeError):
@@ -194,14 +185,18 @@ class BridgeState(enum.Enum):
     CONNECTED = "connected"
     CONFIGURED = "configured"
     ENABLING = "enabling"
+    SOFT_START = "soft_start"
     RUNNING = "running"
     TRIPPED = "tripped"
+    STOPPING = "stopping"
     CLOSED = "closed"
 
 
-class FaultReaction(enum.Enum):
-    QUICK_STOP = "quick_stop"
-    ZERO_TORQUE = "zero_torque"
+#: States in which the bridge cycles and the drives are (being) enabled.
+ACTIVE_STATES = (BridgeState.ENABLING, BridgeState.SOFT_START, BridgeState.RUNNING)
+#: States in which :meth:`DriveBridge.step` may run.
+CYCLING_STATES = (BridgeState.CONFIGURED, *ACTIVE_STATES, BridgeState.TRIPPED,
+                  BridgeState.STOPPING)
 
 
 def default_eds_path() -> Path:
@@ -212,82 +207,26 @@ def default_eds_path() -> Path:
 
 
 @dataclass(frozen=True)
-class BridgeConfig:
-    """Everything the bridge needs besides the units; the ROS parameters map 1:1 onto it."""
-
-    interface: str = "virtual"
-    channel: str = "delta_can"
-    bitrate: int = 1_000_000
-    bus_options: dict[str, Any] = field(default_factory=dict)
-    node_ids: tuple[int, ...] = (1, 2, 3)
-    eds_path: str = ""
-    sync_period_ns: int = 1_000_000
-    tpdo_timeout_ns: int = 10_000_000
-    command_watchdog_ns: int = 5_000_000
-    enable_timeout_ns: int = 2_000_000_000
-    fault_reaction: FaultReaction = FaultReaction.QUICK_STOP
-    rpdo_transmission_type: int = 255  # 255/254 asynchronous, 1..240 synchronous
-    sdo_timeout_s: float = 0.3
-    verify_drive_settings: str = "error"  # error | warn | off
-    heartbeat_ms: int = 0  # 0x1017 written when > 0
-    realtime_priority: int = 0  # SCHED_FIFO priority of the SYNC thread, 0 = normal
-    pdo_layout: str = "full"  # full | compact (TPDO_LAYOUTS)
-
-    def __post_init__(self) -> None:
-        ids = tuple(int(n) for n in self.node_ids)
-        if len(ids) != 3 or len(set(ids)) != 3 or not all(1 <= n <= 127 for n in ids):
-            raise ConfigError(f"node_ids must be 3 distinct IDs in 1..127, got {list(ids)}")
-        object.__setattr__(self, "node_ids", ids)
-        for name in ("sync_period_ns", "tpdo_timeout_ns", "command_watchdog_ns",
-                     "enable_timeout_ns"):
-            if int(getattr(self, name)) <= 0:
-                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
-        if self.tpdo_timeout_ns < self.sync_period_ns:
-            raise ConfigError("tpdo_timeout must be at least one SYNC period")
-        if self.verify_drive_settings not in ("error", "warn", "off"):
-            raise ConfigError(
-                f"verify_drive_settings must be error|warn|off, got {self.verify_drive_settings}"
-            )
-        if not isinstance(self.fault_reaction, FaultReaction):
-            try:
-                object.__setattr__(self, "fault_reaction", FaultReaction(self.fault_reaction))
-            except ValueError:
-                raise ConfigError(
-                    f"fault_reaction must be quick_stop|zero_torque, got {self.fault_reaction}"
-                ) from None
-        if not self.interface:
-            raise ConfigError("interface must not be empty")
-        if self.pdo_layout not in TPDO_LAYOUTS:
-            raise ConfigError(f"pdo_layout must be one of {sorted(TPDO_LAYOUTS)}, "
-                              f"got {self.pdo_layout}")
-        if not (1 <= int(self.rpdo_transmission_type) <= 240
-                or int(self.rpdo_transmission_type) in (254, 255)):
-            raise ConfigError("rpdo_transmission_type must be 1..240, 254 or 255, got "
-                              f"{self.rpdo_transmission_type}")
-
-    @property
-    def tpdo_layout(self) -> PdoLayout:
-        return TPDO_LAYOUTS[self.pdo_layout]
-
-    @property
-    def rpdo_asynchronous(self) -> bool:
-        return int(self.rpdo_transmission_type) >= 254
-
-    @property
-    def eds(self) -> Path:
-        return Path(self.eds_path) if self.eds_path else default_eds_path()
-
-
-@dataclass(frozen=True)
 class TripReason:
     """Why the bridge stopped the drives."""
 
-    kind: str  # drive_fault | emcy | drive_state | tpdo_timeout | command_watchdog |
-    #            enable_timeout | bus_error
+    kind: str  # drive_fault | emcy | drive_state | tpdo_timeout | command_watchdog | stall
+    #            | joint_limit | velocity_limit | bus_off | drive_reboot | enable_timeout
+    #            | soft_start | bus_error
     message: str
     node_id: int | None
     cycle: int
     time_ns: int
+
+
+@dataclass(frozen=True)
+class StopOutcome:
+    """What a stop (trip or close) found when it read the statuswords back."""
+
+    confirmed: bool
+    how: str  # "TPDO" (statuswords of the cycle) or "SDO" (read back after the cycle)
+    states: dict[int, str]  # node ID -> CiA 402 state (or why unknown)
+    text: str
 
 
 @dataclass(frozen=True)
@@ -298,8 +237,10 @@ class JointFeedback:
     stamp_ns: int  # the stamp clock at that SYNC (ROS time in the node)
     position: FloatArray  # rad
     velocity: FloatArray  # rad/s
-    effort: FloatArray  # N*m, applied joint torque (torque actual 0x6077)
+    effort: FloatArray  # N*m, applied joint torque (torque actual 0x6077 at the gear output,
+    #                     the simulator's tau_applied)
     statuswords: tuple[int, ...]
+    running: bool = True  # the bridge was RUNNING (tracking) at that SYNC
 
 
 @dataclass(frozen=True)
@@ -318,6 +259,11 @@ class DriveStatus:
     tpdo_age_ns: int
     emcy_count: int
     last_emcy: str
+    configured: bool = True
+    error_code: int = 0
+    error_text: str = ""
+    identity: str = ""
+    i2t_fraction: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -345,64 +291,21 @@ class BridgeStatus:
     feedback_latency_p50_us: float = math.nan
     feedback_latency_p99_us: float = math.nan
     bus_load: float = math.nan
-
-
-_STRUCT_CODES = {
-    (8, True): "b", (8, False): "B", (16, True): "h", (16, False): "H",
-    (32, True): "i", (32, False): "I",
-}
-
-
-def pdo_struct(pdo_map: canopen.pdo.PdoMap) -> tuple[tuple[int, ...], struct.Struct] | None:
-    """(mapped indices, little-endian ``struct``) of a PDO of whole 8/16/32-bit integers.
-
-    The cyclic path packs and unpacks PDOs in one ``struct`` call (canopen's per-variable
-    ``raw`` costs several microseconds each); None when the mapping has anything else.
-    """
-    codes = []
-    indices = []
-    for var in pdo_map:
-        if not var.length:
-            continue
-        signed = var.od.data_type in canopen.objectdictionary.SIGNED_TYPES
-        code = _STRUCT_CODES.get((var.length, signed))
-        if code is None or var.offset % 8:
-            return None
-        codes.append(code)
-        indices.append(var.index)
-    return tuple(indices), struct.Struct("<" + "".join(codes))
+    sync_source: str = "bridge_thread"
+    holding: bool = False
+    stop_outcome: StopOutcome | None = None
+    error_frames: int = 0
+    error_passive: int = 0
+    bus_off_events: int = 0
+    tx_flushes: int = 0
+    i2t_limited: int = 0
+    longest_cycle_gap_ms: float = 0.0
 
 
 def _no_response(exc: BaseException) -> bool:
     return isinstance(exc, canopen.SdoCommunicationError) and not isinstance(
         exc, canopen.SdoAbortedError
     )
-
-
-def cia402_state(statusword: int) -> str:
-    """The CiA 402 state name of a statusword (canopen's ``State402.SW_MASK``)."""
-    for state, (mask, value) in State402.SW_MASK.items():
-        if statusword & mask == value:
-            return state
-    return "UNKNOWN"
-
-
-def controlword_towards_enabled(state: str, last_controlword: int) -> int:
-    """The next controlword on the way to OPERATION ENABLED from ``state`` (non-blocking).
-
-    Uses canopen's ``State402.TRANSITIONTABLE`` / ``next_state_indirect``; in FAULT it
-    alternates 0x0000 / 0x0080 so that the drive sees the rising edge of fault reset.
-    """
-    if state == OPERATION_ENABLED:
-        return State402.CW_OPERATION_ENABLED
-    if state == FAULT:
-        return 0x0000 if last_controlword & CW_FAULT_RESET else CW_FAULT_RESET
-    if (state, OPERATION_ENABLED) in State402.TRANSITIONTABLE:
-        return State402.TRANSITIONTABLE[(state, OPERATION_ENABLED)]
-    following = State402.next_state_indirect(state)
-    if following and (state, following) in State402.TRANSITIONTABLE:
-        return State402.TRANSITIONTABLE[(state, following)]
-    return State402.CW_DISABLE_VOLTAGE  # NOT READY / FAULT REACTION / UNKNOWN: wait
 
 
 class _DriveLink:
@@ -413,6 +316,7 @@ class _DriveLink:
         self.node = node
         self.node_id = node.id
         self.statusword = 0
+        self.statusword_cycle = -1  # cycle of the TPDO that carried the last statusword
         self.position_counts = 0
         self.velocity_units = 0
         self.torque_actual = 0
@@ -432,6 +336,12 @@ class _DriveLink:
         self.velocity_from_positions = False
         self.previous_position: tuple[int, int] | None = None  # (cycle, counts)
         self.callbacks_installed = False
+        self.configured = False
+        self.booted = False  # a boot-up message came after configuration
+        self.error_code = 0  # 0x603F, read on a fault
+        self.error_code_pending = False
+        self.identity = ""
+        self.rated_torque_mnm: int | None = None  # 0x6076
 
     @property
     def state(self) -> str:
@@ -443,57 +353,99 @@ class DriveBridge:
 
     Typical use::
 
-        bridge = DriveBridge(BridgeConfig(interface="socketcan", channel="can0"), units)
+        bridge = DriveBridge(BridgeConfig.load(interface="socketcan", channel="can0"))
         bridge.connect(); bridge.configure()
         bridge.add_feedback_callback(on_sample)   # called in the CAN receive thread
-        bridge.start_realtime()                   # SYNC at 1 kHz on the wall clock
-        bridge.wait_for_state(BridgeState.RUNNING, timeout=2.0)
+        bridge.start_realtime()                   # the SYNC source runs the cycle
+        bridge.wait_for_state(BridgeState.RUNNING, timeout=5.0)
         bridge.set_command([0.1, 0.0, -0.1])      # joint N*m, answer to each sample
         ...
-        bridge.close()
+        bridge.close()                            # quick stop, read back, pre-operational
     """
 
-    def __init__(self, config: BridgeConfig, units: DriveUnits, *,
-                 bus: can.BusABC | None = None) -> None:
+    def __init__(self, config: BridgeConfig, robot: RobotConfig | Mapping[str, Any] | None = None,
+                 *,
+                 units: DriveUnits | None = None, bus: can.BusABC | None = None) -> None:
         self.config = config
-        self.units = units
+        self.robot = as_robot_config(robot) if robot is not None else load_robot_config(
+            config.robot_config or None)
+        #: Units given by the caller are kept; else built from robot.yaml and rescaled to
+        #: the drives' 0x6076 at configure().
+        self._units_given = units is not None
+        self.units = units if units is not None else units_from_config(self.robot, config)
         self._given_bus = bus
         self.network: canopen.Network | None = None
         self.links: list[_DriveLink] = []
         self.state = BridgeState.DISCONNECTED
         self._lock = threading.RLock()
-        self._tx_lock = threading.Lock()  # RPDO data + send, from the cycle and commands
+        # RPDO data + send, and the decision what to send, from the cycle and commands.
+        # Order: _tx_lock before _lock, never the other way round.
+        self._tx_lock = threading.RLock()
+        self._sdo_lock = threading.Lock()  # one SDO transfer at a time after start
         self._state_changed = threading.Condition(self._lock)
         self._feedback_ready = threading.Condition(self._lock)
         self._feedback_callbacks: list[Callable[[JointFeedback], None]] = []
         self._trip_callbacks: list[Callable[[TripReason], None]] = []
+        self._stop_callbacks: list[Callable[[StopOutcome], None]] = []
         # cycle bookkeeping
         self._cycle = 0
-        # (cycle, wall time.time() just before its SYNC, stamp) of the last SYNCs: a TPDO
-        # belongs to the last SYNC sent before its CAN timestamp, however late the receive
-        # thread gets to it.
+        # (cycle, wall time.time() of its SYNC, stamp) of the last SYNCs: a TPDO belongs to
+        # the last SYNC before its CAN timestamp, however late the receive thread gets to it.
         self._sync_log: collections.deque[tuple[int, float, int]] = collections.deque(maxlen=64)
         self._feedback_cycle = -1
         self._latest_feedback: JointFeedback | None = None
         self._enabling_since_ns = 0
         self._reset_requested = False
+        self._last_cycle_ns = 0  # monotonic time of the last cycle (0: none yet)
+        self._longest_gap_ns = 0
+        self._last_heartbeat_ns = -(10**18)
         # command
         self._command = np.zeros(3, dtype=np.int64)
         self._armed = False
         self._last_command_cycle = 0
+        self._sent_permille = np.zeros(3, dtype=np.int64)
+        # limits and the bridge's own position loop
+        period_s = config.sync_period
+        self.i2t = I2tLimiter(config.i2t_limit_permille, config.i2t_time_constant, period_s)
+        self._pd = PoseHold(config.hold_stiffness, config.hold_damping, config.hold_integral,
+                            period_s, self.units.max_joint_torque)
+        self._ramp: SoftStartRamp | None = None
+        self._ramp_start_ns = 0  # stamp of the soft start's first cycle
+        self._stamp_ns = 0  # stamp of the cycle being planned (plant time, wall-clock slots)
+        self._hold_pose: FloatArray | None = None  # pose the PD holds (trip hold / idle)
+        self._holding = False  # tripped and holding (stop_reaction hold)
+        self._soft_start_goal: FloatArray | None = None
+        limits = self.robot.joint_limits
+        self.joint_lower = limits.lower
+        self.joint_upper = limits.upper
+        self.velocity_limit = config.velocity_limit if config.velocity_limit > 0 \
+            else limits.max_velocity
+        # bring-up
+        self._enable_mask = [True, True, True]
+        self._manual_torque: FloatArray | None = None
         # safety
         self.trip: TripReason | None = None
         self.last_trip: TripReason | None = None
+        self._stop_since_cycle: int | None = None  # cycle of the quick stop being confirmed
+        self._stop_deadline_ns = 0
+        self.stop_outcome: StopOutcome | None = None
+        self._bus_off_pending: str | None = None
         # counters
-        self.counters = collections.Counter()
+        self.counters: collections.Counter[str] = collections.Counter()
         self._send_error_streak = 0
         self._sync_sent_ns: collections.deque[int] = collections.deque(maxlen=5000)
         # SYNC sent -> last TPDO of that cycle received, seconds (CAN timestamps)
         self._feedback_latency_s: collections.deque[float] = collections.deque(maxlen=5000)
-        # realtime thread
+        # realtime
         self._thread: threading.Thread | None = None
+        self._supervisor: threading.Thread | None = None
         self._stop = threading.Event()
         self._stamp_origin_ns = 0
+        self._sync_task: Any = None
+        self._first_sync_wall: float | None = None
+        self._last_slot = -1
+        self._external_sync_active = False
+        self._flush_unsupported_logged = False
         #: Command arrival - SYNC of the sample it answers (by stamp), of the last command.
         self.last_command_latency_ns: int | None = None
 
@@ -510,44 +462,61 @@ class DriveBridge:
         self.links = []
         for joint, node_id in enumerate(self.config.node_ids):
             node = BaseNode402(node_id, str(eds))
-            node.sdo.RESPONSE_TIMEOUT = float(self.config.sdo_timeout_s)
+            node.sdo.RESPONSE_TIMEOUT = float(self.config.sdo_timeout)
             network.add_node(node)
             self.links.append(_DriveLink(joint, node))
-        kwargs: dict[str, Any] = dict(self.config.bus_options)
+        kwargs: dict[str, Any] = dict(self.config.bus_kwargs)
         if self._given_bus is None:
             kwargs.update(interface=self.config.interface, channel=self.config.channel)
             if self.config.bitrate:
                 kwargs["bitrate"] = int(self.config.bitrate)
+            if self.config.sync_source == "kernel" and self.config.interface == "virtual":
+                # python-can's virtual bus does not echo a bus's own frames: the bridge
+                # must see the SYNCs its periodic task sends (socketcan echoes them).
+                kwargs.setdefault("receive_own_messages", True)
         try:
             network.connect(**kwargs)
-        except (can.CanError, OSError, ValueError, ImportError) as exc:
+        except (can.CanError, OSError, ValueError, ImportError, TypeError) as exc:
             raise BridgeError(
                 f"cannot open CAN bus {self.config.interface}:{self.config.channel}: {exc}"
             ) from None
         self.network = network
         for link in self.links:
             link.node.emcy.add_callback(lambda err, link=link: self._on_emcy(link, err))
+            link.node.nmt.add_heartbeat_callback(
+                lambda state, link=link: self._on_nmt_state(link, state))
+        assert network.notifier is not None
+        network.notifier.add_listener(_ErrorFrameListener(self))
+        if self.config.sync_source != "bridge_thread":
+            network.subscribe(SYNC_COB_ID, self._on_sync_frame)
         self._set_state(BridgeState.CONNECTED)
-        logger.info("CAN bus %s:%s open, drives %s", self.config.interface,
-                    self.config.channel, list(self.config.node_ids))
+        logger.info("CAN bus %s:%s open, drives %s, SYNC from %s", self.config.interface,
+                    self.config.channel, list(self.config.node_ids), self.config.sync_source)
 
     def configure(self) -> None:
-        """NMT, drive checks, mode 10, max torque, PDO mapping by SDO; then NMT start."""
+        """Identity, drive checks, scaling, mode 10, limits, fail-safes, PDO mapping; NMT start."""
         if self.state is not BridgeState.CONNECTED:
             raise BridgeStateError(f"configure() in state {self.state.value}")
         for link in self.links:
             link.node.nmt.state = "PRE-OPERATIONAL"
         for link in self.links:
+            self._check_identity(link)
+            self._check_settings(link)
+        self._scale_from_drives()
+        for link in self.links:
             self._configure_drive(link)
         for link in self.links:
             link.node.nmt.state = "OPERATIONAL"
+            link.configured = True
+            link.booted = False
         self._set_state(BridgeState.CONFIGURED)
-        logger.info("drives configured: cyclic synchronous torque, PDOs mapped, NMT started")
+        logger.info("drives configured: cyclic synchronous torque, PDOs mapped, heartbeat "
+                    "consumer %g s -> 0x6007 = %d, NMT started",
+                    self.config.consumer_heartbeat_time, self.config.abort_connection_option)
         load = self.estimated_bus_load()
-        if self.config.interface not in ("virtual", "udp_multicast") and load > 0.8:
-            logger.warning("estimated CAN bus load %.0f %% at %d bit/s (pdo_layout %s): "
-                           "use pdo_layout compact or a higher bit rate", 100 * load,
-                           self.config.bitrate, self.config.pdo_layout)
+        if not self.config.software_bus and load > 0.8:
+            logger.warning("estimated CAN bus load %.0f %% at %d bit/s (pdo_layout %s)",
+                           100 * load, self.config.bitrate, self.config.pdo_layout)
 
     def _sdo_write(self, link: _DriveLink, index: int, value: int, what: str,
                    subindex: int | None = None) -> None:
@@ -571,13 +540,38 @@ class DriveBridge:
                 f"node {link.node_id}: cannot read {what} (0x{index:04X}): {exc}"
             ) from None
 
-    def _verify_drive_settings(self, link: _DriveLink) -> list[str]:
-        """Compare the drive's rated torque / encoder / gear objects with robot.yaml."""
+    def _check_identity(self, link: _DriveLink) -> None:
+        """0x1018 vendor ID / product code against ``vendor_id`` / ``product_code``."""
+        vendor = self._sdo_read(link, OD_IDENTITY, "vendor ID", 1)
+        product = self._sdo_read(link, OD_IDENTITY, "product code", 2)
+        extra = []
+        for sub, name in ((3, "revision"), (4, "serial")):
+            with contextlib.suppress(DriveSetupError):
+                extra.append(f"{name} 0x{self._sdo_read(link, OD_IDENTITY, name, sub):08X}")
+        link.identity = ", ".join([f"vendor 0x{vendor:08X}", f"product 0x{product:08X}",
+                                   *extra])
+        logger.info("node %d: identity %s", link.node_id, link.identity)
+        for name, expected, actual in (("vendor ID", self.config.vendor_id, vendor),
+                                       ("product code", self.config.product_code, product)):
+            if expected >= 0 and actual != expected:
+                raise DriveSetupError(f"node {link.node_id}: 0x1018 {name} is 0x{actual:08X}, "
+                                      f"expected 0x{expected:08X} (wrong drive or node ID?)")
+
+    def _check_settings(self, link: _DriveLink) -> None:
+        """Rated torque / encoder / gear objects against robot.yaml (``verify_drive_settings``)."""
         problems: list[str] = []
+        link.rated_torque_mnm = None
+        try:
+            link.rated_torque_mnm = self._sdo_read(link, OD_RATED_TORQUE, "rated torque")
+        except DriveNotRespondingError:
+            raise
+        except DriveSetupError as exc:
+            logger.warning("node %d: 0x6076 not readable (%s): scaling from robot.yaml",
+                           link.node_id, exc)
+        if self.config.verify_drive_settings == "off":
+            return
+        rated_yaml = self.robot.motor.rated_torque * 1000.0
         checks: list[tuple[str, Callable[[], float], float, float]] = [
-            ("rated torque 0x6076 [mN*m]",
-             lambda: self._sdo_read(link, OD_RATED_TORQUE, "rated torque"),
-             self.units.rated_torque * 1000.0, 0.6),
             ("encoder counts per motor turn 0x608F",
              lambda: self._sdo_read(link, OD_ENCODER_RESOLUTION, "encoder", 1)
              / max(1, self._sdo_read(link, OD_ENCODER_RESOLUTION, "encoder", 2)),
@@ -587,6 +581,9 @@ class DriveBridge:
              / max(1, self._sdo_read(link, OD_GEAR_RATIO, "gear ratio", 2)),
              float(self.units.gear_ratio), 1e-6),
         ]
+        if link.rated_torque_mnm is not None:
+            rated = float(link.rated_torque_mnm)
+            checks.insert(0, ("rated torque 0x6076 [mN*m]", lambda: rated, rated_yaml, 0.6))
         for name, read, expected, tolerance in checks:
             try:
                 actual = read()
@@ -599,17 +596,30 @@ class DriveBridge:
                 problems.append(
                     f"node {link.node_id}: {name} is {actual:g}, robot.yaml says {expected:g}"
                 )
-        return problems
+        level = logging.ERROR if self.config.verify_drive_settings == "error" else logging.WARNING
+        for text in problems:
+            logger.log(level, "%s", text)
+        if problems and self.config.verify_drive_settings == "error":
+            raise DriveSetupError("; ".join(problems))
+
+    def _scale_from_drives(self) -> None:
+        """Units from the drives' 0x6076 (every drive the same), unless given by the caller."""
+        if self._units_given:
+            return
+        values = {link.rated_torque_mnm for link in self.links}
+        if None in values:
+            return  # logged by _check_settings: robot.yaml's value stays
+        if len(values) != 1:
+            raise DriveSetupError(f"the drives report different rated torques 0x6076 "
+                                  f"{sorted(v for v in values if v is not None)} mN*m")
+        rated = float(values.pop()) / 1000.0  # type: ignore[arg-type]
+        self.units = units_from_config(self.robot, self.config, rated_torque=rated)
+        self._pd.torque_limit = self.units.max_joint_torque
+        logger.info("torque scale from the drives: 0x6076 = %g mN*m, clamp %d per mille "
+                    "(%.3f N*m at the joint)", rated * 1000, self.units.max_torque_permille,
+                    self.units.max_joint_torque)
 
     def _configure_drive(self, link: _DriveLink) -> None:
-        if self.config.verify_drive_settings != "off":
-            problems = self._verify_drive_settings(link)
-            level = logging.ERROR if self.config.verify_drive_settings == "error" \
-                else logging.WARNING
-            for text in problems:
-                logger.log(level, "%s", text)
-            if problems and self.config.verify_drive_settings == "error":
-                raise DriveSetupError("; ".join(problems))
         supported = self._sdo_read(link, OD_SUPPORTED_MODES, "supported drive modes")
         cst_bit = OperationMode.SUPPORTED["CYCLIC SYNCHRONOUS TORQUE"]
         if not supported & cst_bit:
@@ -632,20 +642,38 @@ class DriveBridge:
         period_us = max(1, round(self.config.sync_period_ns / 1000))
         with contextlib.suppress(DriveSetupError):  # optional object (CiA 301)
             self._sdo_write(link, OD_CYCLE_PERIOD, period_us, "communication cycle period")
-        if self.config.heartbeat_ms > 0:
-            self._sdo_write(link, 0x1017, int(self.config.heartbeat_ms), "heartbeat time")
+        with contextlib.suppress(DriveSetupError):  # a drive that produces SYNC stops
+            self._sdo_write(link, OD_SYNC_COB_ID, SYNC_COB_ID, "COB-ID SYNC")
+        if self.config.drive_heartbeat_period > 0:
+            self._sdo_write(link, OD_PRODUCER_HEARTBEAT,
+                            round(self.config.drive_heartbeat_period * 1000), "heartbeat time")
+        self._configure_fail_safes(link)
         self._map_pdos(link)
 
+    def _configure_fail_safes(self, link: _DriveLink) -> None:
+        """0x1016 consumer heartbeat (the bridge's) and 0x6007 abort connection option."""
+        consumer_ms = round(self.config.consumer_heartbeat_time * 1000)
+        if consumer_ms <= 0:
+            return
+        self._sdo_write(link, OD_ABORT_CONNECTION, self.config.abort_connection_option,
+                        "abort connection option code")
+        entry = (self.config.master_node_id << 16) | consumer_ms
+        self._sdo_write(link, OD_CONSUMER_HEARTBEAT, entry, "consumer heartbeat time", 1)
+        readback = self._sdo_read(link, OD_CONSUMER_HEARTBEAT, "consumer heartbeat time", 1)
+        if readback != entry:
+            raise DriveSetupError(f"node {link.node_id}: 0x1016:1 reads 0x{readback:08X}, "
+                                  f"written 0x{entry:08X}")
+
     def _map_pdos(self, link: _DriveLink) -> None:
-        """Write the PDO mapping of RPDO_LAYOUT / TPDO_LAYOUT by SDO (canopen PdoMap.save)."""
+        """Write the PDO mapping of RPDO_LAYOUT / the TPDO layout by SDO (PdoMap.save)."""
         node = link.node
+        tpdo_layout = TPDO_LAYOUTS[self.config.pdo_layout]
         try:
             node.rpdo.read()
             node.tpdo.read()
             rpdo_type = self.config.rpdo_transmission_type
             for maps, layout, trans in ((node.rpdo, RPDO_LAYOUT, rpdo_type),
-                                        (node.tpdo, self.config.tpdo_layout,
-                                         SYNC_EVERY_CYCLE)):
+                                        (node.tpdo, tpdo_layout, SYNC_EVERY_CYCLE)):
                 wanted = {number: (base, entries) for number, base, entries in layout}
                 for number, pdo_map in maps.map.items():
                     pdo_map.clear()
@@ -673,11 +701,12 @@ class DriveBridge:
         layout = pdo_struct(link.rpdo_map)
         wanted = tuple(index for index, _ in RPDO_LAYOUT[0][2])
         link.rpdo_struct = layout[1] if layout is not None and layout[0] == wanted else None
-        link.tpdo_structs = {}
-        for number, _, _ in self.config.tpdo_layout:
-            tpdo_layout = pdo_struct(node.tpdo.map[number])
-            if tpdo_layout is not None:
-                link.tpdo_structs[node.tpdo.map[number].cob_id] = tpdo_layout
+        structs = {}
+        for number, _, _ in tpdo_layout:
+            tpdo_layout_struct = pdo_struct(node.tpdo.map[number])
+            if tpdo_layout_struct is not None:
+                structs[node.tpdo.map[number].cob_id] = tpdo_layout_struct
+        link.tpdo_structs = structs
         link.last_sent = None
         for pdo_map in node.rpdo.map.values():
             # The bridge only sends RPDOs; udp_multicast would echo them back.
@@ -688,15 +717,16 @@ class DriveBridge:
             for pdo_map in node.tpdo.map.values():
                 pdo_map.add_callback(lambda pdo_map, link=link: self._on_tpdo(link, pdo_map))
             link.callbacks_installed = True
-        link.tpdo_cycle = {node.tpdo.map[n].cob_id: -1 for n, _, _ in self.config.tpdo_layout}
+        link.tpdo_cycle = {node.tpdo.map[n].cob_id: -1 for n, _, _ in tpdo_layout}
         link.velocity_from_positions = not any(
-            index == OD_VELOCITY_ACTUAL for _, _, e in self.config.tpdo_layout for index, _ in e
+            index == OD_VELOCITY_ACTUAL for _, _, e in tpdo_layout for index, _ in e
         )
 
     def estimated_bus_load(self) -> float:
         """Worst-case fraction of the bus the cyclic traffic takes (:func:`bus_load`)."""
-        return bus_load(self.config.tpdo_layout, len(self.config.node_ids),
-                        self.config.sync_period_ns / 1e9, self.config.bitrate or 1_000_000)
+        return bus_load(TPDO_LAYOUTS[self.config.pdo_layout], len(self.config.node_ids),
+                        self.config.sync_period, self.config.bitrate or 1_000_000,
+                        self.config.heartbeat_period)
 
     def pdo_mapping(self) -> dict[int, dict[str, list[tuple[int, int]]]]:
         """The mapping as the bridge configured it: node -> {'RPDO1': [(index, bits)], ...}."""
@@ -719,6 +749,10 @@ class DriveBridge:
         """``callback(reason)`` when the bridge trips (in the thread that detected it)."""
         self._trip_callbacks.append(callback)
 
+    def add_stop_callback(self, callback: Callable[[StopOutcome], None]) -> None:
+        """``callback(outcome)`` when a trip's stop is confirmed or found not confirmed."""
+        self._stop_callbacks.append(callback)
+
     def _on_tpdo(self, link: _DriveLink, pdo_map: canopen.pdo.PdoMap) -> None:
         layout = link.tpdo_structs.get(pdo_map.cob_id)
         if layout is not None and len(pdo_map.data) == layout[1].size:
@@ -726,10 +760,15 @@ class DriveBridge:
         else:
             values = {var.index: var.raw for var in pdo_map if var.length}
         feedback: JointFeedback | None = None
+        read_error_code = False
         with self._lock:
+            cycle, stamp = self._cycle_of(pdo_map.timestamp)
             if OD_STATUSWORD in values:
                 link.statusword = int(values[OD_STATUSWORD])
-            cycle, stamp = self._cycle_of(pdo_map.timestamp)
+                link.statusword_cycle = cycle
+                if link.statusword & STATUSWORD_FAULT_BIT:
+                    read_error_code = not link.error_code_pending and not link.error_code
+                    link.error_code_pending = link.error_code_pending or read_error_code
             if OD_POSITION_ACTUAL in values:
                 counts = int(values[OD_POSITION_ACTUAL])
                 if link.velocity_from_positions:
@@ -757,6 +796,8 @@ class DriveBridge:
                 self._latest_feedback = feedback
                 self.counters["feedback"] += 1
                 self._feedback_ready.notify_all()
+        if read_error_code:
+            self._in_background(lambda: self._read_error_code(link))
         if feedback is not None:
             for callback in self._feedback_callbacks:
                 try:
@@ -770,12 +811,12 @@ class DriveBridge:
         link.previous_position = (cycle, counts)
         if previous is None or cycle <= previous[0]:
             return link.velocity_units if previous is not None else 0
-        dt = (cycle - previous[0]) * self.config.sync_period_ns / 1e9
+        dt = (cycle - previous[0]) * self.config.sync_period
         counts_per_s = (counts - previous[1]) / dt
         return round(counts_per_s * self.units.velocity_units_per_count_s)
 
     def _cycle_of(self, timestamp: float | None) -> tuple[int, int]:
-        """(cycle, stamp) of the last SYNC sent before a CAN message timestamp.
+        """(cycle, stamp) of the last SYNC before a CAN message timestamp.
 
         python-can timestamps are ``time.time()`` based for socketcan, udp_multicast and
         virtual; a timestamp far from it (a hardware clock) falls back to the current cycle.
@@ -803,7 +844,7 @@ class DriveBridge:
         return None
 
     def _cycle_stamp(self) -> int:
-        """Stamp of the last SYNC sent (0 before the first)."""
+        """Stamp of the last SYNC (0 before the first)."""
         return self._sync_log[-1][2] if self._sync_log else 0
 
     def _sync_sent_wall(self, cycle: int) -> float | None:
@@ -812,33 +853,126 @@ class DriveBridge:
                 return sent
         return None
 
-    def _make_feedback(self, cycle: int, stamp_ns: int) -> JointFeedback:
+    def _measured(self) -> tuple[FloatArray, FloatArray]:
+        """(q, qd) in joint units from the latest TPDO values of every drive."""
         counts = [link.position_counts for link in self.links]
         velocity = [link.velocity_units for link in self.links]
+        return self.units.counts_to_joint(counts), self.units.velocity_to_joint(velocity)
+
+    def _make_feedback(self, cycle: int, stamp_ns: int) -> JointFeedback:
+        q, qd = self._measured()
         torque = [link.torque_actual for link in self.links]
         return JointFeedback(
             cycle=cycle,
             stamp_ns=stamp_ns,
-            position=self.units.counts_to_joint(counts),
-            velocity=self.units.velocity_to_joint(velocity),
+            position=q,
+            velocity=qd,
             effort=self.units.permille_to_output_torque(torque),
             statuswords=tuple(link.statusword for link in self.links),
+            running=self.state is BridgeState.RUNNING and self._manual_torque is None,
         )
 
     def _on_emcy(self, link: _DriveLink, error: canopen.emcy.EmcyError) -> None:
         with self._lock:
             link.emcy_count += 1
-            link.last_emcy = f"0x{error.code:04X} {error.get_desc()}".strip()
+            link.last_emcy = f"0x{error.code:04X} {error_code_text(error.code)}"
             if error.code & 0xFF00:
                 link.emcy_pending.append(error)
         logger.warning("node %d: EMCY %s (register 0x%02X)", link.node_id, link.last_emcy,
                        error.register)
 
+    def _on_nmt_state(self, link: _DriveLink, state: int) -> None:
+        """Heartbeat / boot-up of a drive (notifier thread)."""
+        if state != NMT_STATE_BOOTUP:
+            return
+        with self._lock:
+            if not link.configured:
+                return  # booting before or during our configuration: nothing was lost
+            link.configured = False
+            link.booted = True
+        logger.warning("node %d: boot-up message: the drive restarted and lost its "
+                       "configuration", link.node_id)
+
+    def _on_error_frame(self, msg: can.Message) -> None:
+        """A CAN error frame (notifier thread): counted; bus-off trips (next cycle)."""
+        classes = error_frame_classes(msg.arbitration_id)
+        with self._lock:
+            self.counters["error_frames"] += 1
+            if error_frame_passive(msg.arbitration_id, msg.data):
+                self.counters["error_passive"] += 1
+            if "bus off" in classes:
+                self.counters["bus_off_events"] += 1
+                self._bus_off_pending = "error frame: " + ", ".join(classes)
+        if "bus off" in classes or "controller restarted" in classes:
+            logger.error("CAN error frame: %s", ", ".join(classes) or "unclassified")
+
+    def _poll_bus_state(self) -> None:
+        network = self.network
+        bus = network.bus if network is not None else None
+        if bus is None:
+            return
+        try:
+            state = bus.state
+        except (NotImplementedError, can.CanError, OSError, AttributeError):
+            return
+        if state is can.BusState.ERROR:
+            with self._lock:
+                if self._bus_off_pending is None and self.state in ACTIVE_STATES:
+                    self.counters["bus_off_events"] += 1
+                    self._bus_off_pending = "bus state ERROR (bus off)"
+
+    def _flush_tx(self) -> None:
+        """Drop the frames still queued for sending (old RPDOs must not replay)."""
+        network = self.network
+        if network is None or network.bus is None:
+            return
+        try:
+            network.bus.flush_tx_buffer()
+            self.counters["tx_flushes"] += 1
+            logger.warning("CAN TX queue flushed")
+        except NotImplementedError:
+            if not self._flush_unsupported_logged:
+                self._flush_unsupported_logged = True
+                logger.warning("interface %s cannot flush its TX queue: frames queued "
+                               "before the bus-off may be sent on recovery (socketcan: keep "
+                               "txqueuelen small, docs/can_bridge.md)", self.config.interface)
+        except (can.CanError, OSError) as exc:
+            logger.warning("CAN TX flush failed: %s", exc)
+
+    # ------------------------------------------------------------------ background SDO
+    def _in_background(self, job: Callable[[], None]) -> None:
+        """Run an SDO job outside the cycle (one SDO transfer at a time)."""
+
+        def run() -> None:
+            try:
+                with self._sdo_lock:
+                    job()
+            except Exception:
+                logger.exception("background SDO job failed")
+
+        threading.Thread(target=run, name="delta_can_sdo", daemon=True).start()
+
+    def _read_error_code(self, link: _DriveLink) -> None:
+        """0x603F of a faulted drive, into the log and /diagnostics."""
+        try:
+            code = self._sdo_read(link, OD_ERROR_CODE, "error code")
+        except DriveSetupError as exc:
+            logger.warning("node %d: 0x603F not readable: %s", link.node_id, exc)
+            code = 0
+        with self._lock:
+            link.error_code = code
+            link.error_code_pending = False
+        if code:
+            logger.error("node %d: error code 0x603F = 0x%04X (%s)", link.node_id, code,
+                         error_code_text(code))
+
     # ------------------------------------------------------------------ commands
     def set_command(self, effort: ArrayLike, stamp_ns: int | None = None) -> bool:
-        """Joint torques (N*m) for the next SYNC; False if rejected (non-finite or tripped).
+        """Joint torques (N*m) for the next SYNC; False if rejected (non-finite or not running).
 
-        Raises :class:`CommandError` for anything but three numbers.
+        Raises :class:`CommandError` for anything but three numbers. The state check and
+        the RPDO send happen under the send lock, so a command can never follow the quick
+        stop of a trip that happened meanwhile.
         """
         try:
             tau = np.asarray(effort, dtype=float)
@@ -857,72 +991,165 @@ class DriveBridge:
             with self._lock:
                 self.counters["commands_rejected"] += 1
             return False
-        with self._lock:
-            if self.state is not BridgeState.RUNNING:
-                self.counters["commands_ignored"] += 1
-                return False
-            self.last_command_latency_ns = self._latency_of(stamp_ns)
-            self._command = permille
-            self._armed = True
-            self._last_command_cycle = self._cycle
-            self.counters["commands_accepted"] += 1
-            if clamped.any():
-                self.counters["commands_clamped"] += 1
-            outputs = [(link, State402.CW_OPERATION_ENABLED, int(permille[j]))
-                       for j, link in enumerate(self.links)]
-        if self.config.rpdo_asynchronous:
-            self._send_rpdos(outputs)  # applied by the drives on arrival
+        with self._tx_lock:
+            with self._lock:
+                if self.state is not BridgeState.RUNNING or self._manual_torque is not None:
+                    self.counters["commands_ignored"] += 1
+                    return False
+                permille, limited = self.i2t.clamp(permille)
+                self.last_command_latency_ns = self._latency_of(stamp_ns)
+                self._command = permille
+                self._armed = True
+                self._last_command_cycle = self._cycle
+                self.counters["commands_accepted"] += 1
+                if clamped.any():
+                    self.counters["commands_clamped"] += 1
+                if limited.any():
+                    self.counters["i2t_limited"] += 1
+                outputs = [(link, State402.CW_OPERATION_ENABLED, int(permille[j]))
+                           for j, link in enumerate(self.links)]
+                send_now = self._commands_on_arrival
+            if send_now:
+                self._send_rpdos(outputs)
         return True
 
+    @property
+    def _commands_on_arrival(self) -> bool:
+        """Commands go out at once: asynchronous RPDOs, or an external SYNC source (the
+        cycle then runs right after a SYNC, too early for the answer to its sample)."""
+        return self.config.rpdo_asynchronous or self.config.sync_source != "bridge_thread"
+
     def request_reset(self) -> bool:
-        """Ask for a reset of a trip (done by the next cycle); False if not tripped."""
+        """Ask for a reset of a trip (done by the next cycle); False if not tripped.
+
+        Drives that rebooted are not configured again here: :meth:`reset` does that.
+        """
         with self._lock:
             if self.state is not BridgeState.TRIPPED:
                 return False
             self._reset_requested = True
             return True
 
+    def reset(self) -> tuple[bool, str]:
+        """Reset a trip: reconfigure rebooted drives (SDO), flush after bus-off, re-enable.
+
+        Blocking (SDO); call it outside the cycle (the node's ``~/reset`` service). Returns
+        (accepted, message); the bridge is RUNNING again once the drives are enabled.
+        """
+        with self._lock:
+            if self.state is not BridgeState.TRIPPED:
+                return False, f"not tripped (bridge {self.state.value})"
+            unconfigured = [link for link in self.links if not link.configured]
+            bus_off = self.trip is not None and self.trip.kind == "bus_off"
+        done = []
+        for link in unconfigured:
+            with self._sdo_lock:
+                try:
+                    link.node.nmt.state = "PRE-OPERATIONAL"
+                    self._check_identity(link)
+                    self._check_settings(link)
+                    if not self._units_given and link.rated_torque_mnm is not None and \
+                            abs(link.rated_torque_mnm - self.units.rated_torque * 1000) > 0.5:
+                        raise DriveSetupError(
+                            f"node {link.node_id}: 0x6076 is now {link.rated_torque_mnm} "
+                            f"mN*m, the others {self.units.rated_torque * 1000:g}")
+                    self._configure_drive(link)
+                    link.node.nmt.state = "OPERATIONAL"
+                except DriveSetupError as exc:
+                    logger.error("reset: node %d not reconfigured: %s", link.node_id, exc)
+                    return False, f"node {link.node_id} not reconfigured: {exc}"
+            with self._lock:
+                link.configured = True
+                link.booted = False
+                link.error_code = 0
+            done.append(link.node_id)
+            logger.info("reset: node %d reconfigured (PDO mapping, mode, limits, heartbeat)",
+                        link.node_id)
+        if bus_off:
+            self._flush_tx()
+        self.request_reset()
+        return True, ("reconfigured node(s) " + ", ".join(map(str, done)) + "; "
+                      if done else "") + "re-enabling"
+
+    # ------------------------------------------------------------------ bring-up hooks
+    def set_enable_mask(self, mask: list[bool]) -> None:
+        """Bring-up: which drives the state machine enables (the others: disable voltage)."""
+        with self._lock:
+            self._enable_mask = [bool(m) for m in mask]
+            if self.state in (BridgeState.RUNNING, BridgeState.SOFT_START):
+                self._begin_enabling(self._last_cycle_ns)
+
+    def set_manual_torque(self, tau: ArrayLike | None) -> None:
+        """Bring-up: joint torques the cycle applies instead of commands (None: off)."""
+        with self._lock:
+            self._manual_torque = None if tau is None else np.asarray(tau, dtype=float).copy()
+
     # ------------------------------------------------------------------ cycle
-    def step(self, now_ns: int | None = None, stamp_ns: int | None = None) -> None:
-        """One SYNC cycle: safety checks, state machine, RPDOs, SYNC (module docstring)."""
-        if self.state in (BridgeState.DISCONNECTED, BridgeState.CONNECTED, BridgeState.CLOSED):
+    def step(self, now_ns: int | None = None, stamp_ns: int | None = None, *,
+             sync_wall: float | None = None) -> None:
+        """One cycle: safety checks, state machine, RPDOs, SYNC (module docstring).
+
+        ``sync_wall`` (``time.time()`` of a SYNC received from elsewhere): the cycle of an
+        external SYNC (``sync_source`` kernel or drive); the bridge sends no SYNC itself.
+        """
+        if self.state not in CYCLING_STATES:
             raise BridgeStateError(f"step() in state {self.state.value}")
         if now_ns is None:
             now_ns = time.monotonic_ns()
         stamp = now_ns if stamp_ns is None else stamp_ns
         trips: list[TripReason] = []
-        with self._lock:
-            if self.state is BridgeState.CONFIGURED:
-                self._begin_enabling(now_ns)
-            if self._reset_requested:
-                self._reset_requested = False
-                self._begin_enabling(now_ns)
-                logger.info("reset: re-enabling the drives")
-            trip = self._check_safety(now_ns)
-            if trip is not None:
-                trips.append(trip)
-            outputs = self._plan_outputs()
-            if self.state is BridgeState.ENABLING and all(
-                link.state == OPERATION_ENABLED for link in self.links
-            ):
-                self._set_state(BridgeState.RUNNING)
-                logger.info("all drives in OPERATION ENABLED: running")
-        for callback in self._trip_callbacks:
-            for reason in trips:
+        outcome: StopOutcome | None = None
+        with self._tx_lock:
+            with self._lock:
+                self._stamp_ns = stamp
+                if self.state is BridgeState.CONFIGURED:
+                    self._begin_enabling(now_ns)
+                if self._reset_requested:
+                    self._reset_requested = False
+                    self._begin_enabling(now_ns)
+                    logger.info("reset: re-enabling the drives")
+                trip = self._check_stall(now_ns, sync_wall)
+                if trip is None:
+                    trip = self._check_safety(now_ns)
+                if trip is not None:
+                    trips.append(trip)
+                outputs = self._plan_outputs()
+                self._advance_state(now_ns, trips)
+                outcome = self._check_stop_confirmation(now_ns)
+                heartbeat = self.config.heartbeat_period > 0 and (
+                    now_ns - self._last_heartbeat_ns >= self.config.heartbeat_period * 1e9
+                    - self.config.sync_period_ns / 2)
+                if heartbeat:
+                    self._last_heartbeat_ns = now_ns
+                self.i2t.update(self._sent_permille)
+            if trips and trips[0].kind == "bus_off":
+                self._flush_tx()
+            self._transmit(outputs, now_ns, stamp, sync_wall, heartbeat)
+        for reason in trips:
+            for callback in self._trip_callbacks:
                 try:
                     callback(reason)
                 except Exception:
                     logger.exception("trip callback failed")
-        self._transmit(outputs, now_ns, stamp)
+        if outcome is not None:
+            for stop_callback in self._stop_callbacks:
+                try:
+                    stop_callback(outcome)
+                except Exception:
+                    logger.exception("stop callback failed")
 
     def _begin_enabling(self, now_ns: int) -> None:
         self.trip = None
+        self._holding = False
         self._armed = False
+        self._ramp = None
         self._command = np.zeros(3, dtype=np.int64)
         self._enabling_since_ns = now_ns
+        self._stop_since_cycle = None
         for link in self.links:
             link.emcy_pending.clear()
             link.last_tpdo_cycle = self._cycle
+            link.error_code = 0
             link.node.emcy.reset()
         self._set_state(BridgeState.ENABLING)
 
@@ -933,96 +1160,280 @@ class DriveBridge:
         self.counters["trips"] += 1
         if kind == "command_watchdog":
             self.counters["watchdog_trips"] += 1
+        if kind == "stall":
+            self.counters["stall_trips"] += 1
+        was_running = self.state is BridgeState.RUNNING
         self._armed = False
         self._command = np.zeros(3, dtype=np.int64)
+        self._manual_torque = None
+        self._ramp = None
+        hold = (self.config.stop_reaction == "hold" and kind in HOLDABLE_TRIPS and was_running
+                and self._latest_feedback is not None)
+        self._holding = hold
+        if hold:
+            assert self._latest_feedback is not None
+            self._hold_pose = self._latest_feedback.position.copy()
+            self._pd.reset()
+            self._stop_since_cycle = None
+            action = "hold the pose with the bridge's PD"
+        else:
+            self._stop_since_cycle = self._cycle
+            self._stop_deadline_ns = now_ns + round(self.config.stop_confirm_timeout * 1e9)
+            action = "quick stop on every drive"
         self._set_state(BridgeState.TRIPPED)
-        logger.error("TRIP (%s): %s -> %s on every drive; reset needed", kind, message,
-                     self.config.fault_reaction.value)
+        logger.error("TRIP (%s): %s -> %s; reset needed", kind, message, action)
         return reason
 
-    def _check_safety(self, now_ns: int) -> TripReason | None:
-        if self.state not in (BridgeState.ENABLING, BridgeState.RUNNING):
+    def _check_stall(self, now_ns: int, sync_wall: float | None) -> TripReason | None:
+        """The wall-clock watchdog: no cycle for ``stall_timeout`` (or a stale SYNC)."""
+        last, self._last_cycle_ns = self._last_cycle_ns, now_ns
+        gap = now_ns - last if last else 0
+        self._longest_gap_ns = max(self._longest_gap_ns, gap) if self.state in ACTIVE_STATES \
+            else self._longest_gap_ns
+        if self.state not in ACTIVE_STATES and not self._holding:
             return None
-        running = self.state is BridgeState.RUNNING
-        for link in self.links:
+        limit = self.config.stall_timeout_ns
+        if last and gap > limit:
+            return self._trip("stall", f"no bridge cycle for {gap / 1e6:.1f} ms on the wall "
+                              f"clock (stall_timeout {limit / 1e6:g} ms)", None, now_ns)
+        if sync_wall is not None:
+            age = (time.time() - sync_wall) * 1e9
+            if age > limit:
+                return self._trip("stall", f"SYNC handled {age / 1e6:.1f} ms after it came "
+                                  f"(stall_timeout {limit / 1e6:g} ms)", None, now_ns)
+        return None
+
+    def _check_safety(self, now_ns: int) -> TripReason | None:
+        if self.state not in ACTIVE_STATES and not self._holding:
+            return None
+        running = self.state is BridgeState.RUNNING or self._holding
+        if self._bus_off_pending is not None:
+            text, self._bus_off_pending = self._bus_off_pending, None
+            return self._escalate("bus_off", f"CAN bus off ({text})", None, now_ns)
+        for j, link in enumerate(self.links):
+            if not self._enable_mask[j]:
+                continue
+            where = f"node {link.node_id} (joint {link.joint + 1})"
+            if link.booted:
+                return self._escalate("drive_reboot", f"{where} sent a boot-up message: it "
+                                      "restarted unconfigured; ~/reset configures it again",
+                                      link.node_id, now_ns)
             if link.emcy_pending:
                 error = link.emcy_pending[0]
-                return self._trip("emcy", f"node {link.node_id} (joint {link.joint + 1}): EMCY "
-                                  f"0x{error.code:04X} {error.get_desc()}", link.node_id, now_ns)
+                return self._escalate("emcy", f"{where}: EMCY 0x{error.code:04X} "
+                                      f"{error_code_text(error.code)}", link.node_id, now_ns)
             if running and link.statusword & STATUSWORD_FAULT_BIT:
-                return self._trip("drive_fault", f"node {link.node_id} (joint {link.joint + 1}):"
-                                  f" fault bit in statusword 0x{link.statusword:04X}",
-                                  link.node_id, now_ns)
+                return self._escalate("drive_fault", f"{where}: fault bit in statusword "
+                                      f"0x{link.statusword:04X}", link.node_id, now_ns)
             if running and link.state != OPERATION_ENABLED:
-                return self._trip("drive_state", f"node {link.node_id} (joint {link.joint + 1})"
-                                  f" left OPERATION ENABLED: {link.state}", link.node_id, now_ns)
+                return self._escalate("drive_state", f"{where} left OPERATION ENABLED: "
+                                      f"{link.state}", link.node_id, now_ns)
             age = self._age_ns(link.last_tpdo_cycle)
             if age > self.config.tpdo_timeout_ns:
-                return self._trip("tpdo_timeout", f"node {link.node_id} (joint {link.joint + 1}):"
-                                  f" no TPDO for {age / 1e6:.1f} ms (timeout "
-                                  f"{self.config.tpdo_timeout_ns / 1e6:g} ms)", link.node_id,
-                                  now_ns)
-        if running and self._armed:
+                return self._escalate("tpdo_timeout", f"{where}: no TPDO for {age / 1e6:.1f} "
+                                      f"ms (timeout {self.config.tpdo_timeout_ns / 1e6:g} ms)",
+                                      link.node_id, now_ns)
+        feedback = self._latest_feedback
+        if feedback is not None and self.state is not BridgeState.ENABLING:
+            fast = np.flatnonzero(np.abs(feedback.velocity) > self.velocity_limit)
+            if fast.size:
+                j = int(fast[0])
+                return self._escalate("velocity_limit", f"joint {j + 1} at "
+                                      f"{feedback.velocity[j]:.2f} rad/s (limit "
+                                      f"{self.velocity_limit:g})", self.links[j].node_id,
+                                      now_ns)
+            if running and not self.config.bringup:
+                margin = self.config.joint_limit_margin
+                out = np.flatnonzero((feedback.position < self.joint_lower - margin)
+                                     | (feedback.position > self.joint_upper + margin))
+                if out.size:
+                    j = int(out[0])
+                    return self._escalate("joint_limit", f"joint {j + 1} at "
+                                          f"{feedback.position[j]:.3f} rad, outside "
+                                          f"[{self.joint_lower:g}, {self.joint_upper:g}] + "
+                                          f"{margin:g} rad", self.links[j].node_id, now_ns)
+        if self.state is BridgeState.RUNNING and self._armed:
             age = self._age_ns(self._last_command_cycle)
             if age > self.config.command_watchdog_ns:
-                return self._trip("command_watchdog", f"no torque command for {age / 1e6:.1f} ms"
-                                  f" (watchdog {self.config.command_watchdog_ns / 1e6:g} ms)",
+                return self._trip("command_watchdog", f"no torque command for {age / 1e6:.1f}"
+                                  f" ms (watchdog {self.config.command_watchdog_ns / 1e6:g} ms)",
                                   None, now_ns)
         if self.state is BridgeState.ENABLING and \
                 now_ns - self._enabling_since_ns > self.config.enable_timeout_ns:
             states = ", ".join(f"node {link.node_id} {link.state}" for link in self.links)
             return self._trip("enable_timeout", f"drives not in OPERATION ENABLED after "
-                              f"{self.config.enable_timeout_ns / 1e9:g} s: {states}", None, now_ns)
+                              f"{self.config.enable_timeout:g} s: {states}", None, now_ns)
+        if self.state is BridgeState.SOFT_START and self._ramp is not None:
+            elapsed = self._ramp_elapsed()
+            if elapsed > self._ramp.duration + self.config.enable_timeout + SOFT_START_SETTLE_S:
+                assert feedback is not None
+                error = np.abs(feedback.position - self._ramp.goal)
+                return self._trip("soft_start", f"soft start did not reach its goal within "
+                                  f"{elapsed:.1f} s (error {np.round(error, 4).tolist()} rad)",
+                                  None, now_ns)
         return None
+
+    def _escalate(self, kind: str, message: str, node_id: int | None,
+                  now_ns: int) -> TripReason:
+        """A trip; while holding after an earlier trip: give up the hold, quick stop."""
+        if self._holding:
+            self._holding = False
+            logger.error("hold abandoned (%s: %s)", kind, message)
+        return self._trip(kind, message, node_id, now_ns)
 
     def _age_ns(self, cycle: int) -> int:
         """Age, at the coming SYNC, of something that arrived in SYNC cycle ``cycle``.
 
-        Counted in SYNC periods, not wall time: a late bridge cycle (an overrun, counted
-        separately) does not make the drives or the controller look late.
+        Counted in SYNC periods, not wall time (the wall clock is ``stall_timeout``'s): a
+        late bridge cycle does not make the drives or the controller look late.
         """
         return (self._cycle + 1 - cycle) * int(self.config.sync_period_ns)
 
+    def _pd_permille(self, q_ref: FloatArray, qd_ref: ArrayLike = 0.0) -> NDArray[np.int64]:
+        feedback = self._latest_feedback
+        if feedback is None:
+            return np.zeros(3, dtype=np.int64)
+        tau = self._pd.torque(feedback.position, feedback.velocity, q_ref, qd_ref)
+        return self.units.joint_torque_to_permille(tau)[0]
+
     def _plan_outputs(self) -> list[tuple[_DriveLink, int, int]]:
+        """(link, controlword, target torque) of every drive for this cycle."""
+        state = self.state
+        torques = np.zeros(3, dtype=np.int64)
+        if state is BridgeState.TRIPPED and self._holding and self._hold_pose is not None:
+            torques = self._pd_permille(self._hold_pose)
+        elif state is BridgeState.SOFT_START and self._ramp is not None:
+            q_ref, qd_ref = self._ramp.sample(self._ramp_elapsed())
+            torques = self._pd_permille(q_ref, qd_ref)
+        elif state is BridgeState.RUNNING:
+            if self._manual_torque is not None:
+                torques = self.units.joint_torque_to_permille(self._manual_torque)[0]
+            elif self._armed:
+                torques = self._command.copy()
+            elif self._hold_pose is not None:
+                torques = self._pd_permille(self._hold_pose)  # after the soft start
+        torques, _ = self.i2t.clamp(torques)
         outputs = []
         for j, link in enumerate(self.links):
-            if self.state is BridgeState.TRIPPED:
+            torque = int(torques[j])
+            if state is BridgeState.STOPPING or (state is BridgeState.TRIPPED
+                                                 and not self._holding):
+                cw, torque = State402.CW_QUICK_STOP, 0
+            elif state is BridgeState.ENABLING or not self._enable_mask[j]:
                 torque = 0
-                if self.config.fault_reaction is FaultReaction.QUICK_STOP:
-                    cw = State402.CW_QUICK_STOP
-                else:
-                    cw = link.controlword if link.state == OPERATION_ENABLED else 0x0000
-            elif self.state is BridgeState.ENABLING:
-                torque = 0
-                cw = controlword_towards_enabled(link.state, link.controlword)
-            else:  # RUNNING
-                torque = int(self._command[j]) if self._armed else 0
+                cw = controlword_towards_enabled(link.state, link.controlword) \
+                    if self._enable_mask[j] else State402.CW_DISABLE_VOLTAGE
+            else:  # SOFT_START, RUNNING, holding
                 cw = State402.CW_OPERATION_ENABLED
             link.controlword = cw
             link.target_torque = torque
             outputs.append((link, cw, torque))
+        self._sent_permille = np.array([t for _, _, t in outputs], dtype=np.int64)
         return outputs
 
+    def _advance_state(self, now_ns: int, trips: list[TripReason]) -> None:
+        """ENABLING -> SOFT_START -> RUNNING."""
+        if self.state is BridgeState.ENABLING and all(
+            link.state == OPERATION_ENABLED
+            for j, link in enumerate(self.links) if self._enable_mask[j]
+        ):
+            feedback = self._latest_feedback
+            if self.config.soft_start and not self.config.bringup and feedback is not None:
+                goal = self.soft_start_goal()
+                self._ramp = SoftStartRamp(feedback.position, goal, self.config.soft_start_speed)
+                self._ramp_start_ns = self._stamp_ns
+                self._hold_pose = goal
+                self._pd.reset()
+                self._set_state(BridgeState.SOFT_START)
+                logger.info("drives enabled: soft start %s -> %s rad in %.2f s",
+                            np.round(feedback.position, 4).tolist(),
+                            np.round(goal, 4).tolist(), self._ramp.duration)
+            else:
+                self._hold_pose = None
+                self._set_state(BridgeState.RUNNING)
+                logger.info("all drives in OPERATION ENABLED: running")
+        elif self.state is BridgeState.SOFT_START and self._ramp is not None:
+            elapsed = self._ramp_elapsed()
+            feedback = self._latest_feedback
+            if elapsed >= self._ramp.duration and feedback is not None and np.all(
+                    np.abs(feedback.position - self._ramp.goal)
+                    < self.config.soft_start_tolerance):
+                self._ramp = None
+                self._set_state(BridgeState.RUNNING)
+                logger.info("soft start done in %.2f s (error %s rad): running, holding the "
+                            "pose until the first command", elapsed,
+                            np.round(feedback.position - self._hold_pose, 5).tolist())
+
+    def _ramp_elapsed(self) -> float:
+        """Seconds since the soft start began, in stamps (wall-clock slots in realtime)."""
+        return (self._stamp_ns - self._ramp_start_ns) / 1e9
+
+    def soft_start_goal(self) -> FloatArray:
+        """The soft start's target: the trajectory's first point, or soft_start_target."""
+        if self._soft_start_goal is None:
+            if self.config.soft_start_to_path_start:
+                from delta_traj.kinematics import DeltaGeometry
+                from delta_traj.trajectory import path_start_joints
+
+                goal = path_start_joints(DeltaGeometry.from_config(self.robot), load_scenarios())
+            else:
+                goal = np.asarray(self.config.soft_start_target, dtype=float)
+            self._soft_start_goal = np.asarray(goal, dtype=float)
+        return self._soft_start_goal
+
+    def _check_stop_confirmation(self, now_ns: int) -> StopOutcome | None:
+        """After a quick stop: every statusword of a later TPDO in a stopped state?"""
+        since = self._stop_since_cycle
+        if since is None:
+            return None
+        states = {}
+        for link in self.links:
+            fresh = link.statusword_cycle > since
+            states[link.node_id] = link.state if fresh else "no statusword yet"
+        stopped = all(s in STOPPED_STATES or s == FAULT for s in states.values())
+        if not stopped and now_ns < self._stop_deadline_ns:
+            return None
+        self._stop_since_cycle = None
+        outcome = _stop_outcome(stopped, "TPDO", states)
+        self.stop_outcome = outcome
+        (logger.info if stopped else logger.error)("stop %s", outcome.text)
+        if not stopped:
+            self._in_background(self._read_back_statuswords)
+        return outcome
+
+    # ------------------------------------------------------------------ transmit
     def _transmit(self, outputs: list[tuple[_DriveLink, int, int]], now_ns: int,
-                  stamp_ns: int) -> None:
+                  stamp_ns: int, sync_wall: float | None = None, heartbeat: bool = False) -> None:
         network = self.network
         assert network is not None
-        failed = not self._send_rpdos(outputs, skip_repeats=self.config.rpdo_asynchronous)
+        failed = not self._send_rpdos(outputs, skip_repeats=self._commands_on_arrival)
         with self._lock:
             self._cycle += 1
-            self._sync_log.append((self._cycle, time.time(), stamp_ns))
+            self._sync_log.append((self._cycle, time.time() if sync_wall is None else sync_wall,
+                                   stamp_ns))
             self.counters["cycles"] += 1
-        try:
-            network.sync.transmit()
-            self._sync_sent_ns.append(time.monotonic_ns())
-        except (can.CanError, OSError) as exc:
-            failed = True
-            self.counters["send_errors"] += 1
-            logger.warning("SYNC failed: %s", exc)
+        if sync_wall is None:
+            try:
+                network.sync.transmit()
+                self._sync_sent_ns.append(time.monotonic_ns())
+            except (can.CanError, OSError) as exc:
+                failed = True
+                self.counters["send_errors"] += 1
+                logger.warning("SYNC failed: %s", exc)
+        else:
+            self._sync_sent_ns.append(round(sync_wall * 1e9))
+        if heartbeat:
+            try:
+                network.send_message(HEARTBEAT_COB_BASE + self.config.master_node_id,
+                                     bytes([NMT_STATE_OPERATIONAL]))
+            except (can.CanError, OSError) as exc:
+                failed = True
+                self.counters["send_errors"] += 1
+                logger.warning("heartbeat failed: %s", exc)
         self._send_error_streak = self._send_error_streak + 1 if failed else 0
         if self._send_error_streak >= MAX_CONSECUTIVE_SEND_ERRORS:
             with self._lock:
-                if self.state in (BridgeState.ENABLING, BridgeState.RUNNING):
+                if self.state in ACTIVE_STATES:
                     reason = self._trip("bus_error", f"CAN send failed {self._send_error_streak}"
                                         " cycles in a row", None, now_ns)
                 else:
@@ -1036,7 +1447,7 @@ class DriveBridge:
         """Controlword + target torque into each RPDO1 and send it; False on a CAN error.
 
         ``skip_repeats``: do not send a drive the same values it got since the last SYNC
-        (asynchronous RPDOs, already sent by :meth:`set_command`).
+        (already sent by :meth:`set_command`).
         """
         ok = True
         network = self.network
@@ -1046,7 +1457,7 @@ class DriveBridge:
                     continue
                 try:
                     if link.rpdo_struct is not None and network is not None:
-                        network.send_message(link.rpdo_map.cob_id,
+                        network.send_message(link.rpdo_map.cob_id,  # type: ignore[union-attr]
                                              link.rpdo_struct.pack(cw, torque))
                     else:
                         # BaseNode402's rpdo_pointers (its controlword setter would also
@@ -1069,7 +1480,7 @@ class DriveBridge:
             self._state_changed.notify_all()
 
     def wait_for_state(self, state: BridgeState, timeout: float) -> bool:
-        """Block until the bridge is in ``state`` (needs the realtime thread or steps)."""
+        """Block until the bridge is in ``state`` (needs the realtime cycle or steps)."""
         with self._lock:
             return self._state_changed.wait_for(lambda: self.state is state, timeout)
 
@@ -1090,30 +1501,93 @@ class DriveBridge:
     def latest_feedback(self) -> JointFeedback | None:
         return self._latest_feedback
 
+    @property
+    def holding(self) -> bool:
+        return self._holding
+
     # ------------------------------------------------------------------ realtime
     def start_realtime(self) -> None:
-        """Run :meth:`step` every ``sync_period`` on the monotonic clock in a thread.
+        """Start the SYNC source (``sync_source``) that runs :meth:`step`, and the supervisor.
 
         Sets the process's GIL switch interval to :data:`GIL_SWITCH_INTERVAL_S` (a global
-        side effect, the price of a 1 kHz Python thread next to the CAN receive thread).
-        A cycle that starts a period or more late is an *overrun*: the missed slots are
-        skipped (no burst of SYNCs), counted and logged.
+        side effect, the price of a 1 kHz Python cycle next to the CAN receive thread).
         """
-        if self.state not in (BridgeState.CONFIGURED, BridgeState.ENABLING,
-                              BridgeState.RUNNING, BridgeState.TRIPPED):
+        if self.state not in CYCLING_STATES:
             raise BridgeStateError(f"start_realtime() in state {self.state.value}")
-        if self._thread is not None:
+        if self._thread is not None or self._external_sync_active:
             return
         # Stamps go on after those of any earlier stepping (plant time never goes back).
         self._stamp_origin_ns = self._cycle_stamp() + int(self.config.sync_period_ns) \
             if self._sync_log else 0
         if sys.getswitchinterval() > GIL_SWITCH_INTERVAL_S:
-            # A waking SYNC thread waits up to this long for the GIL held by the CAN receive
-            # thread (CPython's default is 5 ms, five whole cycles).
             sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="delta_can_sync", daemon=True)
-        self._thread.start()
+        self._last_cycle_ns = 0
+        source = self.config.sync_source
+        if source == "bridge_thread":
+            self._thread = threading.Thread(target=self._run, name="delta_can_sync",
+                                            daemon=True)
+            self._thread.start()
+        else:
+            self._first_sync_wall = None
+            self._last_slot = -1
+            self._external_sync_active = True
+            if source == "kernel":
+                self._start_kernel_sync()
+            else:
+                self._start_drive_sync()
+        self._supervisor = threading.Thread(target=self._supervise, name="delta_can_watch",
+                                            daemon=True)
+        self._supervisor.start()
+
+    def _start_kernel_sync(self) -> None:
+        network = self.network
+        assert network is not None and network.bus is not None
+        msg = can.Message(arbitration_id=SYNC_COB_ID, data=b"", is_extended_id=False)
+        try:
+            self._sync_task = network.bus.send_periodic(msg, self.config.sync_period)
+        except (can.CanError, OSError, ValueError, NotImplementedError) as exc:
+            self._external_sync_active = False
+            raise BridgeError(f"send_periodic SYNC on {self.config.interface} failed: "
+                              f"{exc}") from None
+        logger.info("SYNC from %s.send_periodic every %g ms (%s)", type(network.bus).__name__,
+                    self.config.sync_period * 1e3, type(self._sync_task).__name__)
+
+    def _producer_link(self) -> _DriveLink:
+        for link in self.links:
+            if link.node_id == self.config.sync_producer:
+                return link
+        raise BridgeError(f"SYNC producer node {self.config.sync_producer} is not a drive")
+
+    def _start_drive_sync(self) -> None:
+        link = self._producer_link()
+        with self._sdo_lock:
+            self._sdo_write(link, OD_SYNC_COB_ID, SYNC_GENERATE_BIT | SYNC_COB_ID,
+                            "COB-ID SYNC (generate)")
+        logger.info("SYNC from node %d (0x1005 = 0x%08X, 0x1006 = %d us)", link.node_id,
+                    SYNC_GENERATE_BIT | SYNC_COB_ID, round(self.config.sync_period * 1e6))
+
+    def _on_sync_frame(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        """A SYNC on the bus (kernel / drive source): run the cycle (receive thread)."""
+        if not self._external_sync_active or self.state not in CYCLING_STATES:
+            return
+        period = self.config.sync_period
+        if self._first_sync_wall is None:
+            self._first_sync_wall = timestamp
+        slot = round((timestamp - self._first_sync_wall) / period)
+        if slot <= self._last_slot:
+            slot = self._last_slot + 1  # a timestamp jitter larger than half a period
+        if self._last_slot >= 0 and slot > self._last_slot + 1:
+            self.counters["overruns"] += slot - self._last_slot - 1
+        self._last_slot = slot
+        try:
+            self.step(now_ns=time.monotonic_ns(), sync_wall=timestamp,
+                      stamp_ns=self._stamp_origin_ns + step_stamp_ns(slot,
+                                                                     self.config.sync_period_ns))
+        except BridgeStateError:
+            pass  # closing
+        except Exception:
+            logger.exception("bridge cycle failed")
 
     def _prepare_thread(self) -> None:
         """Timer slack 1 us (sharper sleeps) and, when asked, SCHED_FIFO."""
@@ -1152,19 +1626,64 @@ class DriveBridge:
             slot = (next_ns - start_ns) // period  # plant time k * h, skipped slots counted
             try:
                 self.step(now_ns=now, stamp_ns=self._stamp_origin_ns + step_stamp_ns(slot, period))
+            except BridgeStateError:
+                return
             except Exception:  # keep cycling; the safety checks will trip
                 logger.exception("bridge cycle failed")
             next_ns += period
 
+    def _supervise(self) -> None:
+        """Trip when no cycle comes (a hung SYNC thread, a SYNC source that died)."""
+        period = min(SUPERVISOR_PERIOD_S, self.config.stall_timeout / 4)
+        last_poll = 0.0
+        while not self._stop.wait(period):
+            now = time.monotonic_ns()
+            if time.monotonic() - last_poll > BUS_STATE_POLL_S:
+                last_poll = time.monotonic()
+                self._poll_bus_state()
+            with self._tx_lock:
+                with self._lock:
+                    last = self._last_cycle_ns
+                    if not last or (self.state not in ACTIVE_STATES and not self._holding):
+                        continue
+                    gap = now - last
+                    if gap <= self.config.stall_timeout_ns:
+                        continue
+                    source = "no SYNC" if self._external_sync_active else "no bridge cycle"
+                    reason = self._escalate("stall", f"{source} for {gap / 1e6:.1f} ms on the "
+                                            f"wall clock (stall_timeout "
+                                            f"{self.config.stall_timeout * 1e3:g} ms)", None,
+                                            now)
+                    self._holding = False  # no cycle: nobody would run the hold
+                    outputs = self._plan_outputs()
+                self._send_rpdos(outputs)  # quick stop now, without waiting for a cycle
+            for callback in self._trip_callbacks:
+                with contextlib.suppress(Exception):
+                    callback(reason)
+
     def stop_realtime(self) -> None:
+        """Stop the SYNC source and the supervisor (the drives see no more SYNC from us)."""
+        self._stop.set()
         thread, self._thread = self._thread, None
-        if thread is not None:
-            self._stop.set()
+        if thread is not None and thread is not threading.current_thread():
             thread.join(timeout=2.0)
+        supervisor, self._supervisor = self._supervisor, None
+        if supervisor is not None and supervisor is not threading.current_thread():
+            supervisor.join(timeout=2.0)
+        if self._external_sync_active:
+            self._external_sync_active = False
+            task, self._sync_task = self._sync_task, None
+            if task is not None:
+                with contextlib.suppress(Exception):
+                    task.stop()
+            if self.config.sync_source == "drive":
+                with self._sdo_lock, contextlib.suppress(BridgeError):
+                    self._sdo_write(self._producer_link(), OD_SYNC_COB_ID, SYNC_COB_ID,
+                                    "COB-ID SYNC (stop generating)")
 
     # ------------------------------------------------------------------ status
     def sync_statistics(self) -> tuple[float, float, float]:
-        """(rate Hz, period std us, max |period - nominal| us) of the last SYNCs sent."""
+        """(rate Hz, period std us, max |period - nominal| us) of the last SYNCs."""
         sent = list(self._sync_sent_ns)
         if len(sent) < 3:
             return math.nan, math.nan, math.nan
@@ -1173,8 +1692,12 @@ class DriveBridge:
         return (1e9 / float(np.mean(periods)), float(np.std(periods)) / 1e3,
                 float(np.max(np.abs(periods - nominal))) / 1e3)
 
+    def sync_periods_us(self) -> NDArray[np.float64]:
+        """The periods between the last SYNCs (sent or received), microseconds."""
+        return np.diff(np.asarray(list(self._sync_sent_ns), dtype=np.int64)) / 1e3
+
     def feedback_latency_us(self) -> tuple[float, float, float]:
-        """(p50, p99, max) of SYNC sent -> the cycle's last TPDO received, microseconds."""
+        """(p50, p99, max) of SYNC -> the cycle's last TPDO received, microseconds."""
         samples = np.asarray(list(self._feedback_latency_s), dtype=float)
         if samples.size == 0:
             return math.nan, math.nan, math.nan
@@ -1184,6 +1707,7 @@ class DriveBridge:
     def status(self) -> BridgeStatus:
         rate, std_us, max_dev_us = self.sync_statistics()
         latency = self.feedback_latency_us()
+        i2t = self.i2t.rms_fraction()
         with self._lock:
             drives = tuple(
                 DriveStatus(
@@ -1194,8 +1718,11 @@ class DriveBridge:
                     torque_actual_permille=link.torque_actual, tpdo_count=link.tpdo_count,
                     tpdo_age_ns=self._age_ns(link.last_tpdo_cycle),
                     emcy_count=link.emcy_count, last_emcy=link.last_emcy,
+                    configured=link.configured, error_code=link.error_code,
+                    error_text=error_code_text(link.error_code) if link.error_code else "",
+                    identity=link.identity, i2t_fraction=float(i2t[j]),
                 )
-                for link in self.links
+                for j, link in enumerate(self.links)
             )
             c = self.counters
             return BridgeStatus(
@@ -1210,20 +1737,69 @@ class DriveBridge:
                 send_errors=c["send_errors"], sync_rate_hz=rate, sync_period_std_us=std_us,
                 sync_max_deviation_us=max_dev_us, feedback_latency_p50_us=latency[0],
                 feedback_latency_p99_us=latency[1], bus_load=self.estimated_bus_load(),
+                sync_source=self.config.sync_source, holding=self._holding,
+                stop_outcome=self.stop_outcome, error_frames=c["error_frames"],
+                error_passive=c["error_passive"], bus_off_events=c["bus_off_events"],
+                tx_flushes=c["tx_flushes"], i2t_limited=c["i2t_limited"],
+                longest_cycle_gap_ms=self._longest_gap_ns / 1e6,
             )
 
     # ------------------------------------------------------------------ shutdown
-    def close(self) -> None:
-        """Stop the cycle, leave the drives torque-free (shutdown command), NMT pre-op, close."""
-        self.stop_realtime()
+    def _read_back_statuswords(self) -> StopOutcome:
+        """Each drive's statusword by SDO; a drive not stopped gets quick stop by SDO."""
+        states: dict[int, str] = {}
+        for link in self.links:
+            try:
+                state = cia402_state(self._sdo_read(link, OD_STATUSWORD, "statusword"))
+                if state not in STOPPED_STATES and state != FAULT:
+                    logger.warning("node %d still %s after the stop: quick stop by SDO",
+                                   link.node_id, state)
+                    self._sdo_write(link, OD_CONTROLWORD, State402.CW_QUICK_STOP, "controlword")
+                    state = cia402_state(self._sdo_read(link, OD_STATUSWORD, "statusword"))
+            except DriveSetupError as exc:
+                state = f"unknown ({exc})"
+            states[link.node_id] = state
+        stopped = all(s in STOPPED_STATES or s == FAULT for s in states.values())
+        outcome = _stop_outcome(stopped, "SDO", states)
+        self.stop_outcome = outcome
+        (logger.info if stopped else logger.error)("stop %s", outcome.text)
+        return outcome
+
+    def close(self) -> StopOutcome | None:
+        """Quick stop every drive, confirm by statusword (TPDO, then SDO), NMT pre-op, close.
+
+        Returns the outcome of the SDO read-back (None when the drives were never enabled).
+        """
         network = self.network
         if network is None:
+            self.stop_realtime()
             self._set_state(BridgeState.CLOSED)
-            return
-        if self.state in (BridgeState.ENABLING, BridgeState.RUNNING, BridgeState.TRIPPED):
-            outputs = [(link, State402.CW_SHUTDOWN, 0) for link in self.links]
-            with contextlib.suppress(Exception):
-                self._transmit(outputs, time.monotonic_ns(), self._cycle_stamp())
+            return None
+        outcome = None
+        cycling = self._thread is not None or self._external_sync_active
+        enabled = self.state in (*ACTIVE_STATES, BridgeState.TRIPPED)
+        if enabled:
+            with self._tx_lock:
+                with self._lock:
+                    self._holding = False
+                    self._manual_torque = None
+                    self._stop_since_cycle = self._cycle
+                    self._stop_deadline_ns = time.monotonic_ns() + round(
+                        self.config.stop_confirm_timeout * 1e9)
+                    self._set_state(BridgeState.STOPPING)
+                    outputs = self._plan_outputs()
+                self._send_rpdos(outputs)  # at once; the cycle repeats it
+            if cycling:
+                deadline = time.monotonic() + self.config.stop_confirm_timeout
+                while time.monotonic() < deadline and self._stop_since_cycle is not None:
+                    time.sleep(0.002)
+            else:
+                with contextlib.suppress(Exception):  # stepped: one cycle for the RPDOs
+                    self._transmit(outputs, time.monotonic_ns(), self._cycle_stamp())
+        self.stop_realtime()
+        if enabled:
+            with self._sdo_lock:
+                outcome = self._read_back_statuswords()
         for link in self.links:
             with contextlib.suppress(Exception):
                 link.node.nmt.state = "PRE-OPERATIONAL"
@@ -1233,58 +1809,43 @@ class DriveBridge:
         except Exception:  # closing anyway
             logger.exception("CAN disconnect failed")
         self._set_state(BridgeState.CLOSED)
+        return outcome
 
 
-def config_from_mapping(params: dict[str, Any]) -> BridgeConfig:
-    """:class:`BridgeConfig` from a flat mapping of ROS-parameter-like names (seconds)."""
-
-    def ns(name: str, default: float) -> int:
-        value = float(params.get(name, default))
-        if not math.isfinite(value) or value <= 0:
-            raise ConfigError(f"{name} must be a positive number of seconds, got {value}")
-        return round(value * 1e9)
-
-    return BridgeConfig(
-        interface=str(params.get("interface", "virtual")),
-        channel=str(params.get("channel", "delta_can")),
-        bitrate=int(params.get("bitrate", 1_000_000)),
-        bus_options=parse_bus_options(list(params.get("bus_options", []) or [])),
-        node_ids=tuple(int(n) for n in params.get("node_ids", (1, 2, 3))),
-        eds_path=str(params.get("eds_file", "") or ""),
-        sync_period_ns=ns("sync_period", 0.001),
-        tpdo_timeout_ns=ns("tpdo_timeout", 0.010),
-        command_watchdog_ns=ns("command_watchdog", 0.005),
-        enable_timeout_ns=ns("enable_timeout", 2.0),
-        fault_reaction=FaultReaction(str(params.get("fault_reaction", "quick_stop"))),
-        rpdo_transmission_type=int(params.get("rpdo_transmission_type", 255)),
-        sdo_timeout_s=float(params.get("sdo_timeout", 0.3)),
-        pdo_layout=str(params.get("pdo_layout", "full")),
-        verify_drive_settings=str(params.get("verify_drive_settings", "error")),
-        heartbeat_ms=int(params.get("heartbeat_ms", 0)),
-        realtime_priority=int(params.get("realtime_priority", 0)),
-    )
+def _stop_outcome(stopped: bool, how: str, states: dict[int, str]) -> StopOutcome:
+    listing = ", ".join(f"node {n} {s}" for n, s in states.items())
+    text = (f"confirmed by {how}: {listing}" if stopped
+            else f"NOT confirmed by {how}: {listing}")
+    return StopOutcome(stopped, how, states, text)
 
 
-def units_from_mapping(robot: RobotConfig | Mapping[str, Any], params: dict[str, Any]
-                       ) -> DriveUnits:
-    """:class:`DriveUnits` from the robot description and the bridge's unit parameters."""
-    max_permille = int(params.get("max_torque_permille", -1))
-    return DriveUnits.from_robot_config(
-        robot,
-        compensate_efficiency=bool(params.get("compensate_gear_efficiency", False)),
-        max_torque_permille=None if max_permille <= 0 else max_permille,
-        velocity_units_per_count_s=float(params.get("velocity_units_per_count_s", 1.0)),
-        position_offset=list(params.get("position_offset", [0.0, 0.0, 0.0])),
-        direction=[float(d) for d in params.get("direction", [1, 1, 1])],
-    )
+class _ErrorFrameListener(can.Listener):
+    """Hands CAN error frames to the bridge (canopen's own listener drops them)."""
+
+    def __init__(self, bridge: DriveBridge) -> None:
+        self.bridge = bridge
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if msg.is_error_frame:
+            self.bridge._on_error_frame(msg)
+
+    def on_error(self, exc: Exception) -> None:
+        logger.error("CAN receive error: %s", exc)
 
 
-def parse_bus_options(items: Sequence[str]) -> dict[str, Any]:
-    """``["port=43114", "fd=false"]`` -> ``{"port": 43114, "fd": False}`` (YAML scalars)."""
-    options: dict[str, Any] = {}
-    for item in items:
-        key, sep, value = str(item).partition("=")
-        if not sep or not key.strip():
-            raise ConfigError(f"bus option '{item}' is not key=value")
-        options[key.strip()] = yaml.safe_load(value) if value.strip() else ""
-    return options
+__all__ = [
+    "ACTIVE_STATES",
+    "BridgeConfig",
+    "BridgeError",
+    "BridgeState",
+    "BridgeStatus",
+    "CommandError",
+    "DriveBridge",
+    "DriveNotRespondingError",
+    "DriveSetupError",
+    "JointFeedback",
+    "PdoLayout",
+    "StopOutcome",
+    "TripReason",
+    "default_eds_path",
+]

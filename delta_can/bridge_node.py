@@ -4,27 +4,31 @@ A thin shell around :class:`delta_can.bridge.DriveBridge` (all CAN, CiA 402 and 
 logic lives there, ROS-free):
 
 * publishes ``/joint_states`` (``sensor_msgs/JointState``, ``joint_1..3``, position rad,
-  velocity rad/s, effort = applied joint torque N*m), one message per SYNC sample, from
-  the CAN receive thread as soon as the three drives' TPDOs are in, stamped like the
-  simulator's samples: plant time ``k * sync_period`` (delta_common.timebase), k the SYNC
-  slot since start on the wall clock, so the trajectory and controller nodes pair
+  velocity rad/s, effort = applied joint torque N*m), one message per SYNC sample while
+  the bridge runs (not during the soft start), from the CAN receive thread, stamped like
+  the simulator's samples: plant time ``k * sync_period`` (delta_common.timebase), k the
+  SYNC slot since start on the wall clock, so the trajectory and controller nodes pair
   states and references by stamp exactly as with the simulator;
 * takes ``/effort_command`` (``sensor_msgs/JointState``, names ``joint_1..3``, efforts),
   decoded and checked by the simulator's codec (:func:`delta_common.messages.effort_command_codec`):
-  each valid command goes to the drives (asynchronous RPDO by default: at once); invalid
-  ones (wrong names or length, non-finite efforts) are counted as ``rejected messages``;
-* realtime timing contract: SYNC at 1 kHz on the wall clock (the bridge thread), the
-  controller answers each state as it comes; a command missing for longer than
-  ``command_watchdog`` trips the bridge;
-* ``/diagnostics`` (``diagnostic_msgs/DiagnosticArray``) every ``diagnostics_period`` and at
-  once on a trip: the loop status (rate, jitter, latency state stamp -> command arrival,
-  counters, bridge state, trip reason; ERROR while tripped; latency = command arrival -
-  SYNC of the sample it answers) and one status per drive (CiA
-  402 state, statusword, NMT state, torques, TPDO age, EMCY);
-* service ``~/reset`` (``std_srvs/srv/Trigger``): clears a trip (drive fault reset, back to
-  OPERATION ENABLED); answers once the bridge runs again, or why not.
+  invalid ones (wrong names or length, non-finite efforts) are counted as ``rejected
+  messages``;
+* ``/diagnostics`` every ``diagnostics_period``, at once on a trip and on the outcome of a
+  stop: the loop (rate, jitter, latency, counters, bridge state, trip reason, stop
+  outcome, bus errors, I2t) and one status per drive (CiA 402 state, statusword, NMT
+  state, torques, TPDO age, EMCY, 0x603F error code, identity);
+* service ``~/reset`` (``std_srvs/srv/Trigger``): clears a trip (reconfigures drives that
+  rebooted, fault reset, back to OPERATION ENABLED); answers once running, or why not;
+* SIGINT / SIGTERM: quick stop, statuswords read back by SDO, NMT pre-operational; the
+  outcome in the log and on ``/diagnostics``;
+* ``bringup:=true``: the bring-up procedure (:mod:`delta_can.bringup`) instead of
+  tracking, its report in the log, then exit;
+* ``virtual_drives:=true`` (tests and demos only): three simulated drives hosted in this
+  process on the python-can ``virtual`` bus (``virtual_plant``: PyBullet or the
+  independent-joint model).
 
-Parameters: :data:`BRIDGE_PARAMS` (config/can_bridge.yaml has them all, commented).
+Parameters: the fields of :class:`delta_can.config.BridgeConfig`, defaults from
+config/can_bridge.yaml; config/can_bridge_hardware.yaml for real drives.
 """
 
 from __future__ import annotations
@@ -35,7 +39,6 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-from can.interfaces.udp_multicast import UdpMulticastBus
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
@@ -47,10 +50,10 @@ from delta_can.bridge import (
     DriveBridge,
     DriveNotRespondingError,
     JointFeedback,
+    StopOutcome,
     TripReason,
-    config_from_mapping,
-    units_from_mapping,
 )
+from delta_can.config import NODE_NAME, BridgeConfig, bridge_param_specs
 from delta_common import qos
 from delta_common.config import ConfigError
 from delta_common.diagnostics import (
@@ -65,83 +68,16 @@ from delta_common.fast_loop import FastLoop
 from delta_common.messages import effort_command_codec, joint_states_codec
 from delta_common.node_main import RosSession, run_node
 from delta_common.robot_config import load_robot_config
-from delta_common.ros_params import ParameterValidationError, ParamKind, ParamSpec
+from delta_common.ros_params import ParameterValidationError, ParamSpec
 from delta_common.stop import STOP
 
-NODE_NAME = "delta_can_bridge"
 EXIT_BRIDGE_FAILED = 1
-
-
-def _rpdo_type_problem(value: int) -> str | None:
-    if 1 <= value <= 240 or value in (254, 255):
-        return None
-    return f"transmission type {value} is not 1..240 (synchronous) or 254/255 (asynchronous)"
-
-
-def _direction_problem(values: list[float]) -> str | None:
-    if all(v in (-1.0, 1.0) for v in values):
-        return None
-    return f"direction entries must be +1 or -1, got {values}"
-
-
-BRIDGE_PARAMS: tuple[ParamSpec, ...] = (
-    ParamSpec("interface", "udp_multicast", "python-can interface (socketcan, pcan, kvaser, "
-              "virtual, udp_multicast, ...)", read_only=True),
-    ParamSpec("channel", UdpMulticastBus.DEFAULT_GROUP_IPv6, "python-can channel (can0, "
-              "PCAN_USBBUS1, a multicast group, ...)", read_only=True),
-    ParamSpec("bitrate", 1_000_000, "CAN bit rate, 0 = leave the interface's setting",
-              range=(0, 8_000_000), unit="bit/s", read_only=True),
-    ParamSpec("bus_options", [""], "extra python-can bus arguments as key=value strings "
-              "(e.g. port=43114); empty strings are ignored", kind=ParamKind.STR_ARRAY,
-              read_only=True),
-    ParamSpec("node_ids", [1, 2, 3], "CANopen node IDs of the drives of joint_1..3",
-              length=3, range=(1, 127), read_only=True),
-    ParamSpec("eds_file", "", "object dictionary of the drives ('' = the shipped "
-              "config/can/delta_drive.eds)", read_only=True),
-    ParamSpec("robot_config", "", "robot.yaml ('' = the shipped config)", read_only=True),
-    ParamSpec("sync_period", 0.001, "SYNC period = control period", range=(1e-4, 0.1),
-              unit="s", read_only=True),
-    ParamSpec("tpdo_timeout", 0.010, "trip when a drive's TPDOs are missing this long",
-              range=(1e-4, 10.0), unit="s", read_only=True),
-    ParamSpec("command_watchdog", 0.005, "trip when no /effort_command came this long "
-              "(armed by the first command)", range=(1e-4, 10.0), unit="s", read_only=True),
-    ParamSpec("enable_timeout", 2.0, "trip when the drives are not in OPERATION ENABLED "
-              "this long after start or reset", range=(0.01, 60.0), unit="s", read_only=True),
-    ParamSpec("startup_timeout", 10.0, "keep trying to configure the drives (SDO) this "
-              "long at start", range=(0.0, 600.0), unit="s", read_only=True),
-    ParamSpec("fault_reaction", "quick_stop", "what a trip does to every drive",
-              choices=("quick_stop", "zero_torque"), read_only=True),
-    ParamSpec("rpdo_transmission_type", 255, "RPDO1 transmission type: 255/254 = applied "
-              "on arrival (sent at once per command), 1 = applied at the next SYNC",
-              range=(1, 255), check=_rpdo_type_problem, read_only=True),
-    ParamSpec("pdo_layout", "full", "TPDOs: full = TPDO1 statusword+position+mode, TPDO2 "
-              "velocity+torque (106 % of 1 Mbit/s at 1 kHz); compact = one 8-byte TPDO, "
-              "velocity from positions (75 %)", choices=("full", "compact"), read_only=True),
-    ParamSpec("sdo_timeout", 0.3, "SDO response timeout", range=(0.01, 10.0), unit="s",
-              read_only=True),
-    ParamSpec("verify_drive_settings", "error", "compare 0x6076/0x608F/0x6091 with "
-              "robot.yaml at start", choices=("error", "warn", "off"), read_only=True),
-    ParamSpec("heartbeat_ms", 0, "0x1017 producer heartbeat written to the drives, 0 = "
-              "leave", range=(0, 65535), unit="ms", read_only=True),
-    ParamSpec("realtime_priority", 0, "SCHED_FIFO priority of the SYNC thread, 0 = normal",
-              range=(0, 99), read_only=True),
-    ParamSpec("compensate_gear_efficiency", False, "divide commands by gear.efficiency "
-              "(default: the simulator's nominal conversion)", read_only=True),
-    ParamSpec("max_torque_permille", -1, "torque clamp and 0x6072, per mille of rated "
-              "motor torque; -1 = peak current * K_t from robot.yaml",
-              range=(-1, 32767), read_only=True),
-    ParamSpec("velocity_units_per_count_s", 1.0, "0x606C velocity units per motor "
-              "count/s", range=(1e-9, 1e9), read_only=True),
-    ParamSpec("position_offset", [0.0, 0.0, 0.0], "joint angle at encoder count 0",
-              length=3, range=(-10.0, 10.0), unit="rad", read_only=True),
-    ParamSpec("direction", [1.0, 1.0, 1.0], "+1 or -1: sign of motor counts / torque per "
-              "joint", length=3, check=_direction_problem, read_only=True),
-    ParamSpec("diagnostics_period", 1.0, "period of the /diagnostics report",
-              range=(0.05, 60.0), unit="s", read_only=True),
-    qos.QOS_DEPTH_PARAM,
-)
-
 _COUNTERS = (REJECTED, WATCHDOG_TRIPS)
+
+
+def node_param_specs() -> tuple[ParamSpec, ...]:
+    """The node's parameter table: generated from BridgeConfig, plus the QoS depth."""
+    return (*bridge_param_specs(), qos.QOS_DEPTH_PARAM)
 
 
 class _RosLogHandler(logging.Handler):
@@ -164,12 +100,6 @@ class _RosLogHandler(logging.Handler):
             self.handleError(record)
 
 
-def _parameter_mapping(values: Any) -> dict[str, Any]:
-    mapping = dict(values)
-    mapping["bus_options"] = [s for s in mapping.get("bus_options", []) if str(s).strip()]
-    return mapping
-
-
 class BridgeNode:
     """The ROS side of the bridge (module docstring); runs in :func:`_run`."""
 
@@ -182,15 +112,13 @@ class BridgeNode:
             library_logger.setLevel(level)
             library_logger.propagate = False
             library_logger.addHandler(_RosLogHandler(self.log))
-        mapping = _parameter_mapping(params)
         try:
-            robot = load_robot_config(params.robot_config or None)
-            self.units = units_from_mapping(robot, mapping)
-            self.config = config_from_mapping(mapping)
+            self.config = BridgeConfig.from_mapping(dict(params))
+            self.robot = load_robot_config(self.config.robot_config or None)
+            self.bridge = DriveBridge(self.config, self.robot)
         except (ConfigError, ValueError) as exc:
             raise ParameterValidationError(str(exc)) from None
-        self.startup_timeout_s = float(params.startup_timeout)
-        self.bridge = DriveBridge(self.config, self.units)
+        self.drives: Any = None
         depth = int(params.qos_depth)
         self.joint_pub = node.create_publisher(JointState, qos.JOINT_STATES,
                                                qos.data_qos(depth))
@@ -199,7 +127,7 @@ class BridgeNode:
         self.state_layout = joint_states_codec().layout  # packed in the CAN receive thread
         self.command_codec = effort_command_codec()
         self._diag_lock = threading.Lock()
-        period = self.config.sync_period_ns / 1e9
+        period = self.config.sync_period
         self.diag = LoopDiagnostics(
             node, status_name=f"{NODE_NAME}: loop", hardware_id=self.config.channel,
             publish_period_s=1e9, nominal_period_s=period, min_rate_hz=0.9 / period,
@@ -208,15 +136,34 @@ class BridgeNode:
         self.node_rejected = 0
         self.bridge.add_feedback_callback(self._on_feedback)
         self.bridge.add_trip_callback(self._on_trip)
+        self.bridge.add_stop_callback(self._on_stop)
         self.reset_service = node.create_service(Trigger, "~/reset", self._on_reset)
-        self.diag_timer = node.create_timer(float(params.diagnostics_period),
+        self.diag_timer = node.create_timer(self.config.diagnostics_period,
                                             self.publish_diagnostics)
 
     # ------------------------------------------------------------------ start / stop
-    def start(self) -> None:
+    def start_virtual_drives(self) -> None:
+        """``virtual_drives``: the simulated drives in this process, on the virtual bus."""
+        from delta_can.drive_model import PyBulletPlantAdapter
+        from delta_can.virtual_drives import VirtualDriveSet
+
+        config = self.config
+        plant = PyBulletPlantAdapter(self.robot) if config.virtual_plant == "pybullet" else None
+        q0 = None if config.virtual_q0_path_start else list(config.virtual_q0)
+        self.drives = VirtualDriveSet(self.robot, node_ids=config.node_ids,
+                                      eds_path=config.eds_file or None, plant=plant, q0=q0,
+                                      period_s=config.sync_period)
+        self.drives.connect("virtual", config.channel)
+        self.drives.boot()
+        self.log.info(f"virtual_drives: three simulated drives ({config.virtual_plant} plant)"
+                      f" on the virtual bus '{config.channel}' in this process")
+
+    def start(self, startup_timeout_s: float) -> None:
         """Open the bus, configure the drives (retrying up to startup_timeout), start SYNC."""
+        if self.config.virtual_drives:
+            self.start_virtual_drives()
         self.bridge.connect()
-        deadline = time.monotonic() + self.startup_timeout_s
+        deadline = time.monotonic() + startup_timeout_s
         while True:
             try:
                 self.bridge.configure()
@@ -229,18 +176,24 @@ class BridgeNode:
                 time.sleep(0.5)
         self.log.info(
             f"drives {list(self.config.node_ids)} configured on {self.config.interface}:"
-            f"{self.config.channel}; units {self.units.describe()}"
+            f"{self.config.channel}; units {self.bridge.units.describe()}"
         )
         self.bridge.start_realtime()
 
     def close(self) -> None:
-        self.bridge.close()
+        outcome = self.bridge.close()
+        if outcome is not None:
+            text = f"stop on exit {outcome.text}"
+            (self.log.info if outcome.confirmed else self.log.error)(text)
+            self.publish_diagnostics(final=True)
+        if self.drives is not None:
+            self.drives.close()
 
     # ------------------------------------------------------------------ data path
     def _on_feedback(self, feedback: JointFeedback) -> None:
-        """One SYNC sample: publish it (CAN receive thread)."""
-        if STOP.requested or not self.node.context.ok():
-            return  # stopping: the ROS context may already be shut down
+        """One SYNC sample: publish it while running (CAN receive thread)."""
+        if not feedback.running or STOP.requested or not self.node.context.ok():
+            return  # soft start, bring-up, or stopping (the context may be shut down)
         values = [*feedback.position.tolist(), *feedback.velocity.tolist(),
                   *feedback.effort.tolist()]
         self.joint_pub.publish(self.state_layout.pack(values, feedback.stamp_ns))
@@ -262,19 +215,22 @@ class BridgeNode:
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Any:
         status = self.bridge.status()
-        if status.state is not BridgeState.TRIPPED:
+        trip = status.trip
+        self.log.info(f"reset requested (trip: {trip.message if trip else 'none'})")
+        accepted, message = self.bridge.reset()
+        if not accepted:
             response.success = status.state is BridgeState.RUNNING
-            response.message = f"not tripped (bridge {status.state.value})"
+            response.message = message
             return response
-        self.log.info(f"reset requested (trip: {status.trip.message if status.trip else '?'})")
-        self.bridge.request_reset()
-        timeout = self.config.enable_timeout_ns / 1e9 + 0.5
+        timeout = self.config.enable_timeout + 1.0
+        if self.config.soft_start:
+            timeout += 30.0  # the soft start's ramp, bounded by its own trip
         running = self.bridge.wait_for_state(BridgeState.RUNNING, timeout)
         status = self.bridge.status()
         response.success = bool(running)
         if running:
-            response.message = "drives in OPERATION ENABLED; the watchdog re-arms with the " \
-                               "next command"
+            response.message = f"{message}: drives in OPERATION ENABLED; the watchdog " \
+                               "re-arms with the next command"
         else:
             reason = status.trip.message if status.trip else status.state.value
             response.message = f"reset failed: {reason}"
@@ -286,6 +242,11 @@ class BridgeNode:
             return
         # The core has logged the reason (forwarded to this node's log); say how to go on.
         self.log.error(f"bridge tripped ({reason.kind}); call ~/reset to run again")
+        self.publish_diagnostics()
+
+    def _on_stop(self, outcome: StopOutcome) -> None:
+        if STOP.requested or not self.node.context.ok():
+            return
         self.publish_diagnostics()
 
     # ------------------------------------------------------------------ diagnostics
@@ -302,17 +263,30 @@ class BridgeNode:
         report.status.extend(_drive_status(d, self.config.channel) for d in status.drives)
         return report
 
-    def publish_diagnostics(self) -> None:
-        if STOP.requested or not self.node.context.ok():
+    def publish_diagnostics(self, final: bool = False) -> None:
+        """Publish /diagnostics (``final``: also while stopping, the stop's outcome)."""
+        if (STOP.requested and not final) or not self.node.context.ok():
             return
-        self.diag_pub.publish(self.build_diagnostics())
+        try:
+            self.diag_pub.publish(self.build_diagnostics())
+        except Exception as exc:  # the context went down meanwhile
+            if not final:
+                raise
+            self.log.warning(f"final /diagnostics not published: {exc}")
 
 
 def _bridge_level(status: BridgeStatus) -> tuple[int, str]:
+    stop = status.stop_outcome
     if status.state is BridgeState.TRIPPED:
         trip = status.trip
         text = f"TRIPPED ({trip.kind}): {trip.message}" if trip else "TRIPPED"
+        if status.holding:
+            text += "; holding the pose"
+        elif stop is not None:
+            text += f"; stop {stop.text}"
         return LEVEL_ERROR, text + "; call ~/reset"
+    if status.state in (BridgeState.STOPPING, BridgeState.CLOSED) and stop is not None:
+        return (LEVEL_WARN if stop.confirmed else LEVEL_ERROR), f"stopped: {stop.text}"
     if status.state is BridgeState.RUNNING:
         return LEVEL_OK, "running"
     return LEVEL_WARN, status.state.value
@@ -320,14 +294,19 @@ def _bridge_level(status: BridgeStatus) -> tuple[int, str]:
 
 def _loop_values(diag: LoopDiagnostics, status: BridgeStatus) -> None:
     trip = status.last_trip
+    stop = status.stop_outcome
     values = {
         "bridge state": status.state.value,
         "trip reason": (f"{status.trip.kind}: {status.trip.message}" if status.trip else ""),
         "last trip": (f"{trip.kind}: {trip.message}" if trip else ""),
         "trips": status.trips,
+        "stop outcome": stop.text if stop else "",
+        "holding": str(status.holding).lower(),
+        "SYNC source": status.sync_source,
         "SYNC rate [Hz]": f"{status.sync_rate_hz:.1f}",
         "SYNC period std [us]": f"{status.sync_period_std_us:.1f}",
         "SYNC max deviation [us]": f"{status.sync_max_deviation_us:.1f}",
+        "longest cycle gap [ms]": f"{status.longest_cycle_gap_ms:.1f}",
         "SYNC to sample p50 [us]": f"{status.feedback_latency_p50_us:.0f}",
         "SYNC to sample p99 [us]": f"{status.feedback_latency_p99_us:.0f}",
         "estimated bus load [%]": f"{100 * status.bus_load:.0f}",
@@ -338,8 +317,13 @@ def _loop_values(diag: LoopDiagnostics, status: BridgeStatus) -> None:
         "commands accepted": status.commands_accepted,
         "commands non-finite": status.commands_rejected,
         "commands clamped": status.commands_clamped,
-        "commands while tripped": status.commands_ignored_tripped,
+        "commands I2t limited": status.i2t_limited,
+        "commands while not running": status.commands_ignored_tripped,
         "CAN send errors": status.send_errors,
+        "CAN error frames": status.error_frames,
+        "CAN error passive": status.error_passive,
+        "CAN bus off": status.bus_off_events,
+        "CAN TX flushes": status.tx_flushes,
     }
     for key, value in values.items():
         diag.set_value(key, value)
@@ -349,41 +333,78 @@ def _drive_status(drive: Any, channel: str) -> DiagnosticStatus:
     status = DiagnosticStatus()
     status.name = f"{NODE_NAME}: drive joint_{drive.joint} (node {drive.node_id})"
     status.hardware_id = f"{channel}/node{drive.node_id}"
-    if drive.state == "FAULT" or drive.state == "FAULT REACTION ACTIVE":
+    if drive.state in ("FAULT", "FAULT REACTION ACTIVE") or not drive.configured:
         status.level = LEVEL_ERROR
     elif drive.state == "OPERATION ENABLED":
         status.level = LEVEL_OK
     else:
         status.level = LEVEL_WARN
-    status.message = drive.state
+    status.message = drive.state if drive.configured else f"{drive.state}; UNCONFIGURED " \
+        "(rebooted): ~/reset configures it"
     pairs = [
         ("CiA 402 state", drive.state),
         ("statusword", f"0x{drive.statusword:04X}"),
         ("controlword", f"0x{drive.controlword:04X}"),
         ("NMT state", drive.nmt_state),
+        ("configured", str(drive.configured).lower()),
+        ("error code 0x603F", f"0x{drive.error_code:04X} {drive.error_text}".strip()),
         ("target torque [permille]", str(drive.target_torque_permille)),
         ("torque actual [permille]", str(drive.torque_actual_permille)),
+        ("I2t [fraction of the limit]", f"{drive.i2t_fraction:.2f}"),
         ("TPDOs received", str(drive.tpdo_count)),
         ("TPDO age [ms]", f"{drive.tpdo_age_ns / 1e6:.1f}"),
         ("EMCY count", str(drive.emcy_count)),
         ("last EMCY", drive.last_emcy),
+        ("identity 0x1018", drive.identity),
     ]
     status.values = [KeyValue(key=k, value=v) for k, v in pairs]
     return status
+
+
+def _run_bringup(bridge_node: BridgeNode) -> int:
+    """``bringup:=true``: the procedure, its report in the log; 0 when every joint measured."""
+    from delta_can.bringup import BringupError, run_bringup, summary
+
+    bridge = bridge_node.bridge
+    config = bridge_node.config
+    log = bridge_node.log
+
+    def advance() -> None:
+        if STOP.requested:
+            raise BringupError("stopped")
+        if bridge.wait_for_feedback(bridge.cycle + 1, 1.0) is None:
+            raise BringupError("no sample from the drives within 1 s")
+
+    log.info("bring-up: one drive at a time, arms resting on their hanging stops, "
+             f"{config.bringup_torque:g} N*m, {config.bringup_speed:g} rad/s")
+    try:
+        results = run_bringup(bridge, advance, torque=config.bringup_torque,
+                              speed=config.bringup_speed, timeout_s=config.bringup_timeout)
+    except BringupError as exc:
+        log.error(f"bring-up stopped: {exc}")
+        return EXIT_BRIDGE_FAILED
+    for result in results:
+        for line in result.lines():
+            log.info(f"bring-up: {line}")
+    log.info("bring-up: for the params file: " + "; ".join(summary(results)))
+    complete = all(r.direction is not None and r.position_offset is not None for r in results)
+    return 0 if complete else EXIT_BRIDGE_FAILED
 
 
 def _run(session: RosSession) -> int | None:
     from delta_common.ros_params import declare_parameters
 
     node = session.create_node(NODE_NAME)
-    params = declare_parameters(node, BRIDGE_PARAMS)
+    params = declare_parameters(node, node_param_specs())
     bridge_node = BridgeNode(node, params)
     session.on_close(bridge_node.close)
     try:
-        bridge_node.start()
+        bridge_node.start(bridge_node.config.startup_timeout)
     except (BridgeError, ConfigError) as exc:
         node.get_logger().error(f"bridge did not start: {exc}")
         return EXIT_BRIDGE_FAILED
+    if bridge_node.config.bringup:
+        return _run_bringup(bridge_node)
     loop = FastLoop(node)
     commands = loop.create_subscription(JointState, qos.EFFORT_COMMAND,
                                         qos.data_qos(int(params.qos_depth)), raw=True)

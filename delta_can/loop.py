@@ -19,11 +19,18 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from delta_can.bridge import BridgeConfig, BridgeState, DriveBridge, JointFeedback
+from delta_can.bridge import BridgeState, DriveBridge, JointFeedback
+from delta_can.config import BridgeConfig
 from delta_can.units import DriveUnits
 from delta_can.virtual_drives import VirtualDriveSet
 from delta_common.robot_config import RobotConfig, as_robot_config
 from delta_common.timebase import step_stamp_ns
+
+#: What the stepped chain changes from config/can_bridge.yaml (today's stepped behaviour):
+#: no soft start (the caller steps from the first sample), no heartbeat consumer on the
+#: drives (they watch the wall clock, which a stepped test does not follow).
+STEPPED_OVERRIDES = {"soft_start": False, "consumer_heartbeat_time": 0.0,
+                     "bus_options": [""]}
 
 #: How long :meth:`CanLoop.step` waits for the TPDOs of one SYNC.
 DEFAULT_FEEDBACK_TIMEOUT_S = 5.0
@@ -37,27 +44,35 @@ class CanLoop:
     """Bridge + simulated drives on one bus, stepped by the caller (module docstring)."""
 
     def __init__(self, robot: RobotConfig | Mapping[str, Any] | None = None, *,
-                 channel: str | None = None, interface: str = "virtual",
-                 q0: ArrayLike | None = None,
+                 channel: str | None = None,
+                 interface: str = "virtual", q0: ArrayLike | None = None,
                  plant: Any = None, units: DriveUnits | None = None,
+                 drive_units: DriveUnits | None = None,
                  feedback_timeout_s: float = DEFAULT_FEEDBACK_TIMEOUT_S,
-                 **config: Any) -> None:
+                 bus: Any = None, **config: Any) -> None:
+        """``config``: bridge parameters over config/can_bridge.yaml and
+        :data:`STEPPED_OVERRIDES`; ``units``: the bridge's (default: from robot.yaml and the
+        drives' 0x6076); ``drive_units``: the simulated drives' (their direction, offset);
+        ``bus``: a python-can bus for the bridge (e.g. a recording one) on ``channel``."""
         self.robot = as_robot_config(robot)
-        self.units = units or DriveUnits.from_robot_config(self.robot)
         self.channel = channel or f"delta_can_{uuid.uuid4().hex[:10]}"
-        self.config = BridgeConfig(interface=interface, channel=self.channel, **config)
+        self.config = BridgeConfig.load(**{**STEPPED_OVERRIDES, "interface": interface,
+                                           "channel": self.channel, **config})
         self.feedback_timeout_s = float(feedback_timeout_s)
         node_ids = self.config.node_ids
         self.drives = VirtualDriveSet(self.robot, node_ids=node_ids, plant=plant, q0=q0,
+                                      units=drive_units,
                                       period_s=self.config.sync_period_ns / 1e9,
                                       ideal_latency=True)
-        self.bridge = DriveBridge(self.config, self.units)
+        self.bridge = DriveBridge(self.config, self.robot, units=units, bus=bus)
+        self.units = self.bridge.units
         self.k = 0
         try:
             self.drives.connect(interface, self.channel)
             self.drives.boot()
             self.bridge.connect()
             self.bridge.configure()
+            self.units = self.bridge.units
         except BaseException:
             self.close()
             raise

@@ -29,14 +29,8 @@ from pathlib import Path
 import numpy as np
 from can.interfaces.udp_multicast import UdpMulticastBus
 
-from delta_can.bridge import (
-    BridgeConfig,
-    BridgeState,
-    DriveBridge,
-    DriveNotRespondingError,
-    JointFeedback,
-)
-from delta_can.units import DriveUnits
+from delta_can.bridge import BridgeState, DriveBridge, DriveNotRespondingError, JointFeedback
+from delta_can.config import SYNC_SOURCES, BridgeConfig
 from delta_common.robot_config import load_robot_config
 
 
@@ -62,8 +56,8 @@ def _cpu_seconds(pid: int) -> float:
 
 
 def run(duration_s: float, interface: str, channel: str, port: int,
-        rpdo_type: int) -> dict[str, object]:
-    units = DriveUnits.from_robot_config(load_robot_config())
+        rpdo_type: int, sync_source: str = "bridge_thread") -> dict[str, object]:
+    robot = load_robot_config()
     log = Path(tempfile.mkdtemp(prefix="delta_can_bench_")) / "drives.log"
     options = {"port": port} if interface == "udp_multicast" else {}
     drive_argv = [sys.executable, "-m", "delta_can.virtual_drives", "--interface", interface,
@@ -72,10 +66,13 @@ def run(duration_s: float, interface: str, channel: str, port: int,
     with log.open("wb") as out:
         drives = subprocess.Popen(drive_argv, stdout=out, stderr=subprocess.STDOUT,
                                   start_new_session=True)
-    bridge = DriveBridge(BridgeConfig(interface=interface, channel=channel,
-                                      bus_options=options, rpdo_transmission_type=rpdo_type,
-                                      tpdo_timeout_ns=1_000_000_000,
-                                      command_watchdog_ns=1_000_000_000), units)
+    # Generous watchdogs: the bench measures the timing, it must not end on a trip.
+    bridge = DriveBridge(BridgeConfig.load(
+        interface=interface, channel=channel,
+        bus_options=[f"{k}={v}" for k, v in options.items()] or [""],
+        rpdo_transmission_type=rpdo_type, sync_source=sync_source, tpdo_timeout=1.0,
+        command_watchdog=1.0, stall_timeout=5.0, consumer_heartbeat_time=5.0,
+        soft_start=False), robot)
     hold: list[np.ndarray] = []
 
     def answer(feedback: JointFeedback) -> None:
@@ -107,11 +104,12 @@ def run(duration_s: float, interface: str, channel: str, port: int,
         bridge_cpu = (time.process_time() - cpu0) / wall
         drives_cpu = (_cpu_seconds(drives.pid) - drives_cpu0) / wall
         rate, std_us, max_dev_us = bridge.sync_statistics()
-        sent = np.diff(np.asarray(list(bridge._sync_sent_ns), dtype=np.int64)) / 1e3
+        sent = bridge.sync_periods_us()
         dev = np.abs(sent - bridge.config.sync_period_ns / 1e3)
         p50, p99, lat_max = bridge.feedback_latency_us()
         result: dict[str, object] = {
-            "interface": interface, "rpdo_transmission_type": rpdo_type,
+            "interface": interface, "sync_source": sync_source,
+            "rpdo_transmission_type": rpdo_type,
             "duration_s": duration_s,
             "sync_rate_hz": round(rate, 1),
             "sync_period_std_us": round(std_us, 1),
@@ -145,9 +143,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--channel", default=UdpMulticastBus.DEFAULT_GROUP_IPv6)
     parser.add_argument("--port", type=int, default=0, help="udp port (0 = random private)")
     parser.add_argument("--rpdo-type", type=int, default=255)
+    parser.add_argument("--sync-source", choices=SYNC_SOURCES, default="bridge_thread",
+                        help="who sends SYNC (kernel: python-can send_periodic)")
     args = parser.parse_args(argv)
     port = args.port or random.randint(44000, 44999)
-    result = run(args.duration, args.interface, args.channel, port, args.rpdo_type)
+    result = run(args.duration, args.interface, args.channel, port, args.rpdo_type,
+                 args.sync_source)
     print(json.dumps(result, indent=2))
     return 0 if not result["trips"] else 1
 

@@ -60,6 +60,16 @@ class UnitConversionError(ValueError):
     """A value cannot be converted (non-finite, wrong shape, or out of the drive's range)."""
 
 
+def peak_torque_permille(robot: RobotConfig | Mapping[str, Any], rated_torque: float) -> int:
+    """The drive's peak torque, ``peak_current * torque_constant``, per mille of ``rated_torque``.
+
+    6527 with the shipped robot.yaml (8 A * 0.0235 N*m/A = 0.188 N*m against 0.0288 N*m).
+    """
+    motor = as_robot_config(robot).motor
+    peak = motor.peak_current * motor.torque_constant
+    return min(INT16_MAX, math.floor(1000.0 * peak / float(rated_torque)))
+
+
 def _joint_vector(name: str, value: ArrayLike, count: int = JOINT_COUNT) -> FloatArray:
     array = np.asarray(value, dtype=float)
     if array.shape == ():
@@ -124,14 +134,14 @@ class DriveUnits:
         ``robot.yaml``); ``max_torque_permille`` defaults to the peak-current torque.
 
         The default clamp is the torque the drive's current limit allows,
-        ``1000 * peak_current * torque_constant / rated_torque`` per mille (3263 with the
-        shipped config), the "rated maximum" a CiA 402 drive holds in 0x6072.
+        :func:`peak_torque_permille` (6527 per mille, 6.5x rated, with the shipped config),
+        the "rated maximum" a CiA 402 drive holds in 0x6072. That is a peak, not a
+        continuous torque: the bridge's I2t limit (``i2t_limit_permille``) keeps the rms.
         """
         cfg = as_robot_config(robot)
         rated = cfg.motor.rated_torque
         if max_torque_permille is None:
-            peak = cfg.motor.peak_current * cfg.motor.torque_constant
-            max_torque_permille = min(INT16_MAX, math.floor(1000.0 * peak / rated))
+            max_torque_permille = peak_torque_permille(cfg, rated)
         return cls(
             counts_per_rev=cfg.encoder.counts_per_rev,
             gear_ratio=cfg.gear.ratio,

@@ -36,6 +36,7 @@ ROS-free: the process is a CAN device, not a ROS node.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import math
 import signal
@@ -53,48 +54,69 @@ import canopen
 import numpy as np
 from numpy.typing import ArrayLike
 
-from delta_can.bridge import default_eds_path, parse_bus_options, pdo_struct
+from delta_can.cia import (
+    EMCY_GENERIC,
+    EMCY_HEARTBEAT,
+    EMCY_OVERCURRENT,
+    EMCY_SPEED,
+    ERROR_REGISTER_COMMUNICATION,
+    ERROR_REGISTER_GENERIC,
+    HEARTBEAT_COB_BASE,
+    NMT_COB_ID,
+    OD_ABORT_CONNECTION,
+    OD_CONSUMER_HEARTBEAT,
+    OD_CONTROLWORD,
+    OD_CYCLE_PERIOD,
+    OD_ENCODER_RESOLUTION,
+    OD_ERROR_CODE,
+    OD_ERROR_REGISTER,
+    OD_GEAR_RATIO,
+    OD_MAX_TORQUE,
+    OD_MODE,
+    OD_MODE_DISPLAY,
+    OD_POSITION_ACTUAL,
+    OD_RATED_TORQUE,
+    OD_STATUSWORD,
+    OD_SYNC_COB_ID,
+    OD_TARGET_TORQUE,
+    OD_TORQUE_ACTUAL,
+    OD_TORQUE_DEMAND,
+    OD_VELOCITY_ACTUAL,
+    SYNC_COB_ID,
+    SYNC_GENERATE_BIT,
+    pdo_struct,
+)
+from delta_can.config import parse_bus_options
 from delta_can.drive_model import (
     FAULT,
     MODE_CYCLIC_SYNCHRONOUS_TORQUE,
+    OPERATION_ENABLED,
     Cia402StateMachine,
     IndependentJointPlant,
     JointSample,
     PyBulletPlantAdapter,
 )
 from delta_can.units import INT16_MAX, DriveUnits
-from delta_common.config import ConfigError
+from delta_common.config import ConfigError, config_dir, load_scenarios
 from delta_common.robot_config import RobotConfig, as_robot_config, load_robot_config
 
 logger = logging.getLogger("delta_can.virtual_drives")
 
-SYNC_COB_ID = 0x80
-NMT_COB_ID = 0x000
-#: EMCY error codes (CiA 301 / CiA 402).
-EMCY_GENERIC = 0x1000
-EMCY_OVERCURRENT = 0x2310
-EMCY_SPEED = 0x8400
 #: Default drive node IDs.
 DEFAULT_NODE_IDS = (1, 2, 3)
 DEFAULT_PERIOD_S = 0.001
+#: A SYNC this many periods late steps the plant at most this often (a stall beyond it
+#: is not simulated as time).
+MAX_CATCH_UP_STEPS = 200
+#: The heartbeat consumer checks this long after a deadline at most (s) ...
+CONSUMER_CHECK_PERIOD_S = 0.001
+#: ... and at least this often while no producer is watched (s).
+CONSUMER_IDLE_PERIOD_S = 0.05
 
-# Object indices used by the drive firmware.
-OD_ERROR_REGISTER = 0x1001
-OD_CYCLE_PERIOD = 0x1006
-OD_ERROR_CODE = 0x603F
-OD_CONTROLWORD = 0x6040
-OD_STATUSWORD = 0x6041
-OD_MODE = 0x6060
-OD_MODE_DISPLAY = 0x6061
-OD_POSITION_ACTUAL = 0x6064
-OD_VELOCITY_ACTUAL = 0x606C
-OD_TARGET_TORQUE = 0x6071
-OD_MAX_TORQUE = 0x6072
-OD_TORQUE_DEMAND = 0x6074
-OD_RATED_TORQUE = 0x6076
-OD_TORQUE_ACTUAL = 0x6077
-OD_ENCODER_RESOLUTION = 0x608F
-OD_GEAR_RATIO = 0x6091
+
+def default_eds_path() -> Path:
+    """The EDS shipped with the package (``config/can/delta_drive.eds``)."""
+    return config_dir() / "can" / "delta_drive.eds"
 
 
 class VirtualDriveError(RuntimeError):
@@ -155,10 +177,35 @@ class VirtualDrive:
         self.velocity_units = 0
         self.default_period_s = float(period_s)
         self.cycle_period_s = float(period_s)
+        #: Heartbeat consumer (0x1016): producer node ID -> [time s, last heartbeat
+        #: (monotonic s) or None before the first one: CiA 301 starts watching then].
+        self.consumers: dict[int, list[Any]] = {}
+        self.heartbeat_events = 0
+        #: Called with this drive when 0x1016 or 0x1005 change (the set subscribes /
+        #: starts the SYNC producer).
+        self.on_change: Any = None
         self.node.add_read_callback(self._on_sdo_read)
         self.node.add_write_callback(self._on_sdo_write)
         for pdo_map in self.node.rpdo.map.values():
             pdo_map.add_callback(self._on_rpdo)
+
+    def power_cycle(self) -> None:
+        """A drive restart: every object back to the EDS default, state machine from power-up.
+
+        The NMT boot-up (message, PRE-OPERATIONAL) is sent by :meth:`VirtualDriveSet.reboot`.
+        """
+        with self.lock:
+            self.node.data_store.clear()
+            self.machine = Cia402StateMachine()
+            self.mode = 0
+            self.target_torque = 0
+            self.applied_torque = 0
+            self.max_torque = int(self.node.object_dictionary[OD_MAX_TORQUE].default)
+            self.pending = {}
+            self.pdo_dirty = True
+            self.consumers = {}
+            self.cycle_period_s = self.default_period_s
+            self._segments = [(0.0, 0)]
 
     # ------------------------------------------------------------ SDO hooks
     def set_sample(self, sample: JointSample, counts: int, velocity: int) -> None:
@@ -197,6 +244,13 @@ class VirtualDrive:
         if 0x1400 <= index <= 0x1BFF:
             self.pdo_dirty = True
             return
+        if index == OD_CONSUMER_HEARTBEAT and subindex > 0:
+            self._set_consumer(subindex, int(od.decode_raw(data)))
+            return
+        if index == OD_SYNC_COB_ID:
+            if self.on_change is not None:
+                self.on_change(self, sync_cob_id=int(od.decode_raw(data)))
+            return
         if index == OD_CYCLE_PERIOD:
             period_us = int(od.decode_raw(data))
             self.cycle_period_s = period_us / 1e6 if period_us > 0 else self.default_period_s
@@ -205,6 +259,53 @@ class VirtualDrive:
             with self.lock:
                 self._apply(index, od.decode_raw(data))
                 self._update_applied()
+
+    def _set_consumer(self, subindex: int, entry: int) -> None:
+        """0x1016:n = node ID << 16 | time in ms (CiA 301); 0 time or ID disables it."""
+        producer, time_ms = (entry >> 16) & 0x7F, entry & 0xFFFF
+        with self.lock:
+            # One entry per producer: drop what this sub-index watched before.
+            previous = self.node.sdo[OD_CONSUMER_HEARTBEAT][subindex].raw
+            self.consumers.pop((previous >> 16) & 0x7F, None)
+            if producer and time_ms:
+                self.consumers[producer] = [time_ms / 1000.0, None]
+        if self.on_change is not None:
+            self.on_change(self)
+
+    def heartbeat_received(self, producer: int, now: float) -> None:
+        entry = self.consumers.get(producer)
+        if entry is not None:
+            entry[1] = now
+
+    def check_heartbeats(self, now: float) -> None:
+        """A watched producer silent for longer than its time: EMCY 0x8130, then 0x6007."""
+        for producer, entry in list(self.consumers.items()):
+            time_s, last = entry
+            if last is None or now - last <= time_s:
+                continue
+            entry[1] = None  # watch again from the next heartbeat (CiA 301)
+            self.heartbeat_lost(producer, now - last)
+
+    def heartbeat_lost(self, producer: int, silent_s: float) -> None:
+        """The heartbeat event: EMCY 0x8130, the 0x6007 reaction, no torque (CiA 301/402)."""
+        self.heartbeat_events += 1
+        option = int(self.node.sdo[OD_ABORT_CONNECTION].raw)
+        register = ERROR_REGISTER_GENERIC | ERROR_REGISTER_COMMUNICATION
+        self.node.data_store.setdefault(OD_ERROR_REGISTER, {})[0] = bytes([register])
+        self.node.emcy.send(EMCY_HEARTBEAT, register)
+        with self.lock:
+            before = self.machine.state
+            if option == 1:
+                self.machine.raise_fault(EMCY_HEARTBEAT)
+            elif option == 2:
+                self.machine.apply_controlword(0x0000)  # disable voltage
+            elif option == 3 and before == OPERATION_ENABLED:
+                self.machine.apply_controlword(0x0002)  # quick stop
+            self._update_applied()
+            after = self.machine.state
+        logger.warning("drive %d: heartbeat of node %d lost (silent %.1f ms): EMCY 0x8130, "
+                       "0x6007 = %d, %s -> %s", self.node_id, producer, silent_s * 1e3, option,
+                       before, after)
 
     def _apply(self, index: int, value: int) -> None:
         if index == OD_CONTROLWORD:
@@ -280,20 +381,20 @@ class VirtualDrive:
             since = 0.0 if self.ideal_latency else time.perf_counter() - self._interval_start
             self._segments.append((since, applied))
 
-    def interval_torque(self, elapsed_s: float) -> float:
-        """Mean applied torque (per mille) since the last SYNC, ``elapsed_s`` long.
+    def interval_torque(self, start_s: float, end_s: float) -> float:
+        """Mean applied torque (per mille) over ``[start_s, end_s]`` since the last SYNC.
 
         With ``ideal_latency`` (stepped tests) a command that arrived during the interval
         counts for all of it: the zero-delay semantics of the lockstep simulator.
         """
-        if self.ideal_latency or elapsed_s <= 0.0 or len(self._segments) == 1:
+        if self.ideal_latency or end_s <= start_s or len(self._segments) == 1:
             return float(self.applied_torque)
         total = 0.0
-        for (t0, value), (t1, _) in zip(self._segments, [*self._segments[1:], (elapsed_s, 0)],
+        for (t0, value), (t1, _) in zip(self._segments, [*self._segments[1:], (end_s, 0)],
                                         strict=True):
-            lo, hi = min(max(t0, 0.0), elapsed_s), min(max(t1, 0.0), elapsed_s)
+            lo, hi = min(max(t0, start_s), end_s), min(max(t1, start_s), end_s)
             total += value * (hi - lo)
-        return total / elapsed_s
+        return total / (end_s - start_s)
 
     def start_interval(self, now: float) -> None:
         self._interval_start = now
@@ -374,6 +475,10 @@ class VirtualDriveSet:
             raise VirtualDriveError(f"EDS file not found: {self.eds_path}")
         if not (math.isfinite(period_s) and period_s > 0):
             raise VirtualDriveError(f"period_s must be > 0, got {period_s}")
+        # A drive's per mille are of its own 0x6076, an integer in mN*m (29 for 28.8).
+        self.units = dataclasses.replace(
+            self.units, rated_torque=round(self.units.rated_torque * 1000.0) / 1000.0)
+        self.ideal_latency = bool(ideal_latency)
         self._lock = threading.RLock()
         self.drives = [
             VirtualDrive(n, self.eds_path, self.units, period_s, ideal_latency=ideal_latency,
@@ -382,6 +487,13 @@ class VirtualDriveSet:
         ]
         for drive in self.drives:
             self._set_identity_objects(drive)
+            drive.on_change = self._on_drive_change
+        self._heartbeat_subscribed: set[int] = set()
+        self._monitor_stop = threading.Event()
+        self._monitor: threading.Thread | None = None
+        self._producer: threading.Thread | None = None
+        self._producer_stop = threading.Event()
+        self.sync_producer_node: int | None = None
         self.plant = plant if plant is not None else IndependentJointPlant.from_robot_config(
             self.robot
         )
@@ -391,6 +503,7 @@ class VirtualDriveSet:
         self.network: canopen.Network | None = None
         self._last_sync: float | None = None
         self.sync_count = 0
+        self.skipped_periods = 0  # plant steps run for SYNCs that came late
         self.sync_times: list[float] = []  # perf_counter of each SYNC handled (last 60 s)
         self._max_sync_times = 60_000
 
@@ -398,6 +511,7 @@ class VirtualDriveSet:
         """The drive settings a user checks on real hardware, from robot.yaml."""
         store = drive.node.sdo
         store[OD_RATED_TORQUE].raw = round(self.units.rated_torque * 1000.0)  # mN*m
+        drive.max_torque = int(drive.node.object_dictionary[OD_MAX_TORQUE].default)
         store[OD_ENCODER_RESOLUTION][1].raw = int(self.units.counts_per_rev)
         store[OD_ENCODER_RESOLUTION][2].raw = 1
         ratio = self.units.gear_ratio
@@ -429,6 +543,10 @@ class VirtualDriveSet:
         network.subscribe(NMT_COB_ID, self._on_nmt)
         network.connect()
         self.network = network
+        self._monitor_stop.clear()
+        self._monitor = threading.Thread(target=self._watch_heartbeats,
+                                         name="drives_heartbeat_consumer", daemon=True)
+        self._monitor.start()
         return self
 
     def connect(self, interface: str, channel: str, bitrate: int | None = None,
@@ -450,12 +568,125 @@ class VirtualDriveSet:
             drive.node.nmt.send_command(0x80)  # PRE-OPERATIONAL
             drive.machine.apply_controlword(0)  # NOT READY TO SWITCH ON -> SWITCH ON DISABLED
 
+    def reboot(self, node_id: int) -> None:
+        """Power-cycle one drive: objects back to the EDS, boot-up message, PRE-OPERATIONAL."""
+        drive = self.drive(node_id)
+        drive.node.nmt.stop_heartbeat()
+        if self.sync_producer_node == node_id:
+            self._stop_sync_producer()
+        drive.power_cycle()
+        self._set_identity_objects(drive)
+        with self._lock:
+            self._share(self.plant.sample())
+        drive.node.nmt.send_command(0x81)  # INITIALISING: the boot-up message
+        drive.node.nmt.send_command(0x80)  # PRE-OPERATIONAL
+        drive.machine.apply_controlword(0)  # NOT READY TO SWITCH ON -> SWITCH ON DISABLED
+        logger.warning("drive %d: rebooted (configuration lost)", node_id)
+
     def close(self) -> None:
+        self._monitor_stop.set()
+        self._stop_sync_producer()
+        if self._monitor is not None:
+            self._monitor.join(timeout=2.0)
+            self._monitor = None
         if self.network is not None:
             network, self.network = self.network, None
             for drive in self.drives:
                 drive.node.nmt.stop_heartbeat()
             network.disconnect()
+
+    # ------------------------------------------------------------ fail-safes, SYNC producer
+    def _on_drive_change(self, drive: VirtualDrive, sync_cob_id: int | None = None) -> None:
+        """0x1016 written: hear the producers; 0x1005 written: start / stop producing SYNC."""
+        network = self.network
+        if network is not None:
+            for producer in drive.consumers:
+                if producer not in self._heartbeat_subscribed:
+                    self._heartbeat_subscribed.add(producer)
+                    network.subscribe(HEARTBEAT_COB_BASE + producer, self._on_heartbeat)
+        if sync_cob_id is None:
+            return
+        if sync_cob_id & SYNC_GENERATE_BIT:
+            self._start_sync_producer(drive.node_id)
+        elif self.sync_producer_node == drive.node_id:
+            # The write comes from the producer thread's own network: stop it from outside.
+            threading.Thread(target=self._stop_sync_producer, daemon=True).start()
+
+    def _on_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        now = time.monotonic()
+        producer = can_id - HEARTBEAT_COB_BASE
+        for drive in self.drives:
+            drive.heartbeat_received(producer, now)
+
+    def _watch_heartbeats(self) -> None:
+        """The heartbeat consumer of every drive (CiA 301).
+
+        Sleeps until the earliest deadline (last heartbeat + consumer time) of any watched
+        producer, at most :data:`CONSUMER_IDLE_PERIOD_S`, so that it costs a wake-up per
+        deadline, not one per millisecond; it checks at the deadline + at most
+        :data:`CONSUMER_CHECK_PERIOD_S`.
+        """
+        timeout = CONSUMER_IDLE_PERIOD_S
+        while not self._monitor_stop.wait(timeout):
+            now = time.monotonic()
+            deadlines = []
+            for drive in self.drives:
+                if not drive.consumers:
+                    continue
+                try:
+                    drive.check_heartbeats(now)
+                except Exception:  # keep watching the others
+                    logger.exception("drive %d: heartbeat check failed", drive.node_id)
+                deadlines += [last + time_s for time_s, last in drive.consumers.values()
+                              if last is not None]
+            timeout = CONSUMER_IDLE_PERIOD_S
+            if deadlines:
+                timeout = min(timeout, max(CONSUMER_CHECK_PERIOD_S,
+                                           min(deadlines) - now + CONSUMER_CHECK_PERIOD_S))
+
+    def _start_sync_producer(self, node_id: int) -> None:
+        if self.sync_producer_node == node_id and self._producer is not None:
+            return
+        self._stop_sync_producer()
+        self.sync_producer_node = node_id
+        self._producer_stop.clear()
+        self._producer = threading.Thread(target=self._produce_sync, args=(node_id,),
+                                          name=f"drive{node_id}_sync_producer", daemon=True)
+        self._producer.start()
+        logger.info("drive %d: SYNC producer (0x1005 bit 30), period %g ms", node_id,
+                    self.drive(node_id).cycle_period_s * 1e3)
+
+    def _stop_sync_producer(self) -> None:
+        producer, self._producer = self._producer, None
+        self._producer_stop.set()
+        if producer is not None and producer is not threading.current_thread():
+            producer.join(timeout=2.0)
+        self.sync_producer_node = None
+
+    def _produce_sync(self, node_id: int) -> None:
+        """The producer's timer: SYNC on the bus every 0x1006, and this set's own SYNC work.
+
+        The producing drive handles its SYNC itself (a bus does not hand a node its own
+        frames; udp_multicast's echo is ignored while producing, see :meth:`_on_sync`).
+        """
+        period_ns = round(self.drive(node_id).cycle_period_s * 1e9)
+        next_ns = time.monotonic_ns()
+        while not self._producer_stop.is_set():
+            delay = next_ns - time.monotonic_ns()
+            if delay > 0:
+                time.sleep(delay / 1e9)
+            now = time.monotonic_ns()
+            if now - next_ns >= period_ns:  # late: skip the missed slots, no burst
+                next_ns += (now - next_ns) // period_ns * period_ns
+            network = self.network
+            if network is None:
+                return
+            try:
+                network.send_message(SYNC_COB_ID, b"")
+            except (can.CanError, OSError) as exc:
+                logger.warning("drive %d: SYNC send failed: %s", node_id, exc)
+            self._handle_sync()
+            next_ns += period_ns
 
     # ------------------------------------------------------------ cyclic
     def _share(self, sample: JointSample) -> None:
@@ -483,6 +714,11 @@ class VirtualDriveSet:
         return self.drives[0].cycle_period_s
 
     def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        """A SYNC from the bus (not while one of these drives produces it)."""
+        if self.sync_producer_node is None:
+            self._handle_sync()
+
+    def _handle_sync(self) -> None:
         """One SYNC: physics over the elapsed cycle, latch sync RPDOs, send TPDOs."""
         now = time.perf_counter()
         with self._lock:
@@ -505,13 +741,27 @@ class VirtualDriveSet:
                     drive.transmit_tpdos()
 
     def _advance_plant(self, elapsed_s: float) -> None:
-        """Step the plant by one cycle under the torque each drive applied during it."""
-        torque_permille = np.array([d.interval_torque(elapsed_s) for d in self.drives])
-        if getattr(self.plant, "takes_command_torque", False):
-            tau_joint = self.units.motor_to_plant_command(torque_permille)
-        else:
-            tau_joint = self.units.permille_to_output_torque(torque_permille)
-        sample = self.plant.step(tau_joint, self._period())
+        """Step the plant over the time since the last SYNC, under the torque each drive
+        applied during it.
+
+        One plant step per SYNC in stepped tests (``ideal_latency``); on the wall clock as
+        many steps as periods have passed (at most :data:`MAX_CATCH_UP_STEPS`): a late SYNC
+        means the drives held their torque that long, as real drives would.
+        """
+        period = self._period()
+        steps = 1 if self.ideal_latency else int(min(MAX_CATCH_UP_STEPS,
+                                                     max(1, round(elapsed_s / period))))
+        sample = None
+        for i in range(steps):
+            start, end = i * period, (elapsed_s if i == steps - 1 else (i + 1) * period)
+            torque_permille = np.array([d.interval_torque(start, end) for d in self.drives])
+            if getattr(self.plant, "takes_command_torque", False):
+                tau_joint = self.units.motor_to_plant_command(torque_permille)
+            else:
+                tau_joint = self.units.permille_to_output_torque(torque_permille)
+            sample = self.plant.step(tau_joint, period)
+        assert sample is not None
+        self.skipped_periods += steps - 1
         self._share(sample)
         fast = np.abs(sample.qd) > self.max_velocity
         for j in np.flatnonzero(fast):
@@ -559,24 +809,12 @@ class VirtualDriveSet:
 
 
 def default_q0(robot: RobotConfig) -> np.ndarray:
-    """Joint angles at the first waypoint of the path (what every run starts from).
+    """Joint angles at the first waypoint of the path (what every run starts from)."""
+    from delta_traj.kinematics import DeltaGeometry
+    from delta_traj.trajectory import path_start_joints
 
-    Falls back to the middle of the joint range when the kinematics or the path
-    cannot be loaded.
-    """
-    try:
-        from delta_common.config import load_scenarios
-        from delta_traj.kinematics import DeltaGeometry, inverse
-
-        scenarios = load_scenarios()
-        path = scenarios["path"]
-        first = path["sequence"][0]
-        geometry = DeltaGeometry.from_config(robot)
-        return np.asarray(inverse(geometry, np.asarray(path[f"point_{first}"], float)), float)
-    except Exception as exc:  # any failure falls back, with a log line
-        middle = 0.5 * (robot.joint_limits.lower + robot.joint_limits.upper)
-        logger.warning("q0 from the path start failed (%s); using %.3f rad", exc, middle)
-        return np.full(3, middle)
+    return np.asarray(path_start_joints(DeltaGeometry.from_config(robot), load_scenarios()),
+                      dtype=float)
 
 
 def _build_parser() -> argparse.ArgumentParser:

@@ -17,6 +17,14 @@ import numpy as np
 import pytest
 
 from delta_can.bridge import (
+    BridgeState,
+    CommandError,
+    DriveBridge,
+    DriveSetupError,
+    default_eds_path,
+)
+from delta_can.cia import (
+    EMCY_OVERCURRENT,
     OD_CONTROLWORD,
     OD_MODE_DISPLAY,
     OD_POSITION_ACTUAL,
@@ -24,17 +32,12 @@ from delta_can.bridge import (
     OD_TARGET_TORQUE,
     OD_TORQUE_ACTUAL,
     OD_VELOCITY_ACTUAL,
-    BridgeConfig,
-    BridgeState,
-    CommandError,
-    DriveBridge,
-    DriveSetupError,
-    FaultReaction,
-    default_eds_path,
+    TPDO_LAYOUTS,
+    bus_load,
 )
+from delta_can.config import BridgeConfig
 from delta_can.loop import CanLoop
-from delta_can.units import DriveUnits
-from delta_can.virtual_drives import EMCY_OVERCURRENT, VirtualDriveSet
+from delta_can.virtual_drives import VirtualDriveSet
 from delta_common.config import load_robot
 
 ROBOT = load_robot()
@@ -68,8 +71,11 @@ def running(loop: CanLoop) -> CanLoop:
 @pytest.mark.parametrize("rpdo_type", [255, 1])
 def test_pdo_mapping_as_configured_read_back_by_sdo(rpdo_type: int) -> None:
     """An independent CANopen master reads the drives' PDO objects back over SDO."""
-    loop = CanLoop(ROBOT, rpdo_transmission_type=rpdo_type)
-    assert loop.bridge.estimated_bus_load() == pytest.approx(1.06)
+    loop = CanLoop(ROBOT, rpdo_transmission_type=rpdo_type, consumer_heartbeat_time=0.1)
+    # SYNC + 3 x (RPDO1 + TPDO1 + TPDO2), worst-case stuffing: 1060 bit per 1 ms; plus the
+    # bridge's heartbeat every 10 ms (65 bit).
+    assert bus_load(TPDO_LAYOUTS["full"]) == pytest.approx(1.06)
+    assert loop.bridge.estimated_bus_load() == pytest.approx(1.06 + 0.0065)
     bus = can.Bus(interface="virtual", channel=loop.channel)
     network = canopen.Network(bus)
     network.NOTIFIER_CYCLE = 0.05
@@ -98,6 +104,10 @@ def test_pdo_mapping_as_configured_read_back_by_sdo(rpdo_type: int) -> None:
             assert node.sdo[0x6061].raw == 10  # cyclic synchronous torque
             assert node.sdo[0x6072].raw == loop.units.max_torque_permille
             assert node.sdo[0x1006].raw == 1000  # us
+            # Fail-safes: consume the bridge's heartbeat (node 127, 100 ms), quick stop.
+            assert node.sdo[0x1016][1].raw == (127 << 16) | 100  # ms
+            assert node.sdo[0x6007].raw == 3
+            assert node.sdo[0x6076].raw == 29  # mN*m: the bridge scales with it
         assert {d.node.nmt.state for d in loop.drives.drives} == {"OPERATIONAL"}
         loop.run_until_running()
     finally:
@@ -106,6 +116,7 @@ def test_pdo_mapping_as_configured_read_back_by_sdo(rpdo_type: int) -> None:
     # The EDS factory mapping was different: the bridge really wrote it.
     od = canopen.import_od(str(default_eds_path()), 1)
     assert od[0x1A00][0].default == 1 and od[0x1801][1].default & (1 << 31)
+    assert od[0x1016][1].default == 0 and od[0x6007].default == 1
 
 
 def test_state_machine_goes_to_operation_enabled(loop: CanLoop) -> None:
@@ -275,25 +286,12 @@ def test_command_watchdog_trips_and_needs_reset(running: CanLoop) -> None:
     assert running.bridge.state is BridgeState.RUNNING
 
 
-def test_zero_torque_reaction_keeps_drives_enabled() -> None:
-    with CanLoop(ROBOT, fault_reaction=FaultReaction.ZERO_TORQUE) as chain:
-        chain.run_until_running()
-        chain.step([0.1, 0.1, 0.1])
-        for _ in range(8):
-            chain.step()
-        assert chain.bridge.trip is not None and chain.bridge.trip.kind == "command_watchdog"
-        assert set(chain.drives.states().values()) == {"OPERATION ENABLED"}
-        assert [d.applied_torque for d in chain.drives.drives] == [0, 0, 0]
-        reset_and_run(chain)
-        assert not chain.bridge.request_reset()  # not tripped: nothing to reset
-
-
 def test_wrong_drive_settings_refuse_to_start() -> None:
     channel = f"delta_can_{uuid.uuid4().hex[:10]}"
     wrong = {**ROBOT, "encoder": {**ROBOT["encoder"], "counts_per_rev": 2048}}
     drives = VirtualDriveSet(wrong)
-    bridge = DriveBridge(BridgeConfig(interface="virtual", channel=channel),
-                         DriveUnits.from_robot_config(ROBOT))
+    bridge = DriveBridge(BridgeConfig.load(interface="virtual", channel=channel,
+                                           bus_options=[""]), ROBOT)
     try:
         drives.connect("virtual", channel)
         drives.boot()

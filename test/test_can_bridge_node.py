@@ -110,7 +110,7 @@ def test_bridge_node_publishes_takes_commands_trips_and_resets(
             PY, "-m", "delta_can.bridge_node", "--ros-args",
             "-p", f"bus_options:=[port={port}]",
             "-p", "command_watchdog:=1.5", "-p", "tpdo_timeout:=2.0",
-            "-p", "diagnostics_period:=0.2",
+            "-p", "diagnostics_period:=0.2", "-p", "soft_start:=false",
         ])
         try:
             assert spin_until(lambda: len(states) > 20, 30.0), bridge.read_log()
@@ -138,7 +138,7 @@ def test_bridge_node_publishes_takes_commands_trips_and_resets(
             hold.clear()
             assert reset.wait_for_service(timeout_sec=5.0)
             future = reset.call_async(Trigger.Request())
-            assert spin_until(future.done, 20.0)
+            assert spin_until(future.done, 30.0), bridge.read_log()[-3000:]
             assert future.result().success, future.result().message
             assert spin_until(lambda: bridge_status().get("bridge state") == "running", 15.0)
             assert drives.running() and bridge.running()
