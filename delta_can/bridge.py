@@ -395,6 +395,7 @@ class DriveBridge:
         self._feedback_cycle = -1
         self._latest_feedback: JointFeedback | None = None
         self._enabling_since_ns = 0
+        self._enabling_cycle = 0
         self._reset_requested = False
         self._last_cycle_ns = 0  # monotonic time of the last cycle (0: none yet)
         self._longest_gap_ns = 0
@@ -470,9 +471,10 @@ class DriveBridge:
             kwargs.update(interface=self.config.interface, channel=self.config.channel)
             if self.config.bitrate:
                 kwargs["bitrate"] = int(self.config.bitrate)
-            if self.config.sync_source == "kernel" and self.config.interface == "virtual":
+            if self.config.interface == "virtual" and self.config.sync_source == "kernel":
                 # python-can's virtual bus does not echo a bus's own frames: the bridge
-                # must see the SYNCs its periodic task sends (socketcan echoes them).
+                # must see the SYNCs its periodic task sends (socketcan echoes them). (No
+                # rx_queue_size: a full virtual queue blocks the sender, unlike a CAN bus.)
                 kwargs.setdefault("receive_own_messages", True)
         try:
             network.connect(**kwargs)
@@ -1145,6 +1147,7 @@ class DriveBridge:
         self._ramp = None
         self._command = np.zeros(3, dtype=np.int64)
         self._enabling_since_ns = now_ns
+        self._enabling_cycle = self._cycle
         self._stop_since_cycle = None
         for link in self.links:
             link.emcy_pending.clear()
@@ -1229,7 +1232,11 @@ class DriveBridge:
                 return self._escalate("drive_state", f"{where} left OPERATION ENABLED: "
                                       f"{link.state}", link.node_id, now_ns)
             age = self._age_ns(link.last_tpdo_cycle)
-            if age > self.config.tpdo_timeout_ns:
+            # While enabling, a drive that has not answered yet is enable_timeout's: its
+            # first TPDOs after NMT start may take longer than a steady-state cycle.
+            answered = self.state is not BridgeState.ENABLING or \
+                link.last_tpdo_cycle > self._enabling_cycle
+            if answered and age > self.config.tpdo_timeout_ns:
                 return self._escalate("tpdo_timeout", f"{where}: no TPDO for {age / 1e6:.1f} "
                                       f"ms (timeout {self.config.tpdo_timeout_ns / 1e6:g} ms)",
                                       link.node_id, now_ns)

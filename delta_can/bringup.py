@@ -1,23 +1,26 @@
 """Bring-up of new drives: direction, counts per radian and the homing offset (ROS-free).
 
 ``delta_can_bridge --ros-args -p bringup:=true`` runs :func:`run_bringup` instead of
-tracking. One drive at a time is enabled (the others stay SWITCH ON DISABLED), with the
-arm resting on its lower (hanging) stop, and moved at low torque (``bringup_torque``,
-joint side) with a velocity loop of its own, which needs neither the direction nor the
-offset yet:
+tracking. One drive at a time is enabled (the others stay SWITCH ON DISABLED) and moved at
+low torque (``bringup_torque``, joint side) by a velocity loop in encoder counts, which
+needs neither the direction nor the offset yet. It relies on the two mechanical stops of
+each arm lying at robot.yaml's ``joint_limits`` (``lower``: arm raised, ``upper``: arm swung
+inwards past the vertical) and on gravity to tell them apart:
 
-1. **probe**: +torque for a moment, then -torque; the sign that moves the arm lifts it
-   (the other presses it into the stop). The counts' sign while lifting gives the
-   direction, ``direction = -sign(d counts)`` (lifting decreases the joint angle, which
-   is measured below the horizontal); a drive whose position and torque disagree in sign
-   (its polarity 0x607E) is reported;
-2. **lift** at ``bringup_speed`` until the arm stalls on its upper stop (counts ``c_up``);
-3. **lower** at the same speed until it rests on the hanging stop again (``c_home``).
+1. **polarity**: a short pulse of positive torque (per mille) must move the counts up (or
+   press the arm into a stop, then a negative pulse must move them down): a drive whose
+   torque and position disagree in sign (its polarity 0x607E) is reported and skipped,
+   since no loop can run on it;
+2. **stops**: at ``bringup_speed`` towards increasing counts until the arm stalls (counts
+   ``c_a``), released for 0.1 s (it falls away from the stop by ``d_a``), then the same
+   towards decreasing counts (``c_b``, ``d_b``);
+3. **which is which**: gravity pulls harder at the raised stop (``lower``, ``G cos q``)
+   than at the inner one, so the stop the arm falls away from faster is ``lower``. Then
+   ``direction = sign(c_upper - c_lower)``, ``counts per radian = |c_upper - c_lower| /
+   (upper - lower)`` against the expected ``counts_per_rev * ratio / 2 pi``, and the
+   ``position_offset`` that makes the stops read ``lower`` and ``upper``.
 
-With the stops at robot.yaml's ``joint_limits`` (``upper`` = hanging, ``lower`` = lifted),
-the report gives ``counts per radian = |c_home - c_up| / (upper - lower)`` against the
-expected ``counts_per_rev * ratio / 2 pi``, and the ``position_offset`` that makes the
-hanging stop read ``joint_limits.upper``. docs/can_bridge.md has the whole procedure.
+docs/can_bridge.md has the whole procedure (and what to do when the stops are elsewhere).
 """
 
 from __future__ import annotations
@@ -37,7 +40,9 @@ STALL_SPEED_FRACTION = 0.1
 #: ... for this long (s).
 STALL_TIME_S = 0.15
 #: Probe pulse length (s).
-PROBE_TIME_S = 0.25
+PROBE_TIME_S = 0.15
+#: Release at a stop this long to see how hard gravity pulls there (s).
+RELEASE_TIME_S = 0.1
 
 
 class BringupError(RuntimeError):
@@ -55,8 +60,8 @@ class JointBringup:
     counts_per_rad: float | None  # measured between the stops
     expected_counts_per_rad: float
     position_offset: float | None  # the `position_offset` to use, rad
-    counts_home: int | None  # counts on the hanging stop
-    counts_up: int | None  # counts on the upper stop
+    counts_upper: int | None  # counts on the stop at joint_limits.upper (arm swung in)
+    counts_lower: int | None  # counts on the stop at joint_limits.lower (arm raised)
     notes: tuple[str, ...] = field(default_factory=tuple)
 
     def lines(self) -> list[str]:
@@ -71,8 +76,9 @@ class JointBringup:
                f"{'ok' if self.polarity_ok else 'WRONG (drive 0x607E)' if self.polarity_ok is not None else 'not measured'}",  # noqa: E501
                f"  counts per radian {fmt(self.counts_per_rad, '.1f')} (expected "
                f"{self.expected_counts_per_rad:.1f}){ratio}",
-               f"  position_offset {fmt(self.position_offset, '.5f')} rad (hanging stop at "
-               f"{self.counts_home} counts, upper stop at {self.counts_up})"]
+               f"  position_offset {fmt(self.position_offset, '.5f')} rad (stops at "
+               f"{self.counts_lower} counts = joint_limits.lower, {self.counts_upper} = "
+               "joint_limits.upper)"]
         out += [f"  note: {n}" for n in self.notes]
         return out
 
@@ -95,20 +101,23 @@ class _Mover:
         self.joint = joint
         self.advance = advance
         self.torque = float(torque)
-        self.counts_per_rad = bridge.units.counts_per_rev * bridge.units.gear_ratio / (
-            2 * math.pi)
+        units = bridge.units
+        self.counts_per_rad = units.counts_per_rev * units.gear_ratio / (2 * math.pi)
         self.speed_counts = speed * self.counts_per_rad  # counts/s
         self.period = bridge.config.sync_period
         self.timeout_cycles = round(timeout_s / self.period)
+        # joint torque that gives positive per mille (the bridge multiplies by direction)
+        self.up = float(units.direction[joint])
 
     def sample(self) -> tuple[int, float]:
         link = self.bridge.links[self.joint]
         counts_per_s = link.velocity_units / self.bridge.units.velocity_units_per_count_s
         return int(link.position_counts), float(counts_per_s)
 
-    def apply(self, tau: float) -> None:
+    def apply(self, permille_sign_torque: float) -> None:
+        """One cycle at ``permille_sign_torque`` N*m, signed like the drive's per mille."""
         tau_vec = np.zeros(3)
-        tau_vec[self.joint] = tau
+        tau_vec[self.joint] = self.up * permille_sign_torque
         self.bridge.set_manual_torque(tau_vec)
         self.advance()
         if self.bridge.state is not BridgeState.RUNNING:
@@ -123,31 +132,27 @@ class _Mover:
             self.apply(tau)
         return self.sample()[0] - start
 
-    def move(self, lift_sign: float, counts_sign: float, up: bool) -> tuple[int, bool]:
-        """Velocity loop towards a stop; (counts at the stall, stalled before timeout).
-
-        ``lift_sign``: joint torque sign that lifts; ``counts_sign``: sign of the counts
-        while lifting. The loop is PI on the speed along the lift direction, its output
-        limited to ``torque`` (lifting) or the gravity share it needs (lowering).
-        """
-        target = self.speed_counts if up else -self.speed_counts
+    def move(self, sign: float) -> tuple[int, bool]:
+        """Velocity loop towards increasing (``sign`` +1) or decreasing counts until the arm
+        stalls on a stop; (counts there, stalled before the timeout). PI on the speed, its
+        output limited to ``torque``."""
+        target = sign * self.speed_counts
         kp = self.torque / self.speed_counts  # full torque at a speed error of `speed`
         ki = kp / 0.05
-        integral = self.torque * 0.5 / ki if not up else 0.0  # lowering starts supporting
+        integral = 0.0
         slow = STALL_SPEED_FRACTION * self.speed_counts
         start = self.sample()[0]
         left = False  # a stall counts once the arm has left where it started
         still = 0
+        bound = self.torque / ki
         for _ in range(self.timeout_cycles):
             c, v = self.sample()
             left = left or abs(c - start) > MOVE_THRESHOLD_RAD * self.counts_per_rad
-            v_lift = counts_sign * v
-            error = target - v_lift
-            integral = float(np.clip(integral + error * self.period, -self.torque / ki,
-                                     self.torque / ki))
+            error = target - v
+            integral = float(np.clip(integral + error * self.period, -bound, bound))
             u = float(np.clip(kp * error + ki * integral, -self.torque, self.torque))
-            self.apply(lift_sign * u)
-            still = still + 1 if left and abs(v_lift) < slow else 0
+            self.apply(u)
+            still = still + 1 if left and abs(v) < slow else 0
             if still * self.period >= STALL_TIME_S:
                 return self.sample()[0], True
         return self.sample()[0], False
@@ -168,43 +173,58 @@ def bringup_joint(bridge: DriveBridge, joint: int, advance: Callable[[], None], 
     mover = _Mover(bridge, joint, advance, torque, speed, timeout_s)
     units = bridge.units
     node_id = bridge.links[joint].node_id
-    notes: list[str] = []
-    rest = mover.hold(0.0, 0.3)
-    if abs(rest) > MOVE_THRESHOLD_RAD * mover.counts_per_rad:
-        notes.append(f"the arm moved {rest} counts at zero torque: it was not resting on "
-                     "its hanging stop")
+    expected = mover.counts_per_rad
     threshold = MOVE_THRESHOLD_RAD * mover.counts_per_rad
-    lift_sign = counts_sign = 0.0
+    notes: list[str] = []
+
+    def result(direction: float | None = None, polarity: bool | None = None,
+               per_rad: float | None = None, offset: float | None = None,
+               upper: int | None = None, lower: int | None = None) -> JointBringup:
+        bridge.set_manual_torque(np.zeros(3))
+        return JointBringup(joint + 1, node_id, direction, polarity, per_rad, expected,
+                            offset, upper, lower, tuple(notes))
+
+    mover.hold(0.0, 0.3)  # settle where gravity puts the arm
+    polarity: bool | None = None
     for sign in (1.0, -1.0):
         moved = mover.hold(sign * torque, PROBE_TIME_S)
+        mover.hold(0.0, 0.2)
         if abs(moved) > threshold:
-            lift_sign, counts_sign = sign, float(np.sign(moved))
+            polarity = float(np.sign(moved)) == sign
             break
-    expected = mover.counts_per_rad
-    if not lift_sign:
+    if polarity is None:
         notes.append(f"neither +{torque:g} nor -{torque:g} N*m moved the arm (brake, "
-                     "wiring, bringup_torque below gravity?)")
-        mover.apply(0.0)
-        return JointBringup(joint + 1, node_id, None, None, None, expected, None, None, None,
-                            tuple(notes))
-    direction = -counts_sign  # lifting decreases the joint angle
-    motor_sign = lift_sign * float(units.direction[joint])  # per mille sign that lifted
-    polarity_ok = motor_sign == counts_sign
-    c_up, up_ok = mover.move(lift_sign, counts_sign, up=True)
-    if not up_ok:
-        notes.append("the upper stop was not reached within bringup_timeout")
-    c_home, home_ok = mover.move(lift_sign, counts_sign, up=False)
-    if not home_ok:
-        notes.append("the hanging stop was not reached within bringup_timeout")
-    mover.hold(0.0, 0.2)
+                     "wiring, or bringup_torque too low?)")
+        return result()
+    if not polarity:
+        notes.append("positive torque moves the counts down: the drive's torque and "
+                     "position polarity disagree (0x607E); fix it before anything else")
+        return result(polarity=False)
+    stops = []
+    for sign in (1.0, -1.0):
+        counts, stalled = mover.move(sign)
+        if not stalled:
+            notes.append(f"no stop reached towards {'increasing' if sign > 0 else 'decreasing'}"
+                         " counts within bringup_timeout")
+            return result(polarity=True)
+        fall = abs(mover.hold(0.0, RELEASE_TIME_S))
+        stops.append((counts, fall))
+    (c_a, fall_a), (c_b, fall_b) = stops
+    if max(fall_a, fall_b) < threshold or \
+            abs(fall_a - fall_b) < 0.2 * max(fall_a, fall_b):
+        notes.append(f"gravity does not tell the stops apart (the arm fell {fall_a} and "
+                     f"{fall_b} counts): set direction by eye")
+        return result(polarity=True, per_rad=abs(c_a - c_b) / (bridge.joint_upper
+                                                                  - bridge.joint_lower))
+    c_lower, c_upper = (c_a, c_b) if fall_a > fall_b else (c_b, c_a)
+    direction = float(np.sign(c_upper - c_lower))
     span = float(bridge.joint_upper - bridge.joint_lower)
-    counts_per_rad = abs(c_home - c_up) / span if up_ok and home_ok else None
-    offset = (bridge.joint_upper - direction * c_home * units.rad_per_count) if home_ok \
-        else None
-    bridge.set_manual_torque(np.zeros(3))
-    return JointBringup(joint + 1, node_id, direction, polarity_ok, counts_per_rad, expected,
-                        offset, c_home if home_ok else None, c_up if up_ok else None,
-                        tuple(notes))
+    per_rad = abs(c_upper - c_lower) / span
+    rpc = units.rad_per_count
+    offset = 0.5 * ((bridge.joint_upper - direction * c_upper * rpc)
+                    + (bridge.joint_lower - direction * c_lower * rpc))
+    mover.hold(0.0, 0.2)
+    return result(direction, True, per_rad, offset, c_upper, c_lower)
 
 
 def run_bringup(bridge: DriveBridge, advance: Callable[[], None], *, torque: float,

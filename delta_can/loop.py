@@ -28,9 +28,10 @@ from delta_common.timebase import step_stamp_ns
 
 #: What the stepped chain changes from config/can_bridge.yaml (today's stepped behaviour):
 #: no soft start (the caller steps from the first sample), no heartbeat consumer on the
-#: drives (they watch the wall clock, which a stepped test does not follow).
+#: drives (they watch the wall clock, which a stepped test does not follow), SDO answers
+#: allowed to take long (a test process on a loaded machine).
 STEPPED_OVERRIDES = {"soft_start": False, "consumer_heartbeat_time": 0.0,
-                     "bus_options": [""]}
+                     "bus_options": [""], "sdo_timeout": 2.0}
 
 #: How long :meth:`CanLoop.step` waits for the TPDOs of one SYNC.
 DEFAULT_FEEDBACK_TIMEOUT_S = 5.0
