@@ -24,7 +24,7 @@ delta_can_bridge:
     sync_period: 0.001                 # s, SYNC = control period [paper section 4, 1 kHz]
     tpdo_timeout: 0.010                # s, trip when a drive's TPDOs are missing this long (10 SYNCs) [assumption]
     command_watchdog: 0.005            # s, trip when /effort_command is missing this long [assumption]
-    stall_timeout: 0.25                # s, trip when no cycle ran this long on the wall clock (this shared VM stalls up to ~0.2 s) [assumption]
+    stall_timeout: 0.5                 # s, trip when no cycle ran this long on the wall clock (this shared VM stalls for 0.1-1.5 s under load) [assumption]
     enable_timeout: 2.0                # s, trip when the drives do not reach OPERATION ENABLED [assumption]
     startup_timeout: 10.0              # s, keep trying the SDO configuration while the drives boot [assumption]
     rpdo_transmission_type: 255        # 255 = torque applied on arrival (least delay); 1 = at the next SYNC (+1 cycle) [assumption]
@@ -38,7 +38,7 @@ delta_can_bridge:
     # -- fail-safes and stopping (docs/can_bridge.md, "Fail-safe chain")
     master_node_id: 127                # the bridge's heartbeat COB-ID 0x77F [assumption]
     heartbeat_period: 0.01             # s, the bridge's heartbeat, sent by its cycle [assumption]
-    consumer_heartbeat_time: 0.5       # s, 0x1016 on every drive: heartbeat missing this long -> EMCY 0x8130 + 0x6007 (above stall_timeout: this VM stalls) [assumption]
+    consumer_heartbeat_time: 1.0       # s, 0x1016 on every drive: heartbeat missing this long -> EMCY 0x8130 + 0x6007 (above stall_timeout: this VM stalls) [assumption]
     abort_connection_option: 3         # 0x6007 on every drive: 3 = quick stop on heartbeat loss
     drive_heartbeat_period: 0.0        # s, 0x1017 of the drives, 0 = leave [assumption]
     stop_reaction: quick_stop          # quick_stop (the arms fall) | hold (the bridge's PD holds the pose; watchdog/stall trips)

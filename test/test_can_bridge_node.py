@@ -109,7 +109,7 @@ def test_bridge_node_publishes_takes_commands_trips_and_resets(
         bridge = procs.start("bridge", [
             PY, "-m", "delta_can.bridge_node", "--ros-args",
             "-p", f"bus_options:=[port={port}]",
-            "-p", "command_watchdog:=1.5", "-p", "tpdo_timeout:=2.0",
+            "-p", "command_watchdog:=1.5", "-p", "tpdo_timeout:=2.0", "-p", "stall_timeout:=0.9",
             "-p", "diagnostics_period:=0.2", "-p", "soft_start:=false",
         ])
         try:

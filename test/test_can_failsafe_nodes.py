@@ -28,18 +28,20 @@ from can_helpers import FrameRecorder
 from graph_helpers import node_argv
 
 from delta_can.cia import EMCY_HEARTBEAT, STOPPED_STATES, cia402_state
+from delta_can.config import BridgeConfig
 from delta_can.virtual_drives import default_eds_path
 from delta_common.processes import ProcessSet, lease_domain_id
 
 pytestmark = pytest.mark.nodes
 
 GROUP = UdpMulticastBus.DEFAULT_GROUP_IPv6
-#: udp_multicast between processes stalls for up to ~1.5 s on this shared VM under load
-#: (docs/can_bridge.md): the watchdogs are opened up so that only the kill or the stop ends
-#: a run; the mechanism is the shipped one.
-CONSUMER_S = 1.0
-LOOSE = ("tpdo_timeout:=1.5", "stall_timeout:=2.0", f"consumer_heartbeat_time:={CONSUMER_S}",
-         "soft_start:=false", "diagnostics_period:=0.5")
+#: The shipped consumer heartbeat time (config/can_bridge.yaml, 1 s for this shared VM).
+CONSUMER_S = BridgeConfig.load().consumer_heartbeat_time
+#: udp_multicast between processes stalls for up to ~1.5 s on this VM under load
+#: (docs/can_bridge.md): the TPDO and stall watchdogs are opened up, so that only the kill
+#: or the stop ends a run.
+LOOSE = ("tpdo_timeout:=1.5", "stall_timeout:=0.9", "soft_start:=false",
+         "diagnostics_period:=0.5")
 #: How much later than the consumer time a drive process may react on a loaded machine.
 LATE_S = 0.5
 
@@ -78,17 +80,19 @@ class Bus:
                  lambda: bridge.read_log()[-3000:])
         return bridge, started
 
-    def read_states_by_sdo(self) -> dict[int, str]:
+    def read_states_by_sdo(self) -> tuple[dict[int, str], dict[int, int]]:
+        """Each drive's CiA 402 state (0x6041) and torque actual (0x6077), by SDO."""
         network = canopen.Network()
         network.NOTIFIER_CYCLE = 0.05
         network.connect(interface="udp_multicast", channel=GROUP, port=self.port)
         try:
-            states = {}
+            states, torques = {}, {}
             for node_id in (1, 2, 3):
                 node = network.add_node(canopen.RemoteNode(node_id, str(default_eds_path())))
                 node.sdo.RESPONSE_TIMEOUT = 2.0
                 states[node_id] = cia402_state(int(node.sdo[0x6041].raw))
-            return states
+                torques[node_id] = int(node.sdo[0x6077].raw)
+            return states, torques
         finally:
             network.disconnect()
 
@@ -124,12 +128,9 @@ def test_sigkill_of_the_bridge_stops_every_drive_within_the_consumer_time(bus: B
         delays[node_id] = t_emcy - last_heartbeat
     print(f"EMCY 0x8130 after the last heartbeat: {delays} s (consumer {CONSUMER_S} s)")
     assert all(CONSUMER_S - 0.05 < d < CONSUMER_S + LATE_S for d in delays.values()), delays
-    after = time.time()
-    wait_for(lambda: all(s == "QUICK STOP ACTIVE" for s in bus.statuswords(after).values())
-             and len(bus.statuswords(after)) == 3 or not bus.recorder.of(0x181, after + 0.2),
-             5.0, "the drives' statuswords")
-    states = bus.read_states_by_sdo()
+    states, torques = bus.read_states_by_sdo()
     assert states == {n: "QUICK STOP ACTIVE" for n in (1, 2, 3)}, states
+    assert torques == {1: 0, 2: 0, 3: 0}, torques  # 0x6077 torque actual
 
 
 def test_sigterm_quick_stops_and_reads_every_statusword_back(bus: Bus) -> None:
@@ -139,5 +140,6 @@ def test_sigterm_quick_stops_and_reads_every_statusword_back(bus: Bus) -> None:
     assert bridge.wait(20) == 0, bridge.read_log()[-3000:]
     log = bridge.read_log()
     assert "stop on exit confirmed by SDO" in log, log[-3000:]
-    states = bus.read_states_by_sdo()
+    states, torques = bus.read_states_by_sdo()
     assert all(s in STOPPED_STATES for s in states.values()), states
+    assert torques == {1: 0, 2: 0, 3: 0}, torques
