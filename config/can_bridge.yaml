@@ -30,7 +30,7 @@ delta_can_bridge:
     rpdo_transmission_type: 255        # 255 = torque applied on arrival (least delay); 1 = at the next SYNC (+1 cycle) [assumption]
     pdo_layout: full                   # full (2 TPDOs/drive, 106 % of 1 Mbit/s at 1 kHz: software buses only) | compact (75 %)
     sdo_timeout: 0.3                   # s, per SDO request [assumption]
-    realtime_priority: 0               # SCHED_FIFO priority of the SYNC thread (needs CAP_SYS_NICE), 0 = normal [assumption]
+    realtime_priority: 0               # SCHED_FIFO priority of the node process (every thread; needs CAP_SYS_NICE), 0 = normal [assumption]
     # -- drive checks at start
     verify_drive_settings: error       # error | warn | off: check 0x6076 / 0x608F / 0x6091 against robot.yaml
     vendor_id: 0                       # 0x1018:1 of the simulated drives (EDS VendorNumber); -1 = not checked

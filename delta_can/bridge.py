@@ -1581,7 +1581,8 @@ class DriveBridge:
         period = self.config.sync_period
         if self._first_sync_wall is None:
             self._first_sync_wall = timestamp
-        slot = round((timestamp - self._first_sync_wall) / period)
+        slot = self._last_slot + 1 if self.config.virtual_drives else round(
+            (timestamp - self._first_sync_wall) / period)  # as in _run
         if slot <= self._last_slot:
             slot = self._last_slot + 1  # a timestamp jitter larger than half a period
         if self._last_slot >= 0 and slot > self._last_slot + 1:
@@ -1616,6 +1617,7 @@ class DriveBridge:
         next_ns = time.monotonic_ns()
         start_ns = next_ns
         last_overrun_log_ns = 0
+        count = 0
         while not self._stop.is_set():
             delay = next_ns - time.monotonic_ns()
             if delay > 0:
@@ -1630,7 +1632,11 @@ class DriveBridge:
                     last_overrun_log_ns = now
                     logger.warning("SYNC cycle %.1f ms late (%d cycles skipped, %d so far)",
                                    late / 1e6, skipped, self.counters["overruns"])
-            slot = (next_ns - start_ns) // period  # plant time k * h, skipped slots counted
+            # Plant time k * h: k the wall-clock slot (skipped slots counted: the robot moved
+            # meanwhile), or with hosted simulated drives the SYNC count (their plant steps
+            # once per SYNC, as the realtime simulator's does per step).
+            slot = count if self.config.virtual_drives else (next_ns - start_ns) // period
+            count += 1
             try:
                 self.step(now_ns=now, stamp_ns=self._stamp_origin_ns + step_stamp_ns(slot, period))
             except BridgeStateError:

@@ -67,6 +67,7 @@ from delta_common.diagnostics import (
 from delta_common.fast_loop import FastLoop
 from delta_common.messages import effort_command_codec, joint_states_codec
 from delta_common.node_main import RosSession, run_node
+from delta_common.realtime import apply_realtime_priority
 from delta_common.robot_config import load_robot_config
 from delta_common.ros_params import ParameterValidationError, ParamSpec
 from delta_common.stop import STOP
@@ -150,9 +151,14 @@ class BridgeNode:
         config = self.config
         plant = PyBulletPlantAdapter(self.robot) if config.virtual_plant == "pybullet" else None
         q0 = None if config.virtual_q0_path_start else list(config.virtual_q0)
+        # The realtime simulator's timing, over real CAN frames: the plant steps once per
+        # SYNC (plant time = SYNC count; the bridge stamps the same way), under the command
+        # that reached the drives before that SYNC (ideal_latency). On a loaded machine a
+        # late SYNC slows simulated time instead of moving the arms under a held torque.
         self.drives = VirtualDriveSet(self.robot, node_ids=config.node_ids,
                                       eds_path=config.eds_file or None, plant=plant, q0=q0,
-                                      period_s=config.sync_period)
+                                      period_s=config.sync_period, wall_clock=False,
+                                      ideal_latency=True)
         self.drives.connect("virtual", config.channel)
         self.drives.boot()
         self.log.info(f"virtual_drives: three simulated drives ({config.virtual_plant} plant)"
@@ -396,6 +402,9 @@ def _run(session: RosSession) -> int | None:
 
     node = session.create_node(NODE_NAME)
     params = declare_parameters(node, node_param_specs())
+    # Every thread of the process (CAN receive threads, the cycle, the hosted drives, the
+    # ROS side) under SCHED_FIFO when asked; threads started later inherit it.
+    apply_realtime_priority(node, int(params.realtime_priority))
     bridge_node = BridgeNode(node, params)
     session.on_close(bridge_node.close)
     try:

@@ -111,8 +111,9 @@ class BridgeConfig:
                              "8-byte TPDO, velocity from positions (75 %)", _S,
                              choices=("full", "compact"))
     sdo_timeout: float = _param("SDO response timeout", _F, range=(0.01, 10.0), unit="s")
-    realtime_priority: int = _param("SCHED_FIFO priority of the SYNC thread, 0 = normal",
-                                    _I, range=(0, 99))
+    realtime_priority: int = _param("SCHED_FIFO priority of the node's process (every "
+                                    "thread; the core alone: its SYNC thread), 0 = normal",
+                                    _I, range=(0, 98))
     # -- drive checks -----------------------------------------------------------------------
     verify_drive_settings: str = _param("compare 0x6076/0x608F/0x6091 with robot.yaml at "
                                         "start", _S, choices=("error", "warn", "off"))
@@ -203,7 +204,8 @@ class BridgeConfig:
     # -- simulated drives (tests and demos) ----------------------------------------------------
     virtual_drives: bool = _param("host three simulated drives in this process on the "
                                   "python-can virtual bus (tests and demos only; needs "
-                                  "interface virtual)", _B)
+                                  "interface virtual); their plant steps once per SYNC and "
+                                  "samples are stamped with the SYNC count", _B)
     virtual_plant: str = _param("plant of the hosted simulated drives", _S,
                                 choices=("independent", "pybullet"))
     virtual_q0_path_start: bool = _param("the hosted simulated drives start at the path "

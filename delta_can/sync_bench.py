@@ -1,15 +1,18 @@
-"""Measure the realtime CAN chain between two processes: ``python -m delta_can.sync_bench``.
+"""Measure the realtime CAN chain: ``python -m delta_can.sync_bench``.
 
-Starts ``delta_virtual_drives`` as its own process (own process group, always ended), runs
-the bridge core here in realtime mode on the same python-can bus (``udp_multicast`` by
-default, on a private port), answers every sample with a PD torque (the controller's
-place), and prints what the bridge saw: SYNC rate and period jitter on the sending side,
+Starts ``delta_virtual_drives`` as its own process (own process group, always ended), or
+with ``--interface virtual`` hosts the simulated drives in this process, runs the bridge
+core here in realtime mode on the same python-can bus (``udp_multicast`` by default, on a
+private port) with the SYNC source ``--sync-source``, answers every sample with a PD
+torque (the controller's place), and prints what the bridge saw: SYNC rate and period
+jitter (of the SYNCs it sent, or received from the kernel task / the producing drive),
 late cycles (overruns), SYNC -> complete sample latency, incomplete cycles, trips; then
-the drives' own SYNC statistics (receiving side) from their log. No ROS.
+the drives' own SYNC statistics (receiving side). No ROS. The figures are over the last
+5000 SYNCs of the run (the bridge keeps that many).
 
 Example::
 
-    .venv/bin/python -m delta_can.sync_bench --duration 10
+    .venv/bin/python -m delta_can.sync_bench --duration 10 --sync-source drive
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from can.interfaces.udp_multicast import UdpMulticastBus
 
 from delta_can.bridge import BridgeState, DriveBridge, DriveNotRespondingError, JointFeedback
 from delta_can.config import SYNC_SOURCES, BridgeConfig
+from delta_can.virtual_drives import VirtualDriveSet
 from delta_common.robot_config import load_robot_config
 
 
@@ -60,12 +64,21 @@ def run(duration_s: float, interface: str, channel: str, port: int,
     robot = load_robot_config()
     log = Path(tempfile.mkdtemp(prefix="delta_can_bench_")) / "drives.log"
     options = {"port": port} if interface == "udp_multicast" else {}
-    drive_argv = [sys.executable, "-m", "delta_can.virtual_drives", "--interface", interface,
-                  "--channel", channel, "--duration", str(duration_s + 30.0)]
-    drive_argv += [f"--bus-option=port={port}"] if options else []
-    with log.open("wb") as out:
-        drives = subprocess.Popen(drive_argv, stdout=out, stderr=subprocess.STDOUT,
-                                  start_new_session=True)
+    in_process = interface == "virtual"  # python-can's virtual bus exists in one process
+    drives: subprocess.Popen[bytes] | None = None
+    hosted: VirtualDriveSet | None = None
+    if in_process:
+        hosted = VirtualDriveSet(robot)
+        hosted.connect("virtual", channel)
+        hosted.boot()
+    else:
+        drive_argv = [sys.executable, "-m", "delta_can.virtual_drives", "--interface",
+                      interface, "--channel", channel, "--duration", str(duration_s + 30.0)]
+        drive_argv += [f"--bus-option=port={port}"] if options else []
+        with log.open("wb") as out:
+            drives = subprocess.Popen(drive_argv, stdout=out, stderr=subprocess.STDOUT,
+                                      start_new_session=True)
+    drives_pid = drives.pid if drives is not None else os.getpid()
     # Generous watchdogs: the bench measures the timing, it must not end on a trip.
     bridge = DriveBridge(BridgeConfig.load(
         interface=interface, channel=channel,
@@ -97,12 +110,12 @@ def run(duration_s: float, interface: str, channel: str, port: int,
             raise RuntimeError(f"bridge not running: {bridge.status()}")
         time.sleep(1.0)  # warm-up
         start = bridge.status()
-        cpu0, drives_cpu0, wall0 = time.process_time(), _cpu_seconds(drives.pid), time.monotonic()
+        cpu0, drives_cpu0, wall0 = time.process_time(), _cpu_seconds(drives_pid), time.monotonic()
         time.sleep(duration_s)
         end = bridge.status()
         wall = time.monotonic() - wall0
         bridge_cpu = (time.process_time() - cpu0) / wall
-        drives_cpu = (_cpu_seconds(drives.pid) - drives_cpu0) / wall
+        drives_cpu = (_cpu_seconds(drives_pid) - drives_cpu0) / wall
         rate, std_us, max_dev_us = bridge.sync_statistics()
         sent = bridge.sync_periods_us()
         dev = np.abs(sent - bridge.config.sync_period_ns / 1e3)
@@ -129,7 +142,15 @@ def run(duration_s: float, interface: str, channel: str, port: int,
         }
     finally:
         bridge.close()
-        _stop(drives)
+        if drives is not None:
+            _stop(drives)
+        if hosted is not None:
+            drives_side = hosted.sync_statistics()
+            hosted.close()
+    if hosted is not None:
+        result["drives_process_cpu"] = "(same process)"
+        result["drives_side"] = ", ".join(f"{k} {v:.4g}" for k, v in drives_side.items())
+        return result
     stats = [line for line in log.read_text().splitlines() if "SYNC total" in line]
     result["drives_side"] = stats[-1].split("]: ", 1)[-1] if stats else "(no statistics)"
     return result
@@ -140,14 +161,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                                      description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=10.0, help="measured seconds")
     parser.add_argument("--interface", default="udp_multicast")
-    parser.add_argument("--channel", default=UdpMulticastBus.DEFAULT_GROUP_IPv6)
+    parser.add_argument("--channel", default="",
+                        help="default: the udp_multicast IPv6 group, or a fresh virtual channel")
     parser.add_argument("--port", type=int, default=0, help="udp port (0 = random private)")
     parser.add_argument("--rpdo-type", type=int, default=255)
     parser.add_argument("--sync-source", choices=SYNC_SOURCES, default="bridge_thread",
                         help="who sends SYNC (kernel: python-can send_periodic)")
     args = parser.parse_args(argv)
     port = args.port or random.randint(44000, 44999)
-    result = run(args.duration, args.interface, args.channel, port, args.rpdo_type,
+    channel = args.channel or (UdpMulticastBus.DEFAULT_GROUP_IPv6
+                               if args.interface == "udp_multicast" else f"bench_{port}")
+    result = run(args.duration, args.interface, channel, port, args.rpdo_type,
                  args.sync_source)
     print(json.dumps(result, indent=2))
     return 0 if not result["trips"] else 1

@@ -464,6 +464,7 @@ class VirtualDriveSet:
         units: DriveUnits | None = None,
         period_s: float = DEFAULT_PERIOD_S,
         ideal_latency: bool = False,
+        wall_clock: bool = True,
     ) -> None:
         self.robot = as_robot_config(robot)
         node_ids = [int(n) for n in node_ids]
@@ -479,6 +480,10 @@ class VirtualDriveSet:
         self.units = dataclasses.replace(
             self.units, rated_torque=round(self.units.rated_torque * 1000.0) / 1000.0)
         self.ideal_latency = bool(ideal_latency)
+        #: A late SYNC steps the plant over the wall time that passed (True), or by one
+        #: period whatever the delay (False: plant time = SYNC count, the realtime
+        #: simulator's semantics, for drives hosted in the bridge's process).
+        self.wall_clock = bool(wall_clock)
         self._lock = threading.RLock()
         self.drives = [
             VirtualDrive(n, self.eds_path, self.units, period_s, ideal_latency=ideal_latency,
@@ -744,13 +749,16 @@ class VirtualDriveSet:
         """Step the plant over the time since the last SYNC, under the torque each drive
         applied during it.
 
-        One plant step per SYNC in stepped tests (``ideal_latency``); on the wall clock as
-        many steps as periods have passed (at most :data:`MAX_CATCH_UP_STEPS`): a late SYNC
-        means the drives held their torque that long, as real drives would.
+        One plant step per SYNC in stepped tests (``ideal_latency``) and with ``wall_clock``
+        off; else as many steps as periods have passed (at most
+        :data:`MAX_CATCH_UP_STEPS`): a late SYNC means the drives held their torque that
+        long, as real drives would. The torque of each step is the time-weighted mean of
+        what the drives applied during it (wall-clock arrival times, unless
+        ``ideal_latency``).
         """
         period = self._period()
-        steps = 1 if self.ideal_latency else int(min(MAX_CATCH_UP_STEPS,
-                                                     max(1, round(elapsed_s / period))))
+        steps = 1 if self.ideal_latency or not self.wall_clock else int(
+            min(MAX_CATCH_UP_STEPS, max(1, round(elapsed_s / period))))
         sample = None
         for i in range(steps):
             start, end = i * period, (elapsed_s if i == steps - 1 else (i + 1) * period)

@@ -41,6 +41,12 @@ RMSE_FACTOR = 5.0
 #: At least this share of the scenario's SYNC slots must have a sample (the rest were
 #: skipped as late on a loaded machine, counted as overruns).
 MIN_SAMPLE_SHARE = 0.8
+#: Bridge settings for this shared 2-core VM (docs/can_bridge.md, "End to end"): the one
+#: 8-byte TPDO per drive (3 frames a cycle less for the process to carry; the controller
+#: reads positions only), and watchdogs that a few late cycles of a loaded machine do not
+#: trip (the shipped 5 ms / 10 ms are for a real-time host).
+SHARED_VM = ("pdo_layout:=compact", "command_watchdog:=0.2", "tpdo_timeout:=0.2")
+LOOKAHEAD = 100  # the largest the trajectory node takes
 
 
 def test_tdcfos_tracks_scenario1_through_the_bridge(tmp_path) -> None:
@@ -58,13 +64,16 @@ def test_tdcfos_tracks_scenario1_through_the_bridge(tmp_path) -> None:
                 procs.start("controller", node_argv(
                     "delta_control.node", "law:=tdcfos", "mode:=realtime",
                     f"realtime_priority:={priority}"))
+                # References well ahead: a trajectory node starved for a moment by the
+                # bridge's process must not leave the controller without a reference.
                 procs.start("trajectory", node_argv(
-                    "delta_traj.node", f"scenario:={SCENARIO}", "lookahead:=20",
-                    f"realtime_priority:={max(0, priority - 1)}"))
+                    "delta_traj.node", f"scenario:={SCENARIO}", f"lookahead:={LOOKAHEAD}",
+                    f"realtime_priority:={priority}"))
                 bridge = procs.start("bridge", node_argv(
                     "delta_can.bridge_node", "interface:=virtual", "channel:=e2e",
                     "bus_options:=['']", "virtual_drives:=true", "virtual_plant:=pybullet",
-                    f"realtime_priority:={priority}", "diagnostics_period:=0.5"))
+                    f"realtime_priority:={priority}", "diagnostics_period:=0.5",
+                    *SHARED_VM))
                 listener.wait_for_publishers([qos.JOINT_STATES], timeout_s=90.0)
                 deadline = time.monotonic() + 90.0
 
@@ -76,8 +85,9 @@ def test_tdcfos_tracks_scenario1_through_the_bridge(tmp_path) -> None:
                     return stamps[-1] - stamps[0] > duration_ns + 50_000_000
 
                 while not covered():
-                    assert time.monotonic() < deadline, bridge.read_log()[-4000:]
-                    assert bridge.running(), bridge.read_log()[-4000:]
+                    log = bridge.read_log()
+                    assert time.monotonic() < deadline, log[-4000:]
+                    assert bridge.running() and "TRIP" not in log, log[-4000:]
                     time.sleep(0.25)
                 time.sleep(0.6)  # one more /diagnostics report
                 alive = {p.name: p.running() for p in procs}
