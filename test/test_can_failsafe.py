@@ -257,7 +257,9 @@ def test_no_command_can_follow_the_quick_stop_of_a_trip(running: CanLoop) -> Non
         if threading.current_thread() is threading.main_thread() and "t" not in racing:
             racing["t"] = threading.Thread(target=trip_now)
             racing["t"].start()
-            racing["t"].join(0.3)  # the trip runs to its end here, unless it must wait
+            # The trip runs to its end here, unless it must wait for this send (the fix);
+            # long enough for a loaded machine to finish an unblocked cycle.
+            racing["t"].join(2.0)
         return real_send(outputs, skip_repeats)
 
     bridge._send_rpdos = send  # type: ignore[method-assign]

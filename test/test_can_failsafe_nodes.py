@@ -139,7 +139,9 @@ def test_sigterm_quick_stops_and_reads_every_statusword_back(bus: Bus) -> None:
     bridge.send_signal(signal.SIGTERM)
     assert bridge.wait(20) == 0, bridge.read_log()[-3000:]
     log = bridge.read_log()
-    assert "stop on exit confirmed by SDO" in log, log[-3000:]
+    # The quick stop itself worked (the cycle's statuswords), then the SDO read-back.
+    assert "stop confirmed by TPDO" in log and "stop on exit confirmed by SDO" in log, \
+        log[-3000:]
     states, torques = bus.read_states_by_sdo()
     assert all(s in STOPPED_STATES for s in states.values()), states
     assert torques == {1: 0, 2: 0, 3: 0}, torques
