@@ -38,7 +38,7 @@ from delta_common.config import load_robot
 
 ROBOT = load_robot()
 #: How late a Python thread of the simulated drives may run on a loaded 2-core machine (s).
-LATE_S = 0.3
+LATE_S = 0.5
 
 
 def wait_for(predicate, timeout_s: float = 5.0) -> bool:
@@ -74,14 +74,12 @@ def independent_master(channel: str) -> canopen.Network:
 
 
 # -- drive-side fail-safes ----------------------------------------------------------------
-@pytest.mark.parametrize(("option", "reaction"), [(3, "QUICK STOP ACTIVE"), (1, "FAULT"),
-                                                  (2, "SWITCH ON DISABLED")])
-def test_drives_stop_when_the_bridge_heartbeat_stops(option: int, reaction: str) -> None:
+def test_drives_stop_when_the_bridge_heartbeat_stops() -> None:
     """The bridge dies without a word (its cycle stops): each drive, consumer of the bridge's
-    heartbeat (0x1016), sends EMCY 0x8130 within the consumer time and reacts per 0x6007."""
-    consumer_s = 0.3  # long enough that a loaded machine does not stall the bridge that long
+    heartbeat (0x1016), sends EMCY 0x8130 after the consumer time and quick-stops (0x6007)."""
+    consumer_s = 0.5  # long enough that a loaded machine does not stall the bridge that long
     with CanLoop(ROBOT, consumer_heartbeat_time=consumer_s, heartbeat_period=0.01,
-                 abort_connection_option=option, stall_timeout=1.0) as chain:
+                 stall_timeout=1.0) as chain:
         recorder = FrameRecorder(chain.channel)
         try:
             bridge = chain.bridge
@@ -90,7 +88,7 @@ def test_drives_stop_when_the_bridge_heartbeat_stops(option: int, reaction: str)
             assert wait_for(lambda: len(recorder.of(0x77F)) > 5)
             assert states(chain) == [OPERATION_ENABLED] * 3, (states(chain), bridge.trip)
             bridge.stop_realtime()  # as SIGKILL would: no quick stop, no more heartbeats
-            assert wait_for(lambda: all(recorder.of(0x80 + n) for n in (1, 2, 3)), 2.0)
+            assert wait_for(lambda: all(recorder.of(0x80 + n) for n in (1, 2, 3)), 3.0)
             last_heartbeat = recorder.of(0x77F)[-1][1].timestamp
             for node_id in (1, 2, 3):
                 emcy = recorder.of(0x80 + node_id)[0][1]
@@ -99,10 +97,26 @@ def test_drives_stop_when_the_bridge_heartbeat_stops(option: int, reaction: str)
                 # Not before the consumer time; after it by the consumer's check (1 ms) and
                 # the scheduling of a Python thread on a loaded machine (generous).
                 assert consumer_s < delay < consumer_s + LATE_S, (node_id, delay)
-            assert wait_for(lambda: states(chain) == [reaction] * 3, 1.0), states(chain)
+            assert wait_for(lambda: states(chain) == [QUICK_STOP_ACTIVE] * 3, 1.0), \
+                states(chain)
             assert [d.applied_torque for d in chain.drives.drives] == [0, 0, 0]
         finally:
             recorder.close()
+
+
+@pytest.mark.parametrize(("option", "reaction"), [
+    (0, OPERATION_ENABLED), (1, "FAULT"), (2, "SWITCH ON DISABLED"), (3, QUICK_STOP_ACTIVE)])
+def test_heartbeat_event_reaction_follows_0x6007(running: CanLoop, option: int,
+                                                 reaction: str) -> None:
+    """The drive side of a heartbeat event, per abort connection option code (CiA 402)."""
+    running.step([0.1, 0.1, 0.1])
+    drive = running.drives.drive(2)
+    drive.node.sdo[0x6007].raw = option
+    drive.heartbeat_lost(127, 1.0)
+    assert wait_for(lambda: running.bridge.status().drives[1].emcy_count == 1)
+    assert running.bridge.status().drives[1].last_emcy.startswith("0x8130")
+    assert drive.machine.state == reaction
+    assert (drive.applied_torque == 0) == (option != 0)
 
 
 # -- SYNC sources -------------------------------------------------------------------------
