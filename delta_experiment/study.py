@@ -626,7 +626,6 @@ def summarise(rows: Sequence[Mapping[str, Any]]) -> dict[tuple[str, str, str, st
 
 LAW_TITLES = {"tdcfos": "TDCFOS", "tdcios": "TDCIOS", "tdcios_rv": "TDCIOS (ė = q̇_d − q̇)",
               "tdc": "TDC"}
-_VERDICT_LETTER = {"stable": "", "saturated": " L", "diverged": " D"}
 
 
 def _present(effect: Effect, rows: Sequence[Mapping[str, Any]]) -> tuple[list[Level], list[str]]:
@@ -784,25 +783,27 @@ def markdown(rows: Sequence[Mapping[str, Any]], figures: Mapping[str, str],
         scenarios = [s for s in SCENARIOS if any(r["scenario"] == s and r["effect"] ==
                                                  effect.name for r in rows)]
         out += ["", f"### {effect.title}", "",
-                f"`{effect.axis}`; RMSE norm (rad), mean over the seeds "
-                "[95 % t-interval], per scenario; L = limit cycle, D = diverged (majority of "
-                "the seeds); torque TV (N·m/s) of the first scenario; * = robot.yaml / "
-                "Table 2.", ""]
-        head = ["level"] + [f"{LAW_TITLES[law]} {s[-1]}" for law in laws for s in scenarios]
-        head += [f"TV {LAW_TITLES[law]}" for law in laws]
+                f"`{effect.axis}`. RMSE norm (rad): mean over the seeds [95 % t-interval]; "
+                "torque TV (N·m/s): mean; verdicts: seeds stable / limit cycle / diverged; "
+                "* = robot.yaml / Table 2.", ""]
+        head = ["level", "law"]
+        for s in scenarios:
+            head += [f"RMSE norm sc. {s[-1]}", f"TV sc. {s[-1]}", f"S/L/D sc. {s[-1]}"]
         out += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         for lv in levels:
-            cells_ = [lv.label + (" *" if lv.baseline else "")]
             for law in laws:
+                line = [lv.label + (" *" if lv.baseline else ""), LAW_TITLES[law]]
                 for s in scenarios:
                     c = summary.get((effect.name, lv.label, law, s))
-                    cells_.append("–" if c is None else
-                                  f"{_fmt(c.rmse[0])} [{_fmt(c.rmse[1])}, {_fmt(c.rmse[2])}]"
-                                  f"{_VERDICT_LETTER[c.verdict]}")
-            for law in laws:
-                c = summary.get((effect.name, lv.label, law, scenarios[0]))
-                cells_.append("–" if c is None else f"{c.tv[0]:.0f}")
-            out.append("| " + " | ".join(cells_) + " |")
+                    if c is None:
+                        line += ["–", "–", "–"]
+                        continue
+                    v = c.verdicts
+                    line += [f"{_fmt(c.rmse[0])} [{_fmt(c.rmse[1])}, {_fmt(c.rmse[2])}]",
+                             f"{c.tv[0]:.0f}" if math.isfinite(c.tv[0]) else "–",
+                             f"{v.get('stable', 0)}/{v.get('saturated', 0)}/"
+                             f"{v.get('diverged', 0)}"]
+                out.append("| " + " | ".join(line) + " |")
         if effect.name in figures:
             out += ["", f"![{effect.title}]({figures[effect.name]})"]
     if "stability_map" in figures:

@@ -189,3 +189,20 @@ def test_the_hardware_like_profile_tags_every_effect_with_its_class() -> None:
         line = next(line for line in lines if line.strip().startswith(f"{leaf}:"))
         tag = line.split("[assumption", 1)
         assert len(tag) == 2 and tag[1].startswith(":") and len(tag[1]) > 20, line
+
+
+def test_delta_experiment_runs_the_robot_config_file_it_is_given(tmp_path: pathlib.Path) -> None:
+    from delta_experiment.cli import main
+
+    raw = copy.deepcopy(RAW)
+    raw["actuation"]["command_delay_steps"] = 1
+    path = tmp_path / "robot_delayed.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    code = main(["--headless", "--robot-config", str(path), "--laws", "tdcfos", "--scenarios",
+                 "scenario1", "--max-steps", "80", "--seeds", "0", "--out", str(tmp_path)])
+    assert code == 0
+    saved = np.load(next(tmp_path.glob("headless-*/scenario1_tdcfos.npz")))
+    record = run_episode("tdcfos", "scenario1", robot_cfg=raw, max_steps=80)
+    np.testing.assert_array_equal(saved["q"], record.q)
+    assert not np.array_equal(record.q, run_episode("tdcfos", "scenario1", max_steps=80).q)
+    assert main(["--headless", "--robot-config", str(tmp_path / "missing.yaml")]) == 2
