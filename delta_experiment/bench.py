@@ -475,6 +475,7 @@ def run_lockstep_once(domain: int, out_dir: Path, steps: int, recorder: bool,
         if variant.visualizer:  # normal scheduling, as in the runner
             argvs["visualizer"] = _node_argv("delta_viz.node", "scenario:=scenario1",
                                              "law:=tdcfos", "reference_source:=scenario",
+                                             f"after_readers:={2 + int(recorder)}",
                                              *recorders)
         if recorder:
             argvs["recorder"] = _node_argv(
@@ -825,7 +826,8 @@ def run_realtime_once(domain: int, out_dir: Path, args: argparse.Namespace,
                     "scenario:=scenario1", "law:=tdcfos", prio["recorder"])
             if visualizer:
                 argvs["visualizer"] = _node_argv("delta_viz.node", "scenario:=scenario1",
-                                                 "law:=tdcfos", "reference_source:=scenario")
+                                                 "law:=tdcfos", "reference_source:=scenario",
+                                                 f"after_readers:={2 + int(recorder)}")
             # The runner's order, and the listener last: DDS delivers to the readers in
             # the order they were matched, so the instrument does not delay the loop.
             sim = start_in_order(procs, argvs)["simulator"]

@@ -41,20 +41,30 @@ NODES = ("recorder", "controller", "trajectory", "simulator", "visualizer")
 #: reader and the simulator's /effort_command reader come first in those lists, and the
 #: recorder's last. The recorder misses nothing: the nodes' outputs wait for its readers
 #: (``recorders:=1``) and the simulator waits for every /joint_states reader.
-#: The visualiser (off the critical path, docs/visualization.md) comes last, so that its
-#: /joint_states reader is the last one served.
-START_ORDER = ("controller", "simulator", "trajectory", "recorder", "visualizer")
+#: The visualiser (off the critical path, docs/visualization.md) starts with the first two,
+#: so that its start-up runs during the stagger (started with the others, it was the last
+#: node ready and held step 0 back by about a second per run on a busy machine); it
+#: subscribes only once the three other /joint_states readers exist (``after_readers``),
+#: so its reader is still the last one served.
+START_ORDER = ("controller", "simulator", "visualizer", "trajectory", "recorder")
 START_STAGGER_S = 1.0
+#: Nodes started before the stagger when they lead ``order`` (at least the first two are).
+FIRST_BATCH = frozenset({"controller", "simulator", "visualizer"})
 
 
 def start_in_order(procs: ProcessSet, argvs: dict[str, list[str]],
                    order: tuple[str, ...] = START_ORDER,
                    stagger_s: float = START_STAGGER_S) -> dict[str, object]:
-    """Start the nodes of ``argvs`` in ``order`` (the first two, then ``stagger_s`` later the
-    rest); the started processes by name."""
+    """Start the nodes of ``argvs`` in ``order``: the leading ones of :data:`FIRST_BATCH`
+    (at least two), then ``stagger_s`` later the rest; the started processes by name."""
+    names = [n for n in order if n in argvs]
+    head = 0
+    while head < len(names) and names[head] in FIRST_BATCH:
+        head += 1
+    head = max(head, 2)
     started: dict[str, object] = {}
-    for i, name in enumerate(n for n in order if n in argvs):
-        if i == 2 and stagger_s > 0:
+    for i, name in enumerate(names):
+        if i == head and stagger_s > 0:
             time.sleep(stagger_s)
         started[name] = procs.start(name, argvs[name])
     return started
@@ -175,7 +185,7 @@ def run_one(domain: int, spec: RunSpec, prefix: str, extra_params: list[str],
         # for the trajectory node (docs/visualization.md).
         argvs["visualizer"] = node_argv(
             "delta_viz.node", f"scenario:={spec.scenario}", f"law:={spec.law}",
-            "reference_source:=scenario", "recorders:=1", *robot)
+            "reference_source:=scenario", "recorders:=1", "after_readers:=3", *robot)
     with ProcessSet(domain, spec.logs, extra_env=env) as procs:
         # No use_sim_time for controller and trajectory: their time is the stamps of the
         # messages they take, and rclpy's /clock reader would cost the simulator two

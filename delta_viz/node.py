@@ -41,7 +41,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 from delta_common import qos
 from delta_common.config import load_scenarios
 from delta_common.diagnostics import REJECTED, LoopDiagnostics
-from delta_common.discovery import wait_for_subscribers
+from delta_common.discovery import DiscoveryTimeoutError, wait_for_subscribers
 from delta_common.fast_loop import FastLoop, freeze_heap
 from delta_common.messages import joint_states_codec, reference_codec, set_stamp
 from delta_common.node_main import RosSession, run_node
@@ -52,7 +52,7 @@ from delta_common.ros_params import (
     declare_parameters,
     load_config,
 )
-from delta_common.stop import StopRequested
+from delta_common.stop import STOP, StopRequested
 from delta_common.timebase import stamp_to_seconds
 from delta_sim.model import build_urdf
 from delta_traj.trajectory import (
@@ -73,6 +73,7 @@ from delta_viz.markers import (
 NODE_NAME = "delta_visualizer"
 FRAME_ID = "base"
 FRAMES = "marker frames"
+EXIT_STARTUP_TIMEOUT = 3
 
 VISUALIZER_PARAMS = (
     ParamSpec("marker_rate", 30.0, "marker arrays per second of plant time (sample stamps)",
@@ -99,6 +100,10 @@ VISUALIZER_PARAMS = (
               range=(1, 100_000), read_only=True),
     ParamSpec("recorders", 0, "extra readers (recorders) /robot_markers and /tracking_error "
               "must have before their first message", range=(0, 10), read_only=True),
+    ParamSpec("after_readers", 0, "subscribe only once /joint_states has this many other "
+              "readers: DDS serves a writer's readers in matching order, so the runner "
+              "(3: controller, trajectory, recorder) keeps this one last",
+              range=(0, 10), read_only=True),
     ParamSpec("startup_timeout", 60.0, "seconds to wait for those readers",
               range=(0.1, 3600.0), unit="s", read_only=True),
 )
@@ -200,13 +205,8 @@ class VisualizerNode:
                                                      qos.latched_qos())
         self.loop = FastLoop(node, housekeeping_period_s=0.5)
         session.on_close(self.loop.close)
-        depth = self.p.queue_depth
-        self.state_sub = self.loop.create_subscription(JointState, qos.JOINT_STATES,
-                                                       qos.data_qos(depth), raw=True)
-        self.ref_sub = None
-        if reference_of is None:
-            self.ref_sub = self.loop.create_subscription(JointTrajectory, qos.REFERENCE,
-                                                         qos.data_qos(depth), raw=True)
+        self.state_sub: Any = None
+        self.ref_sub: Any = None
         self.state_codec = joint_states_codec()
         self.ref_codec = reference_codec()
         self.diag = LoopDiagnostics(node, counters=(REJECTED, FRAMES),
@@ -286,8 +286,32 @@ class VisualizerNode:
             self.log.warning(f"rejected {qos.JOINT_STATES}: {scene.last_rejection}",
                              throttle_duration_sec=1.0)
 
+    def subscribe(self) -> None:
+        """The readers, once ``after_readers`` others read ``/joint_states`` (see there)."""
+        node, wanted = self.node, self.p.after_readers
+        deadline = time.monotonic() + self.p.startup_timeout
+        while node.count_subscribers(qos.JOINT_STATES) < wanted:
+            STOP.check()
+            if time.monotonic() > deadline:
+                raise DiscoveryTimeoutError(
+                    f"only {node.count_subscribers(qos.JOINT_STATES)} of {wanted} other "
+                    f"{qos.JOINT_STATES} readers appeared within {self.p.startup_timeout} s")
+            time.sleep(0.02)
+        depth = self.p.queue_depth
+        self.state_sub = self.loop.create_subscription(JointState, qos.JOINT_STATES,
+                                                       qos.data_qos(depth), raw=True)
+        if self.scene.reference_of is None:
+            self.ref_sub = self.loop.create_subscription(JointTrajectory, qos.REFERENCE,
+                                                         qos.data_qos(depth), raw=True)
+
     def run(self) -> int:
         self.publish_description()
+        try:
+            self.subscribe()
+        except DiscoveryTimeoutError as exc:
+            self.log.error(f"start-up: {exc}")
+            print(f"{NODE_NAME}: {exc}", file=sys.stderr, flush=True)
+            return EXIT_STARTUP_TIMEOUT
         freeze_heap()
         poll = self.p.poll_period
         try:

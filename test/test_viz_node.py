@@ -45,8 +45,11 @@ def bag(tmp_path_factory) -> dict[str, list[Any]]:
     with lease_domain_id(range(80, 90)) as domain, ProcessSet(domain, out / "logs") as procs:
         procs.start("recorder", node_argv("delta_bag.recorder_node",
                                           f"bag_path:={out / 'bag'}"))
+        # It subscribes only once the other three readers of /joint_states exist (as in
+        # the runner): DDS serves them first.
         procs.start("visualizer", node_argv("delta_viz.node", "law:=tdcfos",
-                                            "scenario:=scenario1", "recorders:=1"))
+                                            "scenario:=scenario1", "recorders:=1",
+                                            "after_readers:=3"))
         procs.start("controller", node_argv("delta_control.node", "law:=tdcfos",
                                             "recorders:=1"))
         procs.start("trajectory", node_argv("delta_traj.node", "scenario:=scenario1",
