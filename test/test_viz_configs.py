@@ -78,3 +78,25 @@ def test_rviz_config_shows_the_markers_in_frame_base() -> None:
     model = displays["rviz_default_plugins/RobotModel"]
     assert model["Description Topic"]["Value"] == graph.ROBOT_DESCRIPTION
     assert model["Description Topic"]["Durability Policy"] == "Transient Local"
+
+
+def test_recorder_reads_the_urdf_transient_local_before_its_publisher_is_known() -> None:
+    """A URDF published once before the recorder's reader matched reaches it only through a
+    transient-local reader; the recorder must not wait to see the publisher to pick one."""
+    from rclpy.qos import DurabilityPolicy
+
+    from delta_bag.ros_glue import subscription_qos
+    from delta_common.qos import LATCHED_TOPICS, latched_qos
+
+    assert graph.ROBOT_DESCRIPTION in LATCHED_TOPICS
+    assert subscription_qos([], 10, latched=True).durability == \
+        DurabilityPolicy.TRANSIENT_LOCAL
+    assert subscription_qos([], 10).durability == DurabilityPolicy.VOLATILE
+    assert subscription_qos([latched_qos()], 10, latched=True).durability == \
+        DurabilityPolicy.TRANSIENT_LOCAL
+    # A volatile publisher on the topic: a volatile reader (a transient-local one would
+    # not match it).
+    volatile = latched_qos()
+    volatile.durability = DurabilityPolicy.VOLATILE
+    assert subscription_qos([volatile], 10, latched=True).durability == \
+        DurabilityPolicy.VOLATILE

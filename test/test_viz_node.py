@@ -43,13 +43,20 @@ def bag(tmp_path_factory) -> dict[str, list[Any]]:
 
     out = tmp_path_factory.mktemp("viz_graph")
     with lease_domain_id(range(80, 90)) as domain, ProcessSet(domain, out / "logs") as procs:
+        # The visualiser first, and the recorder only once the URDF went out: the
+        # recorder gets it only through a transient-local reader (as in the runner, which
+        # starts the visualiser a second before the recorder). It subscribes only once the
+        # other three readers of /joint_states exist (as in the runner): DDS serves them
+        # first.
+        viz = procs.start("visualizer", node_argv("delta_viz.node", "law:=tdcfos",
+                                                  "scenario:=scenario1", "recorders:=1",
+                                                  "after_readers:=3"))
+        deadline = time.monotonic() + 60
+        while "published the URDF" not in viz.read_log():
+            assert viz.running() and time.monotonic() < deadline, viz.read_log()
+            time.sleep(0.1)
         procs.start("recorder", node_argv("delta_bag.recorder_node",
                                           f"bag_path:={out / 'bag'}"))
-        # It subscribes only once the other three readers of /joint_states exist (as in
-        # the runner): DDS serves them first.
-        procs.start("visualizer", node_argv("delta_viz.node", "law:=tdcfos",
-                                            "scenario:=scenario1", "recorders:=1",
-                                            "after_readers:=3"))
         procs.start("controller", node_argv("delta_control.node", "law:=tdcfos",
                                             "recorders:=1"))
         procs.start("trajectory", node_argv("delta_traj.node", "scenario:=scenario1",
