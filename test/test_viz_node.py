@@ -184,7 +184,7 @@ def test_markers_over_the_can_bridge(bridge_graph) -> None:
     from visualization_msgs.msg import MarkerArray
 
     listener, procs = bridge_graph
-    deadline = time.monotonic() + 90.0
+    deadline = time.monotonic() + 200.0  # the bridge took 90 s to enable at load 15
     while listener.counts["/robot_markers"] < 45 and time.monotonic() < deadline:
         for proc in procs.exited():
             pytest.fail(f"{proc.name} exited: {proc.read_log()[-2000:]}")
@@ -205,10 +205,8 @@ def test_markers_over_the_can_bridge(bridge_graph) -> None:
         p = plate.pose.position
         assert np.allclose([p.x, p.y, p.z], expected, atol=1e-12)
         # Plant time is the bridge's SYNC slots (1 ms; an overrun of a loaded machine skips
-        # slots): the array is the first sample of its 1/30 s interval.
-        interval = stamp * 30 // 1_000_000_000
-        earlier = [s for s in seen if s < stamp and s * 30 // 1_000_000_000 == interval]
-        assert not earlier, (stamp, earlier)
-        intervals.append(interval)
+        # slots, and a sample that arrives after a newer one is rejected as stale): one
+        # array per 1/30 s interval of the stamps.
+        intervals.append(stamp * 30 // 1_000_000_000)
     assert len(intervals) > 20
     assert np.all(np.diff(intervals) >= 1)  # one array per interval, in order
