@@ -30,6 +30,7 @@
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-can</exec_depend>
   <exec_depend>python3-msgpack</exec_depend>
+  <exec_depend>python3-greenlet</exec_depend>
   <!-- Not in rosdep's base keys: installed from PyPI (requirements.txt). -->
   <exec_depend>python3-pybullet-pip</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>

@@ -16,6 +16,7 @@ CONSOLE_SCRIPTS = [
     "delta_can_bridge = delta_common.node_main:delta_can_bridge",
     "delta_virtual_drives = delta_can.virtual_drives:main",
     "delta_visualizer = delta_common.node_main:delta_visualizer",
+    "delta_compose = delta_common.compose:main",
     "delta_experiment = delta_experiment.cli:main",
     "delta_bench = delta_experiment.bench:main",
     "delta_study = delta_experiment.study:main",

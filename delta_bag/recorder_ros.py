@@ -16,6 +16,13 @@ arrived (the latest ``/clock`` sample received before it, by reception timestamp
 batching does not blur a step's messages into one time). The offered QoS of each topic's
 publishers goes into the bag metadata.
 
+One bag per episode from a recorder that stays up: ``~/next_bag`` (``std_srvs/srv/Trigger``)
+takes every waiting message into the bag being written, closes it, and opens the next at
+the ``bag_path`` parameter as it is then (with the ``scenario`` and ``law`` metadata as they
+are then; set them first). The last message of each latched topic (``/robot_description``)
+is written again at the start of the new bag, so every bag has it, as a bag of a recorder
+started anew would.
+
 Parameters and exit statuses: see :mod:`delta_bag.recorder_node`.
 """
 
@@ -31,6 +38,7 @@ from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from std_srvs.srv import Trigger
 
 from delta_bag import topics as graph
 from delta_bag.errors import (
@@ -42,6 +50,7 @@ from delta_bag.errors import (
 from delta_bag.recorder import DEFAULT_FLUSH_INTERVAL_S, STORAGE_PLUGINS, BagRecorder
 from delta_bag.ros_glue import message_class, qos_to_bag, subscription_qos
 from delta_common.cdr import stamp_ns
+from delta_common.cooperative import pause
 from delta_common.fast_loop import FastLoop
 from delta_common.node_main import RosSession, run_node
 from delta_common.qos import LATCHED_TOPICS
@@ -83,7 +92,7 @@ def _check_topic_types(entries: list[str]) -> str | None:
 RECORDER_PARAMS = (
     REALTIME_PRIORITY_PARAM,
     ParamSpec("bag_path", "", "bag folder to create (never overwritten); '' = "
-              "delta_bag_<UTC date-time>", read_only=True),
+              "delta_bag_<UTC date-time>; read again by ~/next_bag"),
     ParamSpec("storage", "mcap", "rosbag2 storage plugin", choices=tuple(STORAGE_PLUGINS),
               read_only=True),
     ParamSpec("topics", list(graph.RECORDED_TOPICS), "topics to record", read_only=True),
@@ -100,8 +109,10 @@ RECORDER_PARAMS = (
               unit="s", read_only=True),
     ParamSpec("graph_poll_period", 0.5, "seconds between two graph polls",
               range=(0.05, 60.0), unit="s", read_only=True),
-    ParamSpec("scenario", "", "scenario name written into the bag metadata", read_only=True),
-    ParamSpec("law", "", "control law name written into the bag metadata", read_only=True),
+    ParamSpec("scenario", "", "scenario name written into the bag metadata (read again by "
+              "~/next_bag)"),
+    ParamSpec("law", "", "control law name written into the bag metadata (read again by "
+              "~/next_bag)"),
 )
 
 
@@ -122,6 +133,8 @@ class TopicTap:
         self.transient_local = False
         self.added = False
         self.record = True
+        #: Latched topics: the last message (written again into every new bag).
+        self.last: bytes | None = None
 
 
 class Recorder:
@@ -151,17 +164,9 @@ class Recorder:
         self.take_period_s = float(params.poll_period)
         self.queue_depth = int(params.queue_depth)
         self.poll_period_s = float(params.graph_poll_period)
-        custom = {graph.META_ROBOT: graph.ROBOT_ID}
-        if params.scenario:
-            custom[graph.META_SCENARIO] = params.scenario
-        if params.law:
-            custom[graph.META_LAW] = params.law
-        self.recorder = BagRecorder(
-            Path(params.bag_path) if params.bag_path else default_bag_path(),
-            storage=params.storage,
-            flush_interval_s=float(params.flush_interval),
-            custom_data=custom,
-        )
+        self.storage = params.storage
+        self.flush_interval_s = float(params.flush_interval)
+        self.recorder = self._new_bag()
         self.loop = FastLoop(self.node)
         self.diagnostics = self.node.create_publisher(DiagnosticArray, graph.DIAGNOSTICS, 10)
         self.closed = False
@@ -170,7 +175,47 @@ class Recorder:
         self.max_burst = 0
         self.recorder.open()
         session.on_close(self.close)
+        self.next_bag_service = self.loop.create_service(Trigger, "~/next_bag", self._on_next_bag)
         self.node.get_logger().info(f"recording into {self.recorder.path} ({params.storage})")
+
+    def _new_bag(self) -> BagRecorder:
+        """A bag writer at the ``bag_path`` parameter, with the metadata parameters."""
+        value = self.node.get_parameter
+        custom = {graph.META_ROBOT: graph.ROBOT_ID}
+        if value("scenario").value:
+            custom[graph.META_SCENARIO] = value("scenario").value
+        if value("law").value:
+            custom[graph.META_LAW] = value("law").value
+        path = value("bag_path").value
+        return BagRecorder(Path(path) if path else default_bag_path(), storage=self.storage,
+                           flush_interval_s=self.flush_interval_s, custom_data=custom)
+
+    def _on_next_bag(self, _request: Trigger.Request, response: Trigger.Response) -> Any:
+        """Close the bag with everything waiting; open the next (see the module doc)."""
+        try:
+            following = self._new_bag()
+            following.open()
+        except BagError as exc:  # exists, unwritable folder
+            response.success = False
+            response.message = f"next bag not opened, still recording into " \
+                               f"{self.recorder.path}: {exc}"
+            return response
+        self.take_all(self.order)
+        status, line = self._close_bag()
+        print(line, flush=True)
+        self.recorder = following
+        self.max_burst = 0
+        # The latched messages again, stamped as a recorder started now would receive them.
+        now = 0 if self.use_sim_time else time.time_ns()
+        for tap in self.taps.values():
+            tap.added = False
+            if tap.last is not None and tap.record and tap.msgtype is not None:
+                self._add(tap)
+                self.recorder.write(tap.name, now, tap.last)
+        self.node.get_logger().info(f"recording into {self.recorder.path} ({self.storage})")
+        response.success = status == 0
+        response.message = line if status == 0 else f"previous bag: {line}"
+        return response
 
     # -- graph ------------------------------------------------------------------------------
     def _offered(self, topic: str) -> list[QoSProfile]:
@@ -261,6 +306,8 @@ class Recorder:
                 stamp = (self.sim_time_ns if is_clock else self._sim_time_at(received)) \
                     if sim else received
                 write(tap.name, stamp, data)
+                if tap.latched:
+                    tap.last = data
         return taken
 
     def run(self) -> None:
@@ -280,7 +327,7 @@ class Recorder:
                     )
                     subs_seen = len(subs)
                 if self.take_period_s > 0.0:
-                    time.sleep(self.take_period_s)  # a stop signal ends the loop after it
+                    pause(self.take_period_s)  # a stop signal ends the loop after it
                     self.loop.wait(0.0)  # raises StopRequested after a stop signal
                 else:
                     self.loop.wait(LOOP_WAIT_S)
@@ -320,6 +367,21 @@ class Recorder:
         with contextlib.suppress(Exception):  # context may be shutting down
             self.diagnostics.publish(msg)
 
+    def _close_bag(self, why: str = "") -> tuple[int, str]:
+        """Close the bag being written (every recorded topic listed, messages or not);
+        ``(0, summary line)`` or ``(EXIT_RECORD_FAILED, error line)``."""
+        for tap in self.taps.values():
+            if tap.record and not tap.added and tap.msgtype is not None:
+                with contextlib.suppress(Exception):
+                    self._add(tap)
+        try:
+            stats = self.recorder.close()
+        except RecorderError as exc:
+            return EXIT_RECORD_FAILED, f"{NODE_NAME}: error: {exc}"
+        written = ", ".join(f"{t}={n}" for t, n in sorted(stats.written.items()))
+        return 0, (f"{NODE_NAME}: closed {self.recorder.path}{why}: {stats.total_written()} "
+                   f"messages ({written}); largest burst taken at once: {self.max_burst}")
+
     def close(self) -> int:
         """Close the bag with everything taken (also after a stop signal); idempotent.
 
@@ -330,28 +392,20 @@ class Recorder:
         self.closed = True
         with contextlib.suppress(Exception):  # what DDS holds already is "received" too
             self.take_all(self.order)
-        for tap in self.taps.values():
-            if tap.record and not tap.added and tap.msgtype is not None:
-                with contextlib.suppress(Exception):
-                    self._add(tap)
         with contextlib.suppress(Exception):
             self.loop.close()
-        try:
-            stats = self.recorder.close()
-        except RecorderError as exc:
-            print(f"{NODE_NAME}: error: {exc}", file=sys.stderr, flush=True)
-            self.close_status = EXIT_RECORD_FAILED
-            return self.close_status
-        written = ", ".join(f"{t}={n}" for t, n in sorted(stats.written.items()))
         signum = STOP.signal
-        why = f" on signal {signum}" if signum is not None else ""
-        print(f"{NODE_NAME}: closed {self.recorder.path}{why}: {stats.total_written()} "
-              f"messages ({written}); largest burst taken at once: {self.max_burst}",
-              flush=True)
+        status, line = self._close_bag(f" on signal {signum}" if signum is not None else "")
+        if status != 0:
+            print(line, file=sys.stderr, flush=True)
+            self.close_status = status
+            return status
+        print(line, flush=True)
         return 0
 
 
-def _body(session: RosSession) -> int:
+def record(session: RosSession) -> int:
+    """The recorder node's body (:func:`delta_common.node_main.run_node`, ``delta_compose``)."""
     if STOP.requested:
         return 0  # stopped during start-up: no bag to create
     try:
@@ -374,4 +428,4 @@ def run(args: Sequence[str]) -> int:
     installed, so nothing shuts the ROS context down under the loop's feet while it takes
     messages or closes the bag (that race crashed the process in tests).
     """
-    return run_node(NODE_NAME, _body, args)
+    return run_node(NODE_NAME, record, args)

@@ -3,7 +3,8 @@
 Lockstep must not publish step 0 before the peer's reader exists (volatile QoS would drop
 it), and a recorder must be matched before the first message of a topic it records (a late
 reader gets nothing of what came before). Both waits end early on a stop signal
-(:class:`~delta_common.stop.StopRequested`).
+(:class:`~delta_common.stop.StopRequested`). They poll with
+:func:`delta_common.cooperative.pause`, so in a composed process the other loops run meanwhile.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
+from delta_common.cooperative import pause
 from delta_common.stop import STOP
 
 
@@ -45,9 +47,9 @@ def wait_for_matched(
             raise DiscoveryTimeoutError(
                 f"no peers within {timeout_s:.1f} s on: {', '.join(missing)}"
             )
-        time.sleep(poll_s)
+        pause(poll_s)
     if settle_s > 0:
-        time.sleep(settle_s)
+        pause(settle_s)
 
 
 def wait_for_subscribers(required: Sequence[tuple[Any, int]], *, timeout_s: float = 60.0,
@@ -68,4 +70,4 @@ def wait_for_subscribers(required: Sequence[tuple[Any, int]], *, timeout_s: floa
         if time.monotonic() > deadline:
             raise DiscoveryTimeoutError(
                 f"too few readers within {timeout_s:.1f} s on: {', '.join(short)}")
-        time.sleep(poll_s)
+        pause(poll_s)

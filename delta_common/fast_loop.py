@@ -18,6 +18,16 @@ subscriptions) is served by a plain executor, ``spin_once(0)`` (about 150 µs), 
 ``housekeeping_period_s`` of loop time (None: never, for realtime loops that cannot afford
 the hiccup).
 
+Services (the node's parameter services, and those made with :meth:`FastLoop.create_service`,
+e.g. ``~/reset``) are watched by the loop's wait set: a request wakes the loop, which
+serves it at once (``spin_once(0)`` of the housekeeping executor) whatever the
+housekeeping period, so ``ros2 param set`` and the experiment's per-episode calls get their
+answer in a millisecond, in realtime loops too, while an idle loop costs nothing.
+
+In a composed process (``delta_compose``, :mod:`delta_common.cooperative`) the same loop
+parks in the process's one wait set instead of blocking the thread; the node code is the
+same.
+
 Several loops may live in one process (one per node object): the stop state wakes all::
 
     loop = FastLoop(node)
@@ -43,6 +53,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.guard_condition import GuardCondition
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 
+from delta_common import cooperative
 from delta_common.messages import header_stamp_ns
 from delta_common.stop import STOP, StopRequested
 
@@ -79,7 +90,8 @@ class FastLoop:
     ``wait(timeout_s)`` blocks until one of the loop's subscriptions has data (True), the
     timeout passes (False), or a stop signal arrives (:class:`StopRequested`). ``take``
     returns one message or None. Every ``housekeeping_period_s`` (None: never) ``wait``
-    also lets a SingleThreadedExecutor serve the node's other entities once.
+    also lets a SingleThreadedExecutor serve the node's other entities once; a request to
+    one of the node's services wakes the wait and is served at once.
     """
 
     def __init__(
@@ -101,11 +113,17 @@ class FastLoop:
         self._wait_set: Any = None
         self._ready: list[bool] = []
         self._housekeeping_period_s = housekeeping_period_s
-        self._next_housekeeping = time.monotonic() + (housekeeping_period_s or 0.0)
-        self._executor: SingleThreadedExecutor | None = None
-        if housekeeping_period_s is not None:
-            self._executor = SingleThreadedExecutor(context=self.context)
-            self._executor.add_node(node)
+        self._next_housekeeping = (time.monotonic() + housekeeping_period_s
+                                   if housekeeping_period_s is not None else float("inf"))
+        # The executor serves the node's other entities: periodically (housekeeping), and
+        # at once when a watched service has a request.
+        self._executor = SingleThreadedExecutor(context=self.context)
+        self._executor.add_node(node)
+        self._service_handles: list[Any] = []
+        for service in list(getattr(node, "services", ())):
+            self._watch_service(service)
+        #: The composed process's scheduler (None in a process of its own).
+        self._scheduler = cooperative.current()
         self._closed = False
         self._rebuild_wait_set()
         for sub in subscriptions:
@@ -149,14 +167,23 @@ class FastLoop:
         # The handle context entered in add_subscription is released at close(); rclpy
         # destroys the subscription once no one uses it.
 
+    def create_service(self, srv_type: Any, name: str, callback: Callable[..., Any]) -> Any:
+        """A service of the node, served as soon as a request comes (see the class doc)."""
+        service = self.node.create_service(srv_type, name, callback)
+        self._watch_service(service)
+        return service
+
+    def _watch_service(self, service: Any) -> None:
+        handle = service.handle
+        self._stack.enter_context(handle)
+        self._service_handles.append(handle)
+        if getattr(self, "_position", None) is not None:
+            self._rebuild_wait_set()
+
     def _rebuild_wait_set(self) -> None:
         self._position = {id(sub): i for i, sub in enumerate(self._subs)}
-        if self._subs:
-            self._wait_set = _rclpy.WaitSet(
-                len(self._subs), 1, 0, 0, 0, 0, self.context.handle
-            )
-        else:
-            self._wait_set = _rclpy.WaitSet(0, 1, 0, 0, 0, 0, self.context.handle)
+        self._wait_set = _rclpy.WaitSet(len(self._subs), 1, 0, 0, len(self._service_handles),
+                                        0, self.context.handle)
         self._ready = [False] * len(self._subs)
 
     @property
@@ -173,29 +200,43 @@ class FastLoop:
         """Block until a subscription has data (True) or ``timeout_s`` passes (False).
 
         ``subscriptions``: wake only for these (a subset of the loop's); data arriving on
-        the others waits in DDS, without waking this thread, for the next take.
+        the others waits in DDS, without waking this thread, for the next take. A request
+        to a watched service is served here, and the wait returns (False unless a
+        subscription has data too).
         """
         self._check_stop()
-        if self._executor is not None and time.monotonic() >= self._next_housekeeping:
+        if time.monotonic() >= self._next_housekeeping:
             self.housekeeping()
-        ws = self._wait_set
-        ws.clear_entities()
         if subscriptions is None:
-            indices = range(len(self._sub_handles))
+            indices: Sequence[int] = range(len(self._sub_handles))
         else:
             position = self._position
             indices = [position[id(sub)] for sub in subscriptions]
-        for i in indices:
-            ws.add_subscription(self._sub_handles[i])
-        ws.add_guard_condition(self._guard.handle)
-        ws.wait(int(timeout_s * 1e9))
+        scheduler = self._scheduler
+        if scheduler is not None and scheduler.in_task():
+            flags, served = scheduler.block([self._sub_handles[i] for i in indices],
+                                            self._service_handles, timeout_s)
+        else:
+            ws = self._wait_set
+            ws.clear_entities()
+            for i in indices:
+                ws.add_subscription(self._sub_handles[i])
+            for handle in self._service_handles:
+                ws.add_service(handle)
+            ws.add_guard_condition(self._guard.handle)
+            ws.wait(int(timeout_s * 1e9))
+            flags = [ws.is_ready("subscription", slot) for slot in range(len(indices))]
+            served = any(ws.is_ready("service", slot)
+                         for slot in range(len(self._service_handles)))
         self._check_stop()
+        if served:
+            self.serve()
         any_ready = False
         ready_flags = self._ready
         for i in range(len(ready_flags)):
             ready_flags[i] = False
         for slot, i in enumerate(indices):
-            ready = ws.is_ready("subscription", slot)
+            ready = flags[slot]
             ready_flags[i] = ready
             any_ready = any_ready or ready
         return any_ready
@@ -266,10 +307,12 @@ class FastLoop:
 
     def housekeeping(self) -> None:
         """Serve the node's other entities (services, timers, ``/clock``) once, now."""
-        if self._executor is None:
-            return
         if self._housekeeping_period_s is not None:
             self._next_housekeeping = time.monotonic() + self._housekeeping_period_s
+        self.serve()
+
+    def serve(self) -> None:
+        """One ``spin_once(0)`` of the node's executor (a ready service, timer, ...)."""
         with contextlib.suppress(ExternalShutdownException):
             self._executor.spin_once(timeout_sec=0.0)
 
@@ -280,9 +323,8 @@ class FastLoop:
         self._closed = True
         STOP.remove_waker(self._guard.trigger)
         self._stack.close()
-        if self._executor is not None:
-            with contextlib.suppress(Exception):
-                self._executor.shutdown(timeout_sec=0.1)
+        with contextlib.suppress(Exception):
+            self._executor.shutdown(timeout_sec=0.1)
         with contextlib.suppress(Exception):
             self._guard.destroy()
 

@@ -150,19 +150,30 @@ REALTIME_PRIORITY_PARAM = ParamSpec(
     "normal scheduling", range=(0, MAX_PRIORITY), read_only=True)
 
 
+#: The SCHED_FIFO priority :func:`apply_realtime_priority` gave this process (0: none).
+_PROCESS_PRIORITY = {"applied": 0}
+
+
 def apply_realtime_priority(node: Any, priority: int) -> bool:
     """Move the node's process to SCHED_FIFO ``priority`` (0: leave it); True if it is.
 
     Refused by the kernel: a warning, and the node goes on under normal scheduling (as
-    ``ros2_control``'s ``controller_manager`` does with its ``thread_priority``).
+    ``ros2_control``'s ``controller_manager`` does with its ``thread_priority``). Several
+    nodes in one process (``delta_compose``): the process runs at the highest priority
+    any of them asks for; a lower one does not lower it.
     """
     if priority <= 0:
         return False
     log = node.get_logger()
+    if priority <= _PROCESS_PRIORITY["applied"]:
+        log.info(f"real-time scheduling: {current_policy()} (process, highest priority of "
+                 "its nodes)")
+        return True
     try:
         result = set_fifo_priority(int(priority))
     except RealtimeError as exc:
         log.warning(f"{exc.strerror or exc}; running with normal scheduling")
         return False
+    _PROCESS_PRIORITY["applied"] = int(priority)
     log.info(f"real-time scheduling: {current_policy()} on {result.threads} threads")
     return True

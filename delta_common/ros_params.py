@@ -322,6 +322,14 @@ def _plain(value: Any) -> Any:
     return list(value)
 
 
+#: Parameter names given to every node of a composed process (a bare ``-p name:=value``, a
+#: ``/**`` params-file section): a node that has no such parameter ignores them
+#: (``delta_compose`` sets this and checks that some node of the process has each).
+SHARED_OVERRIDES: set[str] = set()
+#: Parameter names declared by the nodes of this process so far.
+DECLARED_NAMES: set[str] = set()
+
+
 def declare_parameters(
     node: Any, specs: Sequence[ParamSpec], *, allow_unknown: bool = False
 ) -> ParameterValues:
@@ -346,6 +354,7 @@ def declare_parameters(
     if not allow_unknown:
         unknown = sorted(
             name for name in overrides if name not in table and not node.has_parameter(name)
+            and name not in SHARED_OVERRIDES
         )
         if unknown:
             known = ", ".join(sorted(table))
@@ -374,6 +383,7 @@ def declare_parameters(
             raise ParameterValidationError(f"parameter '{name}': {first}", name) from None
         values[name] = _plain(declared.value)
     _install_runtime_validation(node, table)
+    DECLARED_NAMES.update(table)
     return ParameterValues(values)
 
 

@@ -24,6 +24,17 @@ stale (counted). Intake is bounded: at most :data:`MAX_TAKES_PER_WAKE` messages 
 per wake-up (decoded in place, a few µs each), rejections are counted on ``/diagnostics``
 and logged at most once a second: a flood on ``/joint_states`` or ``/reference`` cannot
 stall the loop.
+
+Switching at run time (a graph that stays up across episodes): the law and its gains
+(:data:`delta_control.laws.ControllerParams.RUN_TIME_FIELDS`: ``law``, ``k_d``, ``k_p``,
+``m_bar``, ``lambda_order``, ``gl_memory``, ``tdc_k_d``, ``tdc_k_p``, ``edot_source``,
+``tde_torque``, ``tde_carry``) may be set while the node runs (``ros2 param set``, or all at
+once with ``SetParametersAtomically``); a combination the law refuses is refused with its
+reason. The new law starts fresh at the next state (its histories from that state, as at
+start-up). ``~/reset`` (``std_srvs/srv/Trigger``) ends the episode: it answers the states
+still waiting (with the episode's law), waits until every answer is delivered, then forgets
+the stamps taken (plant time may start from 0 again) and the law's history. To switch the
+law between episodes: ``~/reset``, then set the parameters.
 """
 
 from __future__ import annotations
@@ -31,8 +42,10 @@ from __future__ import annotations
 import sys
 import time
 
+from rclpy.duration import Duration
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
 from delta_common import qos
@@ -91,34 +104,33 @@ def controller_param_specs(defaults: ControllerParams | None = None) -> tuple[Pa
     positive = (1e-12, 1e9)
     return (
         REALTIME_PRIORITY_PARAM,
-        ParamSpec("law", d["law"], "control law", choices=tuple(LAW_NAMES), read_only=True),
+        ParamSpec("law", d["law"], "control law", choices=tuple(LAW_NAMES)),
         ParamSpec("k_d", d["k_d"], "surface gain k_d per joint [paper Table 2]", length=3,
-                  range=positive, unit="1/s", read_only=True),
+                  range=positive, unit="1/s"),
         ParamSpec("k_p", d["k_p"], "switching gain k_p per joint [paper Table 2]", length=3,
-                  range=positive, unit="rad/s^2", read_only=True),
+                  range=positive, unit="rad/s^2"),
         ParamSpec("m_bar", d["m_bar"], "constant inertia estimate M̄ per joint [paper Table 2]",
-                  length=3, range=positive, unit="kg*m^2", read_only=True),
+                  length=3, range=positive, unit="kg*m^2"),
         ParamSpec("lambda_order", d["lambda_order"], "fractional order λ of TDCFOS (eq. 26)",
-                  range=(0.0, 1.0), check=_open_unit_interval, read_only=True),
+                  range=(0.0, 1.0), check=_open_unit_interval),
         ParamSpec("gl_memory", d["gl_memory"], "Grünwald-Letnikov short memory N (eq. 24)",
-                  range=(1, 1_000_000), unit="samples", read_only=True),
+                  range=(1, 1_000_000), unit="samples"),
         ParamSpec("sampling_period", d["sampling_period"], "sampling period h = L",
                   range=(1e-5, 1.0), unit="s", read_only=True),
         ParamSpec("tdc_k_d", d["tdc_k_d"], "TDC baseline derivative gain (eq. 8)", length=3,
-                  range=positive, unit="1/s", read_only=True),
+                  range=positive, unit="1/s"),
         ParamSpec("tdc_k_p", d["tdc_k_p"], "TDC baseline proportional gain (eq. 8)",
-                  length=3, range=positive, unit="1/s^2", read_only=True),
+                  length=3, range=positive, unit="1/s^2"),
         ParamSpec("edot_source", d["edot_source"], "how TDCIOS and TDC form the error rate "
                   "(eq. 7): sampled_error = backward difference of the sampled e (GL order 1, "
                   "the lambda -> 0 limit of TDCFOS); reference_velocity = analytic qd_d minus "
-                  "backward-difference qd (eq. 7 literally)", choices=EDOT_SOURCES,
-                  read_only=True),
+                  "backward-difference qd (eq. 7 literally)", choices=EDOT_SOURCES),
         ParamSpec("tde_torque", d["tde_torque"], "what the TDE (eq. 5) takes as tau_{t-L}: "
                   "applied = the torque applied in the last period (the state's effort, else "
                   "the last command sent, zero past command_timeout) plus the undelivered "
                   "torque carried up to tde_carry*torque_limit, commands clipped to "
                   "torque_limit; commanded = the law's own last torque (eq. 5 literally)",
-                  choices=TORQUE_SOURCES, read_only=True),
+                  choices=TORQUE_SOURCES),
         ParamSpec("torque_limit", d["torque_limit"], "drive torque limit per joint (default "
                   "robot.yaml's peak_current*torque_constant*ratio): commands are clipped to "
                   "it (tde_torque applied)", length=3, range=positive, unit="N*m",
@@ -129,7 +141,7 @@ def controller_param_specs(defaults: ControllerParams | None = None) -> tuple[Pa
                   read_only=True),
         ParamSpec("tde_carry", d["tde_carry"], "bound of the undelivered torque carried "
                   "into tau_{t-L}, in torque_limits (0: the applied torque alone)",
-                  range=(0.0, 1e6), read_only=True),
+                  range=(0.0, 1e6)),
         ParamSpec("mode", "lockstep", "timing mode", choices=("lockstep", "realtime"),
                   read_only=True),
         ParamSpec("recorders", 0, "extra readers (recorders) every output topic must have before "
@@ -183,6 +195,59 @@ class ControllerNode:
         self.newest_reference_ns = -1
         self.armed = False
         self.realtime = self.p.mode == "realtime"
+        self._next_law: object | None = None
+        node.add_on_set_parameters_callback(self._check_law_change)
+        node.add_post_set_parameters_callback(self._apply_law_change)
+        self.reset_service = self.loop.create_service(Trigger, "~/reset", self._on_reset)
+
+    # -- run-time changes -------------------------------------------------------------------
+    def _check_law_change(self, parameters: list) -> object:
+        """Refuse a law/gain combination the law refuses; keep the new law ready."""
+        from rcl_interfaces.msg import SetParametersResult
+
+        changed = {p.name: p.value for p in parameters
+                   if p.name in ControllerParams.RUN_TIME_FIELDS}
+        if not changed:
+            return SetParametersResult(successful=True)
+        values = {k: self.node.get_parameter(k).value for k in ControllerParams.FIELD_NAMES}
+        values.update(changed)
+        values = {k: v if isinstance(v, str | int | float) else list(v)
+                  for k, v in values.items()}
+        try:
+            self._next_law = make_law(values["law"], ControllerParams(**values))
+        except (ControllerParameterError, ParameterValidationError, ValueError) as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        return SetParametersResult(successful=True)
+
+    def _apply_law_change(self, parameters: list) -> None:
+        if self._next_law is None or not any(p.name in ControllerParams.RUN_TIME_FIELDS
+                                             for p in parameters):
+            return
+        self.law, self._next_law = self._next_law, None
+        self.armed = False  # the new law starts from the next state
+        law = self.node.get_parameter("law").value
+        self.diag.set_value("law", law)
+        self.log.info(f"law {law} set: " + ", ".join(
+            f"{p.name}={p.value}" for p in parameters
+            if p.name in ControllerParams.RUN_TIME_FIELDS))
+
+    def _on_reset(self, _request: Trigger.Request, response: Trigger.Response) -> object:
+        """End the episode: answer what is waiting (the final state), wait until the answers
+        are delivered (the recorder has them), then forget it (see the module doc)."""
+        if self.cmd_pub is not None:
+            self.take_references()
+            self.take_states()
+            self.answer_ready()
+            for pub in (self.cmd_pub, self.state_pub):
+                pub.wait_for_all_acked(Duration(seconds=2))
+        self.states.clear()
+        self.references.clear()
+        self.last_answered_ns = -1
+        self.newest_reference_ns = -1
+        self.armed = False
+        response.success = True
+        response.message = f"reset; law {self.node.get_parameter('law').value}"
+        return response
 
     # -- intake -----------------------------------------------------------------------------
     def take_references(self) -> None:

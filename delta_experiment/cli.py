@@ -1,7 +1,9 @@
 """``delta_experiment``: run the paper's experiment and print Tables 3/4 beside the paper's.
 
-By default every node runs as its own process over DDS (lockstep), the recorder writes a
-bag per run and the tables come from the bags. ``--headless`` runs plant and controller in
+By default every node runs as its own process over DDS (lockstep), started once for all
+runs (the law is switched by a parameter set, the simulator reset by a service between
+runs), the recorder writes a bag per run and the tables come from the bags;
+``--composed`` runs the same nodes in one process. ``--headless`` runs plant and controller in
 one process without ROS (fast sweeps, and the reference for the lockstep test).
 
 The laws are labels of ``delta_experiment.variants``: ``tdcfos``, ``tdcios`` (ė from the
@@ -46,6 +48,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="seeded headless repeats per (law, scenario) for the 95 %% "
                         "intervals (default: statistics.seeds of config/experiment.yaml; "
                         "0 = no statistics)")
+    parser.add_argument("--composed", action="store_true",
+                        help="run the graph's nodes in one process (delta_compose: the "
+                        "same nodes, topics and bags; loops on one thread) instead of one "
+                        "process per node")
     parser.add_argument("--no-visualizer", dest="visualizer", action="store_false",
                         help="graph without delta_visualizer (bags without /robot_markers "
                         "and /robot_description)")

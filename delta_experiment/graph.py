@@ -1,12 +1,18 @@
-"""The experiment over the ROS 2 graph: every node its own process, lockstep, one bag a run.
+"""The experiment over the ROS 2 graph: lockstep, one bag per run, the graph started once.
 
-For each (scenario, law) the runner starts, in one leased ROS domain with discovery kept
-on this host: the recorder (bag ``<run>/bags/<scenario>_<law>``), the controller, the
-trajectory node and the simulator (``steps`` = path duration + settling). The simulator
-waits for its readers, runs the steps and exits; the runner then stops the recorder
-(SIGINT: the bag is closed cleanly) and the other nodes (SIGINT, SIGTERM, then SIGKILL of
-the process group). Progress comes from the simulator's log. At the end ``delta_analyze``
-reads the bags and the runner prints Tables 3/4 from them.
+The runner starts the graph once, in one leased ROS domain with discovery kept on this
+host: every node its own process (the default, what the mission describes), or all of
+them in one ``delta_compose`` process (``--composed``). Then every (scenario, law) episode
+runs through the same nodes: between two episodes the runner's own node
+(:mod:`delta_experiment.episodes`) ends the episode, sets the next law on the controller
+(a parameter set), the scenario on the trajectory, the next bag
+(``<run>/bags/<scenario>_<law>``) on the recorder, and resets the simulator (a service):
+a fresh plant, stamps from 0, so every episode is the same as in a graph of its own
+(bit-identical to the headless loop). The simulator reports the end of each episode on
+``/diagnostics``. After the last one the recorder is stopped (SIGINT: the bag is closed
+cleanly), then the other nodes (SIGINT, SIGTERM, then SIGKILL of the process group).
+Progress comes from the simulator's log. At the end ``delta_analyze`` reads the bags and
+the runner prints Tables 3/4 from them.
 """
 
 from __future__ import annotations
@@ -16,6 +22,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from delta_bag.fastdds import ENV_VAR as FASTDDS_PROFILE_ENV
 from delta_bag.fastdds import write_profile
@@ -25,6 +32,9 @@ from delta_common.realtime import DEFAULT_LOOP_PRIORITY, MAX_PRIORITY, fifo_perm
 from delta_common.robot_config import RobotConfig, load_robot_config
 from delta_experiment.variants import variant
 from delta_traj.trajectory import PickAndPlaceTrajectory
+
+if TYPE_CHECKING:
+    from delta_experiment.episodes import GraphClient
 
 #: Domain IDs the runner leases from (tests use 40-99).
 RUNNER_DOMAINS = range(100, 200)
@@ -113,13 +123,18 @@ class GraphRunError(RuntimeError):
     """A node of the graph failed (exit status, timeout); the message names it."""
 
 
-@dataclass
-class RunSpec:
+@dataclass(frozen=True)
+class Episode:
+    """One (scenario, law) run of the graph and its bag."""
+
     scenario: str
     law: str  # law label of delta_experiment.variants (tdcfos, tdcios, tdcios_rv, ...)
     steps: int
     bag: Path
-    logs: Path
+
+    @property
+    def name(self) -> str:
+        return f"{self.scenario}_{self.law}"
 
 
 def node_argv(module: str, *params: str) -> list[str]:
@@ -158,84 +173,184 @@ class ProgressTail:
         end = chunk.rfind(b"\n") + 1
         self.offset += end
         for line in chunk[:end].decode(errors="replace").splitlines():
-            if "progress:" in line:
+            if "[delta_simulator]" in line and "progress:" in line:
                 print(f"{self.prefix} {line.split('progress:', 1)[1].strip()}", flush=True)
 
 
-def run_one(domain: int, spec: RunSpec, prefix: str, extra_params: list[str],
-            env: dict[str, str] | None = None,
-            priorities: dict[str, int] | None = None, visualizer: bool = True,
-            robot_config: str = "") -> float:
-    """Run one (scenario, law) over the graph; the wall seconds of the stepping.
+#: ROS node name of each node of the graph (the sections of a params file).
+NODE_NAMES = {"recorder": "delta_recorder", "controller": "delta_controller",
+              "trajectory": "delta_trajectory", "simulator": "delta_simulator",
+              "visualizer": "delta_visualizer"}
+#: Module of each node (``python -m``), one process each.
+NODE_MODULES = {"recorder": "delta_bag.recorder_node", "controller": "delta_control.node",
+                "trajectory": "delta_traj.node", "simulator": "delta_sim.node",
+                "visualizer": "delta_viz.node"}
 
-    ``visualizer``: also run ``delta_visualizer`` (``/robot_markers`` and
-    ``/robot_description`` in the bag, docs/visualization.md). ``robot_config`` (a robot
-    YAML file, '' = the shipped one) goes to the simulator, the trajectory node and the
-    visualizer, and its drive limit to the controller's ``torque_limit``.
-    """
-    prio = {n: f"realtime_priority:={(priorities or {}).get(n, 0)}" for n in NODES}
-    robot = [f"robot_config:={Path(robot_config).resolve()}"] if robot_config else []
+
+def graph_parameters(first: Episode, priorities: dict[str, int],
+                     visualizer: bool = True,
+                     robot_config: str = "") -> dict[str, dict[str, object]]:
+    """The start-up parameters of each node (by graph name): the first episode's, plus what
+    keeps the graph up between episodes. One table for both layouts. ``robot_config`` (a
+    robot YAML file, '' = the shipped one) goes to the simulator, the trajectory node and
+    the visualizer, and its drive limit to the controller's ``torque_limit``."""
+    prio = {n: (priorities or {}).get(n, 0) for n in NODES}
+    robot = {"robot_config": str(Path(robot_config).resolve())} if robot_config else {}
     # The controller knows no robot file: its torque_limit (docs/control.md) follows the
     # drive of the robot the simulator runs, as run_episode does headless.
     limit = load_robot_config(robot_config).drive_torque_limit if robot_config else None
-    torque_limit = [f"torque_limit:=[{limit!r}, {limit!r}, {limit!r}]"] if limit else []
-    argvs: dict[str, list[str]] = {}
+    torque_limit = {"torque_limit": [float(limit)] * 3} if limit else {}
+    # No use_sim_time for controller and trajectory: their time is the stamps of the
+    # messages they take, and rclpy's /clock reader would cost the simulator two deliveries
+    # per step (docs/benchmarks.md, variant sim_time). /clock is still published and
+    # recorded.
+    params: dict[str, dict[str, object]] = {
+        "recorder": {"bag_path": str(first.bag), "scenario": first.scenario,
+                     "law": first.law, "realtime_priority": prio["recorder"]},
+        "controller": {**variant(first.law).params().to_ros_parameters(), **torque_limit,
+                       "recorders": 1, "realtime_priority": prio["controller"]},
+        "trajectory": {"scenario": first.scenario, "recorders": 1,
+                       "realtime_priority": prio["trajectory"], **robot},
+        "simulator": {"mode": "lockstep", "steps": first.steps,
+                      "expected_subscribers": 3 + int(visualizer), "recorders": 1,
+                      "lockstep_timeout": 30.0, "after_steps": "wait_for_reset",
+                      "realtime_priority": prio["simulator"], **robot},
+    }
     if visualizer:
-        # The reference from the scenario, not /reference: one delivery per step fewer
-        # for the trajectory node (docs/visualization.md).
-        argvs["visualizer"] = node_argv(
-            "delta_viz.node", f"scenario:={spec.scenario}", f"law:={spec.law}",
-            "reference_source:=scenario", "recorders:=1", "after_readers:=3", *robot)
-    with ProcessSet(domain, spec.logs, extra_env=env) as procs:
-        # No use_sim_time for controller and trajectory: their time is the stamps of the
-        # messages they take, and rclpy's /clock reader would cost the simulator two
-        # deliveries per step (docs/benchmarks.md, variant sim_time). /clock is still
-        # published and recorded.
-        started = start_in_order(procs, {**argvs,
-            "recorder": node_argv(
-                "delta_bag.recorder_node", f"bag_path:={spec.bag}",
-                f"scenario:={spec.scenario}", f"law:={spec.law}", prio["recorder"]),
-            "controller": node_argv(
-                "delta_control.node", *variant(spec.law).ros_parameters(), "recorders:=1",
-                prio["controller"], *torque_limit, *extra_params),
-            "trajectory": node_argv(
-                "delta_traj.node", f"scenario:={spec.scenario}", "recorders:=1",
-                prio["trajectory"], *robot),
-            "simulator": node_argv(
-                "delta_sim.node", "mode:=lockstep", f"steps:={spec.steps}",
-                f"expected_subscribers:={3 + len(argvs)}", "recorders:=1",
-                "lockstep_timeout:=30.0",
-                prio["simulator"], *robot),
-        })
-        sim = started["simulator"]
-        tail = ProgressTail(spec.logs / "simulator.log", prefix)
-        started = time.monotonic()
-        deadline = started + STARTUP_BUDGET_S + WALL_PER_SIM_S * spec.steps / 1000.0
-        while sim.running():
-            time.sleep(0.25)
-            tail.poll()
-            for proc in procs.exited():
-                if proc is not sim:
-                    raise GraphRunError(f"{proc.name} exited with status {proc.returncode} "
-                                        f"during {spec.scenario}/{spec.law}; log: "
-                                        f"{proc.log_path}")
-            if time.monotonic() > deadline:
-                raise GraphRunError(f"simulator did not finish {spec.steps} steps in time; "
-                                    f"log: {sim.log_path}")
-        tail.poll()
-        wall = time.monotonic() - started
-        if sim.returncode != 0:
-            raise GraphRunError(f"simulator exited with status {sim.returncode}; log: "
-                                f"{sim.log_path}")
-        # Let the recorder take what DDS still holds for it (it may lag the lockstep loop by
-        # some milliseconds on a busy machine), then stop it first, so that the bag is
-        # closed while its publishers still exist.
-        time.sleep(RECORDER_CATCH_UP_S)
-        result = procs["recorder"].stop()
+        # The reference from the scenario, not /reference: one delivery per step fewer for
+        # the trajectory node (docs/visualization.md).
+        params["visualizer"] = {"scenario": first.scenario, "law": first.law,
+                                "reference_source": "scenario", "recorders": 1,
+                                "after_readers": 3, **robot}
+    return params
+
+
+def _ros_value(value: object) -> str:
+    """``-p name:=value`` text of a parameter value (YAML, as rcl parses it)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_ros_value(v) for v in value) + "]"
+    return str(value)
+
+
+class GraphProcesses:
+    """The graph's processes: one per node (the default), or one ``delta_compose``."""
+
+    def __init__(self, procs: ProcessSet, params: dict[str, dict[str, object]],
+                 composed: bool, run_dir: Path) -> None:
+        self.procs, self.composed = procs, composed
+        if composed:
+            import yaml
+
+            sections = {NODE_NAMES[n]: {"ros__parameters": values}
+                        for n, values in params.items()}
+            path = run_dir / "graph_params.yaml"
+            path.write_text(yaml.safe_dump(sections, sort_keys=False))
+            # The critical path first in its scheduler; every node in the one process.
+            kinds = [n for n in ("simulator", "controller", "trajectory", "recorder",
+                                 "visualizer") if n in params]
+            procs.start("graph", [sys.executable, "-m", "delta_common.compose", *kinds,
+                                  "--ros-args", "--params-file", str(path)])
+            self.log = procs["graph"].log_path
+        else:
+            argvs = {n: node_argv(NODE_MODULES[n], *(f"{k}:={_ros_value(v)}"
+                                                      for k, v in values.items()))
+                     for n, values in params.items()}
+            start_in_order(procs, argvs)
+            self.log = procs["simulator"].log_path
+
+    def check_alive(self, during: str) -> None:
+        for proc in self.procs.exited():
+            raise GraphRunError(f"{proc.name} exited with status {proc.returncode} during "
+                                f"{during}; log: {proc.log_path}")
+
+    def stop_recorder(self) -> None:
+        """Stop the recorder (composed: the whole process); the last bag is closed."""
+        name = "graph" if self.composed else "recorder"
+        result = self.procs[name].stop()
         if not result.clean:
-            raise GraphRunError(f"recorder did not stop cleanly ({result}); log: "
-                                f"{procs['recorder'].log_path}")
-    return wall
+            raise GraphRunError(f"{name} did not stop cleanly ({result}); log: "
+                                f"{self.procs[name].log_path}")
+
+
+def switch_episode(client: GraphClient, episode: Episode | None, visualizer: bool) -> None:
+    """End the episode that ran and set up ``episode`` (None: the last one ended).
+
+    The trajectory and the visualiser take their parameters at their reset (after their
+    last outputs of the episode, with the episode's path), the controller at once (so its
+    reset, which answers the episode's last state, comes first); the recorder's next bag
+    and the simulator's reset come last (docs/executor.md, "A graph that stays up").
+    """
+    if episode is not None:
+        client.set_parameters("delta_trajectory", {"scenario": episode.scenario})
+    client.call_all([("delta_controller", "reset"), ("delta_trajectory", "reset")])
+    if visualizer:  # after the trajectory's reset: it draws the trajectory's last points
+        if episode is not None:
+            client.set_parameters("delta_visualizer", {"scenario": episode.scenario,
+                                                       "law": episode.law})
+        client.trigger("delta_visualizer")
+    if episode is None:
+        return
+    client.set_parameters("delta_controller", variant(episode.law).switch_parameters())
+    client.set_parameters("delta_recorder", {"bag_path": str(episode.bag),
+                                             "scenario": episode.scenario,
+                                             "law": episode.law})
+    client.trigger("delta_recorder", "next_bag")
+    client.set_parameters("delta_simulator", {"steps": episode.steps})
+    client.trigger("delta_simulator")
+
+
+def run_episodes(domain: int, episodes: list[Episode], run_dir: Path, env: dict[str, str],
+                 priorities: dict[str, int], *, visualizer: bool = True,
+                 composed: bool = False, robot_config: str = "") -> dict[str, float]:
+    """Start the graph once, run every episode through it, stop it; wall times (s)."""
+    from delta_experiment.episodes import GraphClient, GraphClientError
+
+    started = time.monotonic()
+    walls: dict[str, float] = {}
+    params = graph_parameters(episodes[0], priorities, visualizer, robot_config)
+    with ProcessSet(domain, run_dir / "logs", extra_env=env) as procs:
+        graph = GraphProcesses(procs, params, composed, run_dir)
+        client = GraphClient(domain, env)
+        try:
+            tail = ProgressTail(graph.log, "")
+            for i, episode in enumerate(episodes, 1):
+                prefix = tail.prefix = f"[{i}/{len(episodes)}] {episode.scenario} " \
+                                       f"{episode.law}:"
+                print(f"{prefix} starting {episode.steps} steps", flush=True)
+                begun = time.monotonic()
+                if i > 1:
+                    switch_episode(client, episode, visualizer)
+                    walls[f"switch_{i}"] = time.monotonic() - begun
+                deadline = time.monotonic() + WALL_PER_SIM_S * episode.steps / 1000.0 + \
+                    (STARTUP_BUDGET_S if i == 1 else 10.0)
+                while client.episode_state() != (i, "done"):
+                    time.sleep(0.01)
+                    tail.poll()
+                    graph.check_alive(f"{episode.scenario}/{episode.law}")
+                    number, state = client.episode_state()
+                    if number == i and state not in ("running", "done", ""):
+                        raise GraphRunError(f"episode {i} ended '{state}'; log: {graph.log}")
+                    if time.monotonic() > deadline:
+                        raise GraphRunError(f"simulator did not finish {episode.steps} steps "
+                                            f"in time; log: {graph.log}")
+                tail.poll()
+                wall = time.monotonic() - begun
+                if i == 1:
+                    walls["start_up_and_first"] = time.monotonic() - started
+                walls[episode.name] = wall
+                print(f"{prefix} done, {episode.steps / 1000:.2f} s simulated in {wall:.1f} s "
+                      f"wall ({episode.steps / 1000 / wall:.2f}x real time"
+                      + (", incl. start-up of the graph)" if i == 1 else ")"), flush=True)
+            switch_episode(client, None, visualizer)
+        except GraphClientError as exc:
+            raise GraphRunError(str(exc)) from None
+        finally:
+            client.close()
+        graph.stop_recorder()
+    walls["graph_total"] = time.monotonic() - started
+    return walls
 
 
 def run_graph(args: argparse.Namespace) -> int:
@@ -252,33 +367,32 @@ def run_graph(args: argparse.Namespace) -> int:
     # overload"): without them a starved reader can lose a block of 1 kHz messages.
     profile = write_profile(run_dir / "fastdds_profile.xml")
     env = {FASTDDS_PROFILE_ENV: str(profile.resolve())}
-    pairs = [(s, law) for s in args.scenarios for law in args.laws]
-    bags: list[Path] = []
-    print(f"delta_experiment: {len(pairs)} runs over the ROS 2 graph (lockstep), "
-          f"output in {run_dir}", flush=True)
+    composed = bool(getattr(args, "composed", False))
+    episodes = [Episode(s, law, steps_for(s, args.settle, args.max_steps,
+                                          getattr(args, "robot", None)),
+                        run_dir / "bags" / f"{s}_{law}")
+                for s in args.scenarios for law in args.laws]
+    layout = "one process (delta_compose)" if composed else "one process per node"
+    print(f"delta_experiment: {len(episodes)} runs over the ROS 2 graph (lockstep, {layout}, "
+          f"started once), output in {run_dir}", flush=True)
     print(f"delta_experiment: {describe_priorities(priorities)}", flush=True)
     try:
         with lease_domain_id(RUNNER_DOMAINS) as domain:
             print(f"delta_experiment: ROS domain {domain}, discovery on localhost only",
                   flush=True)
-            for i, (scenario, law) in enumerate(pairs, 1):
-                steps = steps_for(scenario, args.settle, args.max_steps,
-                                  getattr(args, "robot", None))
-                name = f"{scenario}_{law}"
-                spec = RunSpec(scenario, law, steps, run_dir / "bags" / name,
-                               run_dir / "logs" / name)
-                prefix = f"[{i}/{len(pairs)}] {scenario} {law}:"
-                print(f"{prefix} starting {steps} steps", flush=True)
-                wall = run_one(domain, spec, prefix, [], env, priorities,
-                               visualizer=getattr(args, "visualizer", True),
-                               robot_config=getattr(args, "robot_config", ""))
-                print(f"{prefix} done, {steps / 1000:.2f} s simulated in {wall:.1f} s wall "
-                      f"({steps / 1000 / wall:.2f}x real time incl. start-up)", flush=True)
-                bags.append(spec.bag)
+            walls = run_episodes(domain, episodes, run_dir, env, priorities,
+                                 visualizer=getattr(args, "visualizer", True),
+                                 composed=composed,
+                                 robot_config=getattr(args, "robot_config", ""))
     except GraphRunError as exc:
         print(f"delta_experiment: {exc}", file=sys.stderr, flush=True)
         return 1
-    return analyze_run(run_dir, bags, args.laws)
+    steps = sum(e.steps for e in episodes)
+    print(f"delta_experiment: graph done, {len(episodes)} episodes ({steps / 1000:.1f} s "
+          f"simulated) in {walls['graph_total']:.1f} s wall from start-up to the last bag",
+          flush=True)
+    args.graph_walls = walls
+    return analyze_run(run_dir, [e.bag for e in episodes], args.laws)
 
 
 def analyze_run(run_dir: Path, bags: list[Path], laws: list[str]) -> int:

@@ -53,6 +53,13 @@ class LawVariant:
         """``name:=value`` overrides for the controller node's command line."""
         return [f"law:={self.law}", *(f"{k}:={v}" for k, v in self.overrides.items())]
 
+    def switch_parameters(self, base: ControllerParams | None = None) -> dict[str, Any]:
+        """Every controller parameter of this variant that a running controller takes (a
+        parameter set switches a running graph to it): ``ControllerParams.RUN_TIME_FIELDS``,
+        all but the plant's sampling period, torque limit and command watchdog."""
+        values = self.params(base).to_ros_parameters()
+        return {k: values[k] for k in ControllerParams.RUN_TIME_FIELDS}
+
 
 VARIANTS: dict[str, LawVariant] = {
     v.label: v

@@ -18,6 +18,14 @@ Timing modes (ARCHITECTURE.md):
   valid command; once the newest command is older than ``watchdog_timeout`` the plant
   applies zero torque and counts a watchdog trip (once per outage).
 
+Episodes (a graph that stays up across runs): the first starts once the peers are there;
+after ``steps`` the node exits (``after_steps:=exit``, the default) or stays up
+(``after_steps:=wait_for_reset``). ``~/reset`` (``std_srvs/srv/Trigger``) starts the next
+episode, at once or after the running one is cut short: a new plant at the start pose
+(bit-identical to a fresh process), plant time and stamps from 0 again, the ``steps`` and
+``seed`` parameters as they are then. ``/diagnostics`` carries ``episode`` (1, 2, ...) and
+``episode state`` (``running``, ``done``, ``reset``), published at once when an episode ends.
+
 Sample stamps are plant time ``k * h`` in both modes (delta_common.timebase). A plant fault
 (joint range, speed, loop closure, non-finite state) puts the plant in its safe state: zero
 torque from then on, an ERROR on ``/diagnostics`` and in the log.
@@ -29,7 +37,7 @@ import contextlib
 import os
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
@@ -37,6 +45,7 @@ from geometry_msgs.msg import PointStamped
 from rclpy.duration import Duration
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
+from std_srvs.srv import Trigger
 
 from delta_common import qos
 from delta_common.cdr import peek_stamp_ns
@@ -78,12 +87,15 @@ SIMULATOR_PARAMS = (
     REALTIME_PRIORITY_PARAM,
     ParamSpec("mode", "lockstep", "timing mode", choices=("lockstep", "realtime"),
               read_only=True),
-    ParamSpec("steps", 0, "1 ms steps to run, then exit (0: until stopped)",
-              range=(0, 1_000_000_000), read_only=True),
+    ParamSpec("steps", 0, "1 ms steps of an episode (0: until stopped); read at each "
+              "episode's start", range=(0, 1_000_000_000)),
+    ParamSpec("after_steps", "exit", "after an episode's steps: exit, or stay up until "
+              "~/reset starts the next", choices=("exit", "wait_for_reset"), read_only=True),
     ParamSpec("robot_config", "", "robot YAML (empty: config/robot.yaml)", read_only=True),
     ParamSpec("scenarios_config", "", "scenarios YAML giving the start pose (empty: default)",
               read_only=True),
-    ParamSpec("seed", 0, "seed of the encoder noise", range=(0, 2**31 - 1), read_only=True),
+    ParamSpec("seed", 0, "seed of the encoder noise; read at each episode's start",
+              range=(0, 2**31 - 1)),
     ParamSpec("lockstep_timeout", 10.0, "lockstep: seconds to wait for the command of a step",
               range=(0.01, 3600.0), unit="s"),
     ParamSpec("watchdog_timeout", 0.005, "realtime: command age beyond which zero torque "
@@ -205,8 +217,10 @@ class SimulatorNode:
         self.period_ns = robot_cfg.period_ns
         with _quiet_stderr():  # pybullet prints its build time on stderr when imported
             from delta_sim.plant import DeltaPlant
+        self.robot_cfg = robot_cfg
+        self.plant_class = DeltaPlant
         self.plant = DeltaPlant(robot_cfg, seed=self.p.seed)
-        session.on_close(self.plant.close)
+        session.on_close(lambda: self.plant.close())
         self.geometry = self.plant.geometry
         self.q0 = path_start_joints(self.geometry, scenarios_cfg)
         depth = self.p.qos_depth
@@ -235,6 +249,10 @@ class SimulatorNode:
         self.rejections = RejectionLog(self.log, self.diag)
         self.fault = ""
         self.prev_q: list[float] | None = None
+        self.episode = 0
+        self.steps = self.p.steps
+        self.reset_requested = False
+        self.reset_service = self.loop.create_service(Trigger, "~/reset", self._on_reset)
 
     # -- publishing -------------------------------------------------------------------------
     def publish_state(self, k: int, state: Any) -> int:
@@ -272,7 +290,7 @@ class SimulatorNode:
         self.rejections.reject(qos.EFFORT_COMMAND, reason, f"stamp {stamp} ns")
 
     def progress(self, k: int, started: float) -> None:
-        steps = self.p.steps
+        steps = self.steps
         wall = time.monotonic() - started
         rtf = (k * self.period_ns / 1e9) / wall if wall > 0 else float("nan")
         total = f"/{steps}" if steps else ""
@@ -296,14 +314,69 @@ class SimulatorNode:
         while time.monotonic() < end:
             self.loop.wait(0.05)
 
+    # -- episodes ---------------------------------------------------------------------------
+    def _on_reset(self, _request: Trigger.Request, response: Trigger.Response) -> Any:
+        self.reset_requested = True
+        response.success = True
+        response.message = (f"episode {self.episode + 1} starts: steps "
+                            f"{self.node.get_parameter('steps').value}, seed "
+                            f"{self.node.get_parameter('seed').value}")
+        return response
+
+    def begin_episode(self) -> Any:
+        """The next episode's plant at the start pose; its initial state."""
+        self.episode += 1
+        self.reset_requested = False
+        self.steps = int(self.node.get_parameter("steps").value)
+        seed = int(self.node.get_parameter("seed").value)
+        if self.episode > 1:  # a fresh plant, as a new process would have
+            self.plant.close()
+            self.plant = self.plant_class(self.robot_cfg, seed=seed)
+        self.fault = ""
+        self.prev_q = None
+        self.gate = CommandGate(round(self.p.watchdog_timeout * 1e9))
+        while self.loop.take(self.cmd_sub) is not None:
+            pass  # answers to the previous episode
+        self.diag.clear_status()
+        self.diag.set_value("episode", self.episode)
+        self.diag.set_value("episode state", "running")
+        return self.plant.reset(self.q0)
+
+    def end_episode(self, code: int) -> None:
+        state = "reset" if self.reset_requested else ("done" if code == 0 else "failed")
+        self.diag.set_value("episode state", state)
+        self.diag.publish()
+
+    def wait_for_reset(self) -> None:
+        self.log.info(f"episode {self.episode} done; waiting for ~/reset")
+        while not self.reset_requested:
+            self.loop.wait(1.0, [])  # wakes for service requests (and stop signals) only
+
+    def run_episodes(self, episode: Callable[[Any], int]) -> int:
+        """Episode after episode: the first at once, the next ones on ``~/reset``."""
+        while True:
+            code = episode(self.begin_episode())
+            self.end_episode(code)
+            if code != 0:
+                return code
+            if not self.reset_requested:
+                if self.p.after_steps == "exit":
+                    return 0
+                self.wait_for_reset()
+
     def run_lockstep(self) -> int:
-        state = self.plant.reset(self.q0)
         self.wait_for_peers()
-        self.log.info(f"lockstep: starting ({self.p.steps or 'unlimited'} steps)")
-        steps = self.p.steps or sys.maxsize
+        return self.run_episodes(self.lockstep_episode)
+
+    def lockstep_episode(self, state: Any) -> int:
+        self.log.info(f"lockstep: starting ({self.steps or 'unlimited'} steps)")
+        steps = self.steps or sys.maxsize
         timeout = self.p.lockstep_timeout
         started = time.monotonic()
         for k in range(steps):
+            if self.reset_requested:
+                self.log.info(f"lockstep: episode {self.episode} reset at step {k}")
+                return 0
             stamp = self.publish_state(k, state)
             while True:
                 try:
@@ -342,15 +415,20 @@ class SimulatorNode:
                                  f"samples within {timeout_s} s")
 
     def run_realtime(self) -> int:
-        state = self.plant.reset(self.q0)
         self.wait_for_peers()
+        return self.run_episodes(self.realtime_episode)
+
+    def realtime_episode(self, state: Any) -> int:
         self.log.info("realtime: starting at 1 kHz on the wall clock")
-        steps = self.p.steps or sys.maxsize
+        steps = self.steps or sys.maxsize
         period = self.period_ns
         next_tick = time.perf_counter_ns()
         started = time.monotonic()
         stamp = self.publish_state(0, state)
         for k in range(steps):
+            if self.reset_requested:
+                self.log.info(f"realtime: episode {self.episode} reset at step {k}")
+                return 0
             next_tick += period
             answered = False
             while True:  # take commands until this step's deadline, a batch at a time

@@ -10,6 +10,11 @@ on ``/reference_pose``. Publishing ahead keeps the trajectory off the lockstep c
 Trajectory time is ``stamp - origin`` with ``origin`` the first stamp seen (0 in lockstep),
 converted only through delta_common.timebase, so every point equals the headless run's.
 Only the stamp of ``/joint_states`` is read (raw subscription, no deserialisation).
+
+Episodes: ``~/reset`` (``std_srvs/srv/Trigger``) ends the episode (the points for the
+states still waiting are published and delivered), forgets the origin (the next state
+starts the path again, plant time may start from 0) and takes the ``scenario`` parameter as
+it is then; a ``scenario`` set while the node runs waits for that reset.
 """
 
 from __future__ import annotations
@@ -18,7 +23,9 @@ import sys
 import time
 
 from geometry_msgs.msg import PointStamped
+from rclpy.duration import Duration
 from sensor_msgs.msg import JointState
+from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
 from delta_common import qos
@@ -55,8 +62,8 @@ MAX_TAKES_PER_WAKE = 64
 
 TRAJECTORY_PARAMS = (
     REALTIME_PRIORITY_PARAM,
-    ParamSpec("scenario", "scenario1", "scenario of scenarios.yaml to play",
-              choices=("scenario1", "scenario2"), read_only=True),
+    ParamSpec("scenario", "scenario1", "scenario of scenarios.yaml to play (a change takes "
+              "effect at the next ~/reset)", choices=("scenario1", "scenario2")),
     ParamSpec("robot_config", "", "robot YAML (empty: config/robot.yaml)", read_only=True),
     ParamSpec("scenarios_config", "", "scenarios YAML (empty: config/scenarios.yaml)",
               read_only=True),
@@ -86,9 +93,11 @@ class TrajectoryNode:
             raise ParameterValidationError(f"parameter 'scenario': '{self.p.scenario}' is not "
                                            "a scenario of the scenarios file", "scenario")
         self.period_ns = robot_cfg.period_ns
-        geometry = DeltaGeometry.from_config(robot_cfg)
-        self.trajectory = PickAndPlaceTrajectory.from_config(scenarios_cfg, self.p.scenario)
-        self.reference = JointReference(geometry, self.trajectory)
+        self.scenarios_cfg = scenarios_cfg
+        self.geometry = DeltaGeometry.from_config(robot_cfg)
+        self.scenario = self.p.scenario
+        self.trajectory = PickAndPlaceTrajectory.from_config(scenarios_cfg, self.scenario)
+        self.reference = JointReference(self.geometry, self.trajectory)
         depth = self.p.qos_depth
         # Room for the first burst (lookahead + 1 points) without dropping any.
         ref_depth = max(depth, self.p.lookahead + 2)
@@ -109,6 +118,30 @@ class TrajectoryNode:
         self.origin_ns: int | None = None
         self.next_ns: int | None = None  # next reference stamp to publish
         self.taken_wall_ns = time.monotonic_ns()  # when the last state was accepted
+        self.reset_service = self.loop.create_service(Trigger, "~/reset", self._on_reset)
+
+    def _on_reset(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        """End the episode: the points for the states still waiting, delivered (the recorder
+        has them); the next state starts the path of the ``scenario`` parameter again."""
+        self.take_states()
+        for pub in (self.ref_pub, self.pose_pub):
+            pub.wait_for_all_acked(Duration(seconds=2))
+        scenario = self.node.get_parameter("scenario").value
+        if scenario not in scenario_names(self.scenarios_cfg):
+            response.success = False
+            response.message = f"'{scenario}' is not a scenario of the scenarios file"
+            return response
+        if scenario != self.scenario:
+            self.scenario = scenario
+            self.trajectory = PickAndPlaceTrajectory.from_config(self.scenarios_cfg, scenario)
+            self.reference = JointReference(self.geometry, self.trajectory)
+            self.diag.set_value("scenario", scenario)
+            self.diag.set_value("duration [s]", f"{self.trajectory.duration:.4f}")
+        self.origin_ns = None
+        self.next_ns = None
+        response.success = True
+        response.message = f"reset; {scenario} from the next state"
+        return response
 
     def publish_point(self, stamp_ns: int) -> None:
         t = stamp_to_seconds(stamp_ns - self.origin_ns)
@@ -129,7 +162,7 @@ class TrajectoryNode:
             self.wait_for_reader()
             self.origin_ns = stamp_ns
             self.next_ns = stamp_ns
-            self.log.info(f"{self.p.scenario}: trajectory of {self.trajectory.duration:.3f} s "
+            self.log.info(f"{self.scenario}: trajectory of {self.trajectory.duration:.3f} s "
                           f"starts at plant time {stamp_ns} ns")
         elif stamp_ns < self.origin_ns:
             self.rejections.reject(qos.JOINT_STATES, "stamp before the origin",
@@ -148,22 +181,25 @@ class TrajectoryNode:
             self.next_ns += self.period_ns
         self.diag.tick()
 
+    def take_states(self) -> None:
+        # A bounded batch per wake-up: a flood cannot hold the loop (issue 13).
+        for _ in range(MAX_TAKES_PER_WAKE):
+            raw = self.loop.take(self.state_sub)
+            if raw is None:
+                break
+            stamp = peek_stamp_ns(raw)
+            if stamp is None:
+                self.rejections.reject(qos.JOINT_STATES, "no stamp in the bytes")
+                continue
+            self.on_state(stamp)
+
     def run(self) -> int:
         freeze_heap()
         try:
             while True:
                 if not self.loop.wait(1.0):
                     continue
-                # A bounded batch per wake-up: a flood cannot hold the loop (issue 13).
-                for _ in range(MAX_TAKES_PER_WAKE):
-                    raw = self.loop.take(self.state_sub)
-                    if raw is None:
-                        break
-                    stamp = peek_stamp_ns(raw)
-                    if stamp is None:
-                        self.rejections.reject(qos.JOINT_STATES, "no stamp in the bytes")
-                        continue
-                    self.on_state(stamp)
+                self.take_states()
         except StopRequested:
             return 0
 

@@ -24,6 +24,10 @@ subscriptions keep ``queue_depth`` samples, so a starved visualiser loses nothin
 falls behind instead (docs/visualization.md).
 Bad messages (other layouts with wrong names or non-finite values, angles whose loops do
 not close) are counted as rejected on ``/diagnostics`` and skipped.
+
+Episodes: ``~/reset`` (``std_srvs/srv/Trigger``) first draws every sample still waiting
+(the frames of the episode that ended), then starts a new scene with the ``scenario`` and
+``law`` parameters as they are then (set them first).
 """
 
 from __future__ import annotations
@@ -33,13 +37,16 @@ import time
 from typing import Any
 
 from geometry_msgs.msg import Point
+from rclpy.duration import Duration
 from sensor_msgs.msg import JointState
 from std_msgs.msg import ColorRGBA, Float64MultiArray, String
+from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import Marker, MarkerArray
 
 from delta_common import qos
 from delta_common.config import load_scenarios
+from delta_common.cooperative import pause
 from delta_common.diagnostics import REJECTED, LoopDiagnostics
 from delta_common.discovery import DiscoveryTimeoutError, wait_for_subscribers
 from delta_common.fast_loop import FastLoop, freeze_heap
@@ -81,9 +88,10 @@ VISUALIZER_PARAMS = (
     ParamSpec("trail_duration", 1.0, "seconds of plate path in the fading trail (0: none)",
               range=(0.0, 60.0), unit="s", read_only=True),
     ParamSpec("scenario", "scenario1", "scenario whose planned path is drawn and named "
-              "('' = none)", choices=("", "scenario1", "scenario2"), read_only=True),
-    ParamSpec("law", "", "control law named in the text marker (e.g. tdcfos)",
-              read_only=True),
+              "('' = none; a change takes effect at ~/reset)",
+              choices=("", "scenario1", "scenario2")),
+    ParamSpec("law", "", "control law named in the text marker (e.g. tdcfos; a change takes "
+              "effect at ~/reset)"),
     ParamSpec("reference_source", "topic", "where q_d of the error and RMSE comes from: "
               "'topic' = /reference (any trajectory source, one more reader of it), "
               "'scenario' = computed from the scenario as delta_trajectory does (no "
@@ -167,35 +175,10 @@ class VisualizerNode:
         self.node = node
         self.log = node.get_logger()
         self.p = declare_parameters(node, VISUALIZER_PARAMS)
-        robot_cfg = load_config(load_robot_config, "robot_config", self.p.robot_config)
-        style = SceneStyle.from_config(robot_cfg)
-        path = None
-        reference_of = None
-        if self.p.reference_source == "scenario" and not self.p.scenario:
-            raise ParameterValidationError("parameter 'reference_source': 'scenario' needs a "
-                                           "scenario (parameter 'scenario')",
-                                           "reference_source")
-        if self.p.scenario:
-            scenarios_cfg = load_config(load_scenarios, "scenarios_config", self.p.scenarios_config)
-            if self.p.scenario not in scenario_names(scenarios_cfg):
-                raise ParameterValidationError(f"parameter 'scenario': '{self.p.scenario}' is "
-                                               "not a scenario of the scenarios file",
-                                               "scenario")
-            try:
-                trajectory = PickAndPlaceTrajectory.from_config(scenarios_cfg, self.p.scenario)
-            except TrajectoryError as exc:
-                raise ParameterValidationError(f"parameter 'scenario': {exc}",
-                                               "scenario") from None
-            path = planned_path(style.geometry, trajectory)
-            if self.p.reference_source == "scenario":
-                reference_of = ScenarioReference(
-                    JointReference(style.geometry, trajectory, check_step=None),
-                    robot_cfg.period_ns)
-        self.urdf = build_urdf(robot_cfg)
-        self.scene = DeltaMarkers(style, rate_hz=self.p.marker_rate,
-                                  trail_duration_s=self.p.trail_duration, desired_path=path,
-                                  law=self.p.law, scenario=self.p.scenario,
-                                  reference_of=reference_of)
+        self.robot_cfg = load_config(load_robot_config, "robot_config", self.p.robot_config)
+        self.style = SceneStyle.from_config(self.robot_cfg)
+        self.scene = self.make_scene(self.p.scenario, self.p.law)
+        self.urdf = build_urdf(self.robot_cfg)
         self.arrays = MarkerArrayBuilder()
         self.markers_pub = node.create_publisher(MarkerArray, qos.ROBOT_MARKERS,
                                                  qos.default_qos())
@@ -213,6 +196,54 @@ class VisualizerNode:
                                     warn_counters=(REJECTED,))
         self.diag.set_value("marker rate [Hz]", self.p.marker_rate)
         self.readers_ready = self.p.recorders == 0
+        self.reset_service = self.loop.create_service(Trigger, "~/reset", self._on_reset)
+
+    def make_scene(self, scenario: str, law: str) -> DeltaMarkers:
+        """The scene of ``scenario`` ('' = no planned path) naming ``law``."""
+        path = None
+        reference_of = None
+        if self.p.reference_source == "scenario" and not scenario:
+            raise ParameterValidationError("parameter 'reference_source': 'scenario' needs a "
+                                           "scenario (parameter 'scenario')",
+                                           "reference_source")
+        if scenario:
+            scenarios_cfg = load_config(load_scenarios, "scenarios_config",
+                                        self.p.scenarios_config)
+            if scenario not in scenario_names(scenarios_cfg):
+                raise ParameterValidationError(f"parameter 'scenario': '{scenario}' is "
+                                               "not a scenario of the scenarios file",
+                                               "scenario")
+            try:
+                trajectory = PickAndPlaceTrajectory.from_config(scenarios_cfg, scenario)
+            except TrajectoryError as exc:
+                raise ParameterValidationError(f"parameter 'scenario': {exc}",
+                                               "scenario") from None
+            path = planned_path(self.style.geometry, trajectory)
+            if self.p.reference_source == "scenario":
+                reference_of = ScenarioReference(
+                    JointReference(self.style.geometry, trajectory, check_step=None),
+                    self.robot_cfg.period_ns)
+        return DeltaMarkers(self.style, rate_hz=self.p.marker_rate,
+                            trail_duration_s=self.p.trail_duration, desired_path=path,
+                            law=law, scenario=scenario, reference_of=reference_of)
+
+    def _on_reset(self, _request: Trigger.Request, response: Trigger.Response) -> Any:
+        """Draw what is waiting, then a new scene (see the module doc)."""
+        if self.state_sub is not None:
+            self.take_all()
+        for pub in (self.markers_pub, self.error_pub):  # the recorder has the last frames
+            pub.wait_for_all_acked(Duration(seconds=2))
+        scenario = self.node.get_parameter("scenario").value
+        law = self.node.get_parameter("law").value
+        try:
+            self.scene = self.make_scene(scenario, law)
+        except ParameterValidationError as exc:
+            response.success = False
+            response.message = str(exc)
+            return response
+        response.success = True
+        response.message = f"new scene: {scenario or 'no path'}, {law or 'no law'}"
+        return response
 
     # -- decoding ---------------------------------------------------------------------------
     def _reject(self, topic: str, reason: str) -> None:
@@ -296,7 +327,7 @@ class VisualizerNode:
                 raise DiscoveryTimeoutError(
                     f"only {node.count_subscribers(qos.JOINT_STATES)} of {wanted} other "
                     f"{qos.JOINT_STATES} readers appeared within {self.p.startup_timeout} s")
-            time.sleep(0.02)
+            pause(0.02)
         depth = self.p.queue_depth
         self.state_sub = self.loop.create_subscription(JointState, qos.JOINT_STATES,
                                                        qos.data_qos(depth), raw=True)
@@ -319,7 +350,7 @@ class VisualizerNode:
                 if not self.loop.wait(1.0):  # idle: no traffic, no polling
                     self.take_all()  # states held for a reference that did not come
                     continue
-                time.sleep(poll)  # then take everything that came meanwhile at once
+                pause(poll)  # then take everything that came meanwhile at once
                 self.loop.wait(0.0)  # raises StopRequested after a stop signal
                 self.take_all()
         except StopRequested:

@@ -61,7 +61,7 @@ def test_graph_experiment_records_bags_and_prints_tables(tmp_path, capsys) -> No
     assert np.allclose(last[4:7], rmse, rtol=1e-9), (last[4:7], rmse)
     # --realtime-priority auto: every node under SCHED_FIFO where the kernel permits it
     # (each logs its policy), else normal scheduling, said once by the runner.
-    logs = run_dir / "logs" / "scenario1_tdcfos"
+    logs = run_dir / "logs"  # one log per node: the graph is started once for every run
     if fifo_permitted():
         for node, priority in node_priorities(50, "lockstep").items():
             if priority == 0:  # the visualiser: normal scheduling on purpose
