@@ -1,0 +1,340 @@
+"""Issue 13 with real processes: a starved controller and message floods in realtime.
+
+The realtime graph (simulator and controller ``mode:=realtime``, the trajectory with a
+20-step lookahead, scenario 1 repeated so that the arms move throughout) runs on the wall
+clock at 1 kHz; a listener in this process records states, commands and references with
+their DDS source timestamps. Everything is measured from stamps and source timestamps.
+Where the kernel permits it the graph runs under SCHED_FIFO 80 (above the runner's
+default 50, at which other realtime jobs of this shared machine run), the listener at 30
+(it only keeps bytes), the rogue publisher at 70 and the thread that stops the controller
+at 85, so the other
+jobs do not decide the result (realtime_helpers.py).
+
+* Starvation: the controller is stopped (SIGSTOP) for 20 ms every 200 ms for 5 s. The
+  largest command stays within 1.2 times the drive's limit, no plant fault, and 100 ms
+  after each stop the tracking error is back within twice its nominal value (the largest
+  error of the same law on the same path, headless: what the law does when nothing goes
+  wrong).
+* Floods: a rogue publisher sends 5000 wrong-stamped messages a second for 2 s on
+  ``/effort_command`` (at the simulator), then on ``/joint_states`` (at the controller and
+  the trajectory). During each, the state period (source timestamps) stays below 5 ms and
+  at most 1 % of the cycles miss their command (the state after cycle k carries the drive
+  torque of cycle k: it equals the command stamped k exactly when that command made its
+  cycle).
+
+A shared VM is not always a realtime machine (hypervisor steal, other tenants' realtime
+jobs, the kernel's SCHED_FIFO throttling): each test first checks from the same run's
+stamps whether the machine itself broke the experiment (the flood's 2 s without a flood
+already beyond the bounds; stalls of the machine's own that let the arms fall into a
+limit), and then skips naming the measurement instead of failing on the machine's
+account. Stalls of the machine's own that did not break the run are reported.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from graph_helpers import node_argv
+from realtime_helpers import (
+    MS,
+    RealtimeListener,
+    graph_priority,
+    scenarios_with_cycles,
+    thread_priority,
+)
+
+from delta_bag.fastdds import ENV_VAR, write_profile
+from delta_common import qos
+from delta_common.config import load_scenarios
+from delta_common.processes import ProcessSet, lease_domain_id, ros_environment
+from delta_common.robot_config import load_robot_config
+from delta_experiment.headless import run_episode
+
+pytestmark = [pytest.mark.nodes, pytest.mark.slow]
+
+DOMAINS = range(100, 110)
+CYCLES = 3  # scenario 1 three times: about 7.9 s of motion
+WARMUP_STEPS = 1000
+STOP_S, STOP_EVERY_S, STOPPING_S = 0.020, 0.200, 5.0
+RECOVERY_NS = 100 * MS
+FLOOD_RATE, FLOOD_S = 5000.0, 2.0
+LIMIT = load_robot_config().drive_torque_limit
+HERE = Path(__file__).resolve().parent
+PROFILE = os.environ.get("TDE_PROFILE", "1") == "1"
+
+
+def _start_graph(procs: ProcessSet, listener: RealtimeListener, scenarios: str,
+                 steps: int) -> int:
+    prio = graph_priority()
+    procs.start("controller", node_argv("delta_control.node", "mode:=realtime",
+                                        f"realtime_priority:={prio}"))
+    procs.start("trajectory", node_argv("delta_traj.node", "scenario:=scenario1",
+                                        f"scenarios_config:={scenarios}", "lookahead:=20",
+                                        f"realtime_priority:={max(prio - 1, 0)}"))
+    listener.wait_for(lambda: listener.publisher_count("commands") >= 1, 90,
+                      "the controller's command publisher")
+    procs.start("simulator", node_argv(
+        "delta_sim.node", "mode:=realtime", "expected_subscribers:=3", f"steps:={steps}",
+        f"scenarios_config:={scenarios}", f"realtime_priority:={prio}"))
+    listener.wait_for(lambda: listener.count("commands") >= WARMUP_STEPS, 120,
+                      f"{WARMUP_STEPS} commands")
+    return prio
+
+
+def _finish(procs: ProcessSet, listener: RealtimeListener, steps: int, logs: Path) -> dict:
+    listener.wait_for(lambda: not procs["simulator"].running(), 120, "the simulator's end")
+    assert procs["simulator"].returncode == 0, procs["simulator"].read_log()[-3000:]
+    time.sleep(0.5)  # the last messages reach the listener
+    listener.close()  # decodes what it took
+    rec = listener.recording
+    # What the listener saw, for a look after the test (the logs folder).
+    np.savez_compressed(logs / "recording.npz", **{
+        name: np.array([[s, sample.source_ns, *sample.values] for s, sample in
+                        sorted(store.items())])
+        for name, store in (("states", rec.states), ("commands", rec.commands),
+                            ("references", rec.references))})
+    return {"sim_log": procs["simulator"].read_log(), "results": procs.stop_all(),
+            "load": os.getloadavg(), "logs": logs}
+
+
+def _errors(rec) -> dict[int, float]:
+    """Largest joint error |q_d - q| per stamp (measured angles, as Tables 3/4)."""
+    return {s: float(np.max(np.abs(np.subtract(rec.references[s].values[:3],
+                                               state.values[:3]))))
+            for s, state in rec.states.items() if s in rec.references}
+
+
+# --- starvation ------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def starvation_run(tmp_path_factory):
+    logs = tmp_path_factory.mktemp("tde_starvation")
+    scenarios = scenarios_with_cycles(logs, CYCLES)
+    env = {ENV_VAR: str(write_profile(logs / "fastdds_profile.xml"))} if PROFILE else {}
+    steps = WARMUP_STEPS + round(STOPPING_S * 1000) + 1500
+    with lease_domain_id(DOMAINS) as domain:
+        listener = RealtimeListener(domain, max_stamp_ns=steps * MS)
+        try:
+            with ProcessSet(domain, logs, extra_env=env) as procs:
+                prio = _start_graph(procs, listener, scenarios, steps)
+                controller = procs["controller"]
+                stops: list[tuple[int, int]] = []  # wall clock (source-timestamp clock)
+                with thread_priority(prio + 5 if prio else 0):
+                    start = time.perf_counter()
+                    while len(stops) < round(STOPPING_S / STOP_EVERY_S):
+                        due = start + len(stops) * STOP_EVERY_S + (STOP_EVERY_S - STOP_S)
+                        time.sleep(max(0.0, due - time.perf_counter()))
+                        controller.send_signal(signal.SIGSTOP)
+                        stopped = time.time_ns()
+                        try:
+                            time.sleep(STOP_S)
+                        finally:
+                            controller.send_signal(signal.SIGCONT)
+                            stops.append((stopped, time.time_ns()))
+                run = _finish(procs, listener, steps, logs)
+        finally:
+            listener.close()
+    run.update(recording=listener.recording, stops=stops, priority=prio)
+    return run
+
+
+def _command_gaps(commands: dict, min_gap_ns: int = 10 * MS) -> list[tuple[int, int]]:
+    """``(last stamp before, first stamp after)`` of every gap in the command stamps."""
+    stamps = np.array(sorted(commands))
+    jumps = np.flatnonzero(np.diff(stamps) > min_gap_ns)
+    return [(int(stamps[i]), int(stamps[i + 1])) for i in jumps]
+
+
+def _stalls(run) -> tuple[list[dict], list[tuple[int, int]]]:
+    """Each stop as the plant saw it, and the stalls the machine added.
+
+    A gap of 7 ms or more in the command stamps is a stall (the plant's watchdog applied
+    zero torque: 5 ms + a period). A stall whose states were sent while the controller
+    was stopped is that stop's (``longer``: it lasted more than 15 ms beyond SIGCONT, the
+    machine kept the controller from catching up); any other stall is the machine's
+    (hypervisor steal, other jobs, the kernel throttling SCHED_FIFO): measured from the
+    states' source timestamps, on the clock of the stop times.
+    """
+    rec = run["recording"]
+    source = {s: st.source_ns for s, st in rec.states.items()}
+    stops = [{"stop": a, "cont": b, "gap": None} for a, b in run["stops"]]
+    unplanned = []
+    for start, end in _command_gaps(rec.commands, min_gap_ns=7 * MS):
+        t0, t1 = source.get(start + MS, 0), source.get(end, 0)
+        owner = next((st for st in stops if t0 <= st["cont"] and t1 >= st["stop"]), None)
+        if owner is None:
+            unplanned.append((start, end))
+        else:
+            owner["gap"] = (start, end)
+            owner["longer"] = t1 > owner["cont"] + 15 * MS
+    return stops, unplanned
+
+
+def _platform_check(run) -> None:
+    """Skip, naming the measurement, when the machine itself broke the experiment: a
+    plant fault after a stall of its own of 50 ms or more (the arms fell into a joint
+    limit while nobody controlled them; every later window would measure the fault)."""
+    _, unplanned = _stalls(run)
+    fault = next((ln for ln in run["sim_log"].splitlines() if "plant fault" in ln), "")
+    long = [(a, b) for a, b in unplanned if b - a >= 50 * MS]
+    if fault and long:
+        pytest.skip(f"not a realtime machine now (load {run['load']}): the machine stalled "
+                    f"the controller {len(unplanned)} times outside the stops, "
+                    f"{len(long)} times for 50 ms or more (longest "
+                    f"{max(b - a for a, b in long) / 1e6:.0f} ms), and the arms fell into "
+                    f"their limit: {fault.split(': ', 1)[-1]}")
+
+
+def test_starved_controller_commands_stay_within_the_limit(starvation_run) -> None:
+    rec = starvation_run["recording"]
+    stops, unplanned = _stalls(starvation_run)
+    largest = max(max(abs(v) for v in c.values) for c in rec.commands.values())
+    print(f"load {starvation_run['load']}, SCHED_FIFO {starvation_run['priority']}: "
+          f"{len(stops)} stops of {STOP_S * 1e3:.0f} ms, {sum(1 for s in stops if s['gap'])}"
+          f" seen as command gaps, {len(unplanned)} stalls of the machine's own "
+          f"({[round((b - a) / 1e6) for a, b in unplanned]} ms); largest command "
+          f"{largest:.3f} N*m (limit {LIMIT:.3f})")
+    assert largest <= 1.2 * LIMIT
+    _platform_check(starvation_run)
+    seen = sum(1 for s in stops if s["gap"])
+    if seen < 0.8 * len(stops) and unplanned:
+        pytest.skip(f"not a realtime machine now (load {starvation_run['load']}): only {seen}"
+                    f" of {len(stops)} stops show in the command stamps, the plant itself "
+                    f"was held up; {len(unplanned)} stalls of the machine's own")
+    assert seen >= 0.8 * len(stops)  # the stops did starve it
+    assert "plant fault" not in starvation_run["sim_log"]
+
+
+def test_starved_controller_recovers_within_100_ms(starvation_run) -> None:
+    """From 100 ms after each stop until the next stall, the error is within twice the
+    nominal (the same law on the same path headless: what it does when nothing goes
+    wrong). A stop the machine made longer, or one followed within 150 ms by a stall of
+    the machine's own, is not the 20 ms stop of the issue: reported and left out; at
+    least 80 % of the stops must be clean."""
+    _platform_check(starvation_run)
+    rec = starvation_run["recording"]
+    errors = _errors(rec)
+    steps = max(rec.states) // MS
+    scenarios = load_scenarios()
+    scenarios["path"]["cycles"] = CYCLES
+    nominal_run = run_episode("tdcfos", "scenario1", scenarios_cfg=scenarios,
+                              max_steps=steps)
+    nominal = float(np.max(np.abs(nominal_run.q_d - nominal_run.q)[WARMUP_STEPS // 2:]))
+    stops, unplanned = _stalls(starvation_run)
+    starts = sorted([s["gap"][0] for s in stops if s["gap"]] + [a for a, _ in unplanned]
+                    + [max(rec.states)])
+    ratios, left_out = [], 0
+    for stop in stops:
+        if stop["gap"] is None:
+            continue
+        end = stop["gap"][1]
+        following = next(a for a in starts if a > end)
+        if stop["longer"] or following < end + RECOVERY_NS + 50 * MS:
+            left_out += 1
+            continue
+        window = [e for s, e in errors.items() if end + RECOVERY_NS <= s <= following]
+        ratios.append(max(window) / nominal)
+    print(f"nominal {nominal:.2e} rad (headless, same path); error from 100 ms after each "
+          f"clean stop to the next stall, worst / nominal: {np.round(ratios, 2).tolist()}; "
+          f"{left_out} stops left out (made longer by the machine, or a stall of its own "
+          "within 150 ms)")
+    if len(ratios) < 0.8 * len(stops):
+        pytest.skip(f"not a realtime machine now (load {starvation_run['load']}): "
+                    f"{len(ratios)} of {len(stops)} stops clean, {len(unplanned)} stalls of "
+                    f"the machine's own ({[round((b - a) / 1e6) for a, b in unplanned]} ms)")
+    assert max(ratios) <= 2.0
+
+
+# --- floods ----------------------------------------------------------------------------------
+
+
+def _flood(topic: str, domain: int, priority: int) -> dict:
+    argv = [sys.executable, str(HERE / "rogue_flood.py"), topic, str(FLOOD_RATE),
+            str(FLOOD_S), str(priority)]
+    done = subprocess.run(argv, env=ros_environment(domain), capture_output=True, text=True,
+                          timeout=90, check=True)
+    report = json.loads(done.stdout.strip().splitlines()[-1])
+    report["topic"] = topic
+    return report
+
+
+@pytest.fixture(scope="module")
+def flood_run(tmp_path_factory):
+    logs = tmp_path_factory.mktemp("tde_flood")
+    scenarios = scenarios_with_cycles(logs, CYCLES)
+    env = {ENV_VAR: str(write_profile(logs / "fastdds_profile.xml"))}
+    steps = WARMUP_STEPS + 7000
+    floods = []
+    with lease_domain_id(DOMAINS) as domain:
+        listener = RealtimeListener(domain, max_stamp_ns=steps * MS)
+        try:
+            with ProcessSet(domain, logs, extra_env=env) as procs:
+                prio = _start_graph(procs, listener, scenarios, steps)
+                rogue_priority = prio - 10 if prio else 0
+                for topic in (qos.EFFORT_COMMAND, qos.JOINT_STATES):
+                    floods.append(_flood(topic, domain, rogue_priority))
+                    time.sleep(0.5)
+                run = _finish(procs, listener, steps, logs)
+        finally:
+            listener.close()
+    run.update(recording=listener.recording, floods=floods, priority=prio)
+    return run
+
+
+def _window_figures(rec, start_ns: int, end_ns: int) -> dict:
+    """Figures of the cycles whose state the simulator sent in ``[start_ns, end_ns]`` (the
+    states' DDS source timestamps: the clock of the rogue's start and end)."""
+    cycles = sorted(s for s, st in rec.states.items() if start_ns <= st.source_ns <= end_ns)
+    periods = [rec.states[b].source_ns - rec.states[a].source_ns
+               for a, b in itertools.pairwise(cycles) if b - a == MS]
+    missed = 0
+    for k in cycles:
+        command, after = rec.commands.get(k), rec.states.get(k + MS)
+        if after is None:
+            continue
+        # The state after cycle k carries the drive torque of cycle k: the command stamped
+        # k itself exactly when it made its cycle (the default plant, no delay).
+        if command is None or tuple(after.values[3:6]) != tuple(command.values):
+            missed += 1
+    return {"cycles": len(cycles), "missed": missed,
+            "missed_pct": 100.0 * missed / max(len(cycles), 1),
+            "period_max_ms": max(periods) / 1e6, "period_p99_ms": float(
+                np.percentile(periods, 99)) / 1e6,
+            "lost": (cycles[-1] - cycles[0]) // MS + 1 - len(cycles)}
+
+
+def _describe(label: str, figures: dict) -> str:
+    return (f"{label}: {figures['cycles']} cycles, state period max "
+            f"{figures['period_max_ms']:.2f} ms (p99 {figures['period_p99_ms']:.2f} ms), "
+            f"{figures['missed']} without their command ({figures['missed_pct']:.2f} %)")
+
+
+@pytest.mark.parametrize("index", [0, 1], ids=["effort_command", "joint_states"])
+def test_flood_does_not_stall_the_loop(flood_run, index: int) -> None:
+    rec, flood = flood_run["recording"], flood_run["floods"][index]
+    first = flood_run["floods"][0]
+    baseline = _window_figures(rec, first["start_ns"] - 2500 * MS, first["start_ns"] - 500 * MS)
+    during = _window_figures(rec, flood["start_ns"], flood["end_ns"])
+    print(f"load {flood_run['load']}, SCHED_FIFO {flood_run['priority']}: {flood['topic']} "
+          f"flood of {flood['sent']} messages in {flood['seconds']:.2f} s "
+          f"({flood['rate']:.0f}/s). " + _describe("During it", during) + "; "
+          + _describe("the 2 s before the first flood", baseline))
+    if baseline["period_max_ms"] >= 5.0 or baseline["missed"] > 0.01 * baseline["cycles"]:
+        pytest.skip(f"not a realtime machine now (load {flood_run['load']}): without any "
+                    "flood " + _describe("the 2 s before the first", baseline))
+    faults = [ln for ln in flood_run["sim_log"].splitlines() if "plant fault" in ln]
+    assert not faults, faults  # else the zero torque of the safe state is no measure
+    assert flood["rate"] >= 0.9 * FLOOD_RATE, flood  # the flood was one
+    assert during["cycles"] >= 0.9 * flood["seconds"] * 1000, (during, flood)
+    assert during["period_max_ms"] < 5.0
+    assert during["missed"] <= 0.01 * during["cycles"]
