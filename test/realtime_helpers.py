@@ -4,8 +4,8 @@ timestamps, and the realtime graph itself, started as real processes.
 Timing is measured from stamps and source timestamps, never from the test's own wall
 clock: on a shared 2-core machine the test process is one of many. Where the kernel
 permits SCHED_FIFO (root, CAP_SYS_NICE, ``ulimit -r``) the graph runs at
-:data:`GRAPH_PRIORITY`, the listener just below it, so the other jobs cannot starve them;
-elsewhere everything runs under normal scheduling and the tests say so.
+:data:`GRAPH_PRIORITY`, so the other jobs cannot starve it, and the listener below every
+graph (:data:`LISTENER_PRIORITY`); elsewhere everything runs under normal scheduling.
 :data:`GRAPH_PRIORITY` is above the runner's default 50 on purpose: on this shared machine
 other realtime graphs (benchmarks, other tests) run at 50, and SCHED_FIFO does not share a
 core between equal priorities; a 1 kHz robot loop is the top priority of its machine.
@@ -29,9 +29,10 @@ from delta_common.config import load_scenarios
 from delta_common.realtime import fifo_permitted
 
 GRAPH_PRIORITY = 80
-#: Below every graph of the machine (theirs run at 50): it only copies bytes, and must not
-#: add to the realtime load that makes the kernel throttle SCHED_FIFO (95 % per second).
-LISTENER_PRIORITY = 30
+#: The listener runs under SCHED_FIFO below every graph of the machine (theirs at 50): at
+#: normal scheduling, even at nice -10, it lost whole seconds of states on the loaded
+#: machine. It only copies bytes.
+LISTENER_PRIORITY = 45
 MS = 1_000_000
 
 
@@ -76,8 +77,9 @@ class Recording:
 
 class RealtimeListener:
     """Takes ``/joint_states``, ``/effort_command``, ``/reference`` and ``/diagnostics`` in
-    its own thread (a FastLoop, messages with their sample info), SCHED_FIFO where
-    permitted (its DDS threads too: they are created under it). Per stamp the first
+    its own thread (a FastLoop, messages with their sample info), SCHED_FIFO
+    :data:`LISTENER_PRIORITY` where permitted (its DDS threads too: they are created under
+    it), best effort (it cannot hold the graph's writers up). Per stamp the first
     sample is kept (the graph's comes first), and stamps beyond ``max_stamp_ns`` are
     dropped: what a rogue publisher sends is not recorded."""
 
@@ -85,6 +87,7 @@ class RealtimeListener:
                  max_stamp_ns: int = 10**12) -> None:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import JointState
         from trajectory_msgs.msg import JointTrajectory
 
@@ -102,7 +105,12 @@ class RealtimeListener:
             rclpy.init(context=self.context, domain_id=domain_id)
             self.node = rclpy.create_node("realtime_listener", context=self.context)
             self.loop = FastLoop(self.node, housekeeping_period_s=None)
-            depth = qos.data_qos(5000)
+            # Best effort: a reliable reader that falls behind makes the graph's reliable
+            # writers block (Fast DDS's max_blocking_time, 100 ms: seen as 101 ms state
+            # periods); a best-effort one only loses samples, which the tests count.
+            depth = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5000,
+                               reliability=ReliabilityPolicy.BEST_EFFORT,
+                               durability=DurabilityPolicy.VOLATILE)
             self.subs = {
                 "states": (self.loop.create_subscription(JointState, qos.JOINT_STATES, depth,
                                                          raw=True), joint_states_codec()),
@@ -201,3 +209,51 @@ def scenarios_with_cycles(folder: Path, cycles: int) -> str:
 
 def stamp_of(raw: bytes) -> int:
     return stamp_ns(raw)
+
+
+FLOOR_PROBE = """
+import os, sys, time, json
+priority, seconds = int(sys.argv[1]), float(sys.argv[2])
+if priority:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError:
+        pass
+late, n = [], int(seconds * 1000)
+tick = time.perf_counter_ns()
+for _ in range(n):
+    tick += 1_000_000
+    wait = tick - time.perf_counter_ns()
+    if wait > 0:
+        time.sleep(wait / 1e9)
+    late.append(time.perf_counter_ns() - tick)
+late.sort()
+print(json.dumps({"ticks": n, "p99_us": late[int(0.99 * n)] / 1e3, "max_ms": late[-1] / 1e6,
+                  "over_1ms": sum(x > 1_000_000 for x in late),
+                  "over_5ms": sum(x > 5_000_000 for x in late)}))
+"""
+
+
+def platform_floor(priority: int, seconds: float = 2.0) -> dict:
+    """The machine's own floor: a bare 1 kHz timer loop (no DDS, no work) in a child process
+    at ``priority`` for ``seconds``, as docs/benchmarks.md's realtime section runs it. A
+    tick more than 5 ms late is a stall no program could hide (hypervisor steal, the
+    kernel throttling SCHED_FIFO)."""
+    import json
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", FLOOR_PROBE, str(priority), str(seconds)],
+                          capture_output=True, text=True, timeout=60, check=True)
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    result["load"] = os.getloadavg()
+    with open("/proc/stat") as stat:
+        result["cpu_line"] = stat.readline().split()
+    return result
+
+
+def describe_floor(floor: dict) -> str:
+    return (f"a bare 1 kHz timer loop at the same priority: {floor['over_5ms']} of "
+            f"{floor['ticks']} ticks more than 5 ms late, {floor['over_1ms']} more than 1 ms, "
+            f"p99 {floor['p99_us']:.0f} us, max {floor['max_ms']:.1f} ms "
+            f"(load {tuple(round(x, 1) for x in floor['load'])})")

@@ -5,10 +5,11 @@ The realtime graph (simulator and controller ``mode:=realtime``, the trajectory 
 clock at 1 kHz; a listener in this process records states, commands and references with
 their DDS source timestamps. Everything is measured from stamps and source timestamps.
 Where the kernel permits it the graph runs under SCHED_FIFO 80 (above the runner's
-default 50, at which other realtime jobs of this shared machine run), the listener at 30
-(it only keeps bytes), the rogue publisher at 70 and the thread that stops the controller
-at 85, so the other
-jobs do not decide the result (realtime_helpers.py).
+default 50, at which other realtime jobs of this shared machine run), the thread that
+stops the controller at 85, the rogue publisher at 70 (below the graph, but it must reach
+5k msg/s on a loaded machine), the listener at 45 (best effort: it only keeps bytes and
+cannot hold the graph's writers up). So the other jobs do not decide the result
+(realtime_helpers.py).
 
 * Starvation: the controller is stopped (SIGSTOP) for 20 ms every 200 ms for 5 s. The
   largest command stays within 1.2 times the drive's limit, no plant fault, and 100 ms
@@ -47,7 +48,9 @@ from graph_helpers import node_argv
 from realtime_helpers import (
     MS,
     RealtimeListener,
+    describe_floor,
     graph_priority,
+    platform_floor,
     scenarios_with_cycles,
     thread_priority,
 )
@@ -67,6 +70,7 @@ WARMUP_STEPS = 1000
 STOP_S, STOP_EVERY_S, STOPPING_S = 0.020, 0.200, 5.0
 RECOVERY_NS = 100 * MS
 FLOOD_RATE, FLOOD_S = 5000.0, 2.0
+ROGUE_PRIORITY = 70  # SCHED_FIFO below the graph: at nice -20 it reached only 2.7k msg/s
 LIMIT = load_robot_config().drive_torque_limit
 HERE = Path(__file__).resolve().parent
 PROFILE = os.environ.get("TDE_PROFILE", "1") == "1"
@@ -117,7 +121,20 @@ def _errors(rec) -> dict[int, float]:
 
 
 @pytest.fixture(scope="module")
-def starvation_run(tmp_path_factory):
+def floor() -> dict:
+    """The machine's floor, measured before the graphs run (and reported by every test)."""
+    return platform_floor(graph_priority())
+
+
+def _require_realtime_machine(floor: dict) -> None:
+    """Skip when the machine itself cannot hold a 1 kHz loop now: a bare timer loop at
+    the graph's priority stalled more than 5 ms (no graph could meet a 5 ms bound)."""
+    if floor["over_5ms"] > 0:
+        pytest.skip("not a realtime machine now: " + describe_floor(floor))
+
+
+@pytest.fixture(scope="module")
+def starvation_run(tmp_path_factory, floor):
     logs = tmp_path_factory.mktemp("tde_starvation")
     scenarios = scenarios_with_cycles(logs, CYCLES)
     env = {ENV_VAR: str(write_profile(logs / "fastdds_profile.xml"))} if PROFILE else {}
@@ -195,7 +212,8 @@ def _platform_check(run) -> None:
                     f"their limit: {fault.split(': ', 1)[-1]}")
 
 
-def test_starved_controller_commands_stay_within_the_limit(starvation_run) -> None:
+def test_starved_controller_commands_stay_within_the_limit(starvation_run, floor) -> None:
+    print(describe_floor(floor))
     rec = starvation_run["recording"]
     stops, unplanned = _stalls(starvation_run)
     largest = max(max(abs(v) for v in c.values) for c in rec.commands.values())
@@ -205,6 +223,7 @@ def test_starved_controller_commands_stay_within_the_limit(starvation_run) -> No
           f"({[round((b - a) / 1e6) for a, b in unplanned]} ms); largest command "
           f"{largest:.3f} N*m (limit {LIMIT:.3f})")
     assert largest <= 1.2 * LIMIT
+    _require_realtime_machine(floor)
     _platform_check(starvation_run)
     seen = sum(1 for s in stops if s["gap"])
     if seen < 0.8 * len(stops) and unplanned:
@@ -215,12 +234,13 @@ def test_starved_controller_commands_stay_within_the_limit(starvation_run) -> No
     assert "plant fault" not in starvation_run["sim_log"]
 
 
-def test_starved_controller_recovers_within_100_ms(starvation_run) -> None:
+def test_starved_controller_recovers_within_100_ms(starvation_run, floor) -> None:
     """From 100 ms after each stop until the next stall, the error is within twice the
     nominal (the same law on the same path headless: what it does when nothing goes
     wrong). A stop the machine made longer, or one followed within 150 ms by a stall of
     the machine's own, is not the 20 ms stop of the issue: reported and left out; at
     least 80 % of the stops must be clean."""
+    _require_realtime_machine(floor)
     _platform_check(starvation_run)
     rec = starvation_run["recording"]
     errors = _errors(rec)
@@ -258,9 +278,9 @@ def test_starved_controller_recovers_within_100_ms(starvation_run) -> None:
 # --- floods ----------------------------------------------------------------------------------
 
 
-def _flood(topic: str, domain: int, priority: int) -> dict:
+def _flood(topic: str, domain: int) -> dict:
     argv = [sys.executable, str(HERE / "rogue_flood.py"), topic, str(FLOOD_RATE),
-            str(FLOOD_S), str(priority)]
+            str(FLOOD_S), str(ROGUE_PRIORITY if graph_priority() else 0)]
     done = subprocess.run(argv, env=ros_environment(domain), capture_output=True, text=True,
                           timeout=90, check=True)
     report = json.loads(done.stdout.strip().splitlines()[-1])
@@ -269,20 +289,20 @@ def _flood(topic: str, domain: int, priority: int) -> dict:
 
 
 @pytest.fixture(scope="module")
-def flood_run(tmp_path_factory):
+def flood_run(tmp_path_factory, floor):
     logs = tmp_path_factory.mktemp("tde_flood")
-    scenarios = scenarios_with_cycles(logs, CYCLES)
+    scenarios = scenarios_with_cycles(logs, 2 * CYCLES)  # moving throughout both floods
     env = {ENV_VAR: str(write_profile(logs / "fastdds_profile.xml"))}
-    steps = WARMUP_STEPS + 7000
+    # Each flood process takes a second or two to start and find its readers: room for both.
+    steps = WARMUP_STEPS + 15000
     floods = []
     with lease_domain_id(DOMAINS) as domain:
         listener = RealtimeListener(domain, max_stamp_ns=steps * MS)
         try:
             with ProcessSet(domain, logs, extra_env=env) as procs:
                 prio = _start_graph(procs, listener, scenarios, steps)
-                rogue_priority = prio - 10 if prio else 0
                 for topic in (qos.EFFORT_COMMAND, qos.JOINT_STATES):
-                    floods.append(_flood(topic, domain, rogue_priority))
+                    floods.append(_flood(topic, domain))
                     time.sleep(0.5)
                 run = _finish(procs, listener, steps, logs)
         finally:
@@ -306,11 +326,13 @@ def _window_figures(rec, start_ns: int, end_ns: int) -> dict:
         # k itself exactly when it made its cycle (the default plant, no delay).
         if command is None or tuple(after.values[3:6]) != tuple(command.values):
             missed += 1
+    if not periods:  # no two consecutive states in the window: the plant stood still
+        periods = [end_ns - start_ns]
     return {"cycles": len(cycles), "missed": missed,
             "missed_pct": 100.0 * missed / max(len(cycles), 1),
             "period_max_ms": max(periods) / 1e6, "period_p99_ms": float(
                 np.percentile(periods, 99)) / 1e6,
-            "lost": (cycles[-1] - cycles[0]) // MS + 1 - len(cycles)}
+            "lost": (cycles[-1] - cycles[0]) // MS + 1 - len(cycles) if cycles else 0}
 
 
 def _describe(label: str, figures: dict) -> str:
@@ -320,15 +342,24 @@ def _describe(label: str, figures: dict) -> str:
 
 
 @pytest.mark.parametrize("index", [0, 1], ids=["effort_command", "joint_states"])
-def test_flood_does_not_stall_the_loop(flood_run, index: int) -> None:
+def test_flood_does_not_stall_the_loop(flood_run, floor, index: int) -> None:
     rec, flood = flood_run["recording"], flood_run["floods"][index]
     first = flood_run["floods"][0]
     baseline = _window_figures(rec, first["start_ns"] - 2500 * MS, first["start_ns"] - 500 * MS)
     during = _window_figures(rec, flood["start_ns"], flood["end_ns"])
+    whole = _window_figures(rec, 0, 2**62)
+    sim = (rec.reports.get("delta_simulator") or [{}])[-1]
+    print(f"whole run: {whole['missed']} of {whole['cycles']} cycles without their command by "
+          f"the states' efforts; the simulator's own count: {sim.get('missed cycles')} missed "
+          f"cycles in {sim.get('steps')} steps (its last report)")
     print(f"load {flood_run['load']}, SCHED_FIFO {flood_run['priority']}: {flood['topic']} "
           f"flood of {flood['sent']} messages in {flood['seconds']:.2f} s "
           f"({flood['rate']:.0f}/s). " + _describe("During it", during) + "; "
           + _describe("the 2 s before the first flood", baseline))
+    print(describe_floor(floor))
+    _require_realtime_machine(floor)
+    assert flood["end_ns"] < max(st.source_ns for st in rec.states.values()), \
+        "the graph ended before the flood did"
     if baseline["period_max_ms"] >= 5.0 or baseline["missed"] > 0.01 * baseline["cycles"]:
         pytest.skip(f"not a realtime machine now (load {flood_run['load']}): without any "
                     "flood " + _describe("the 2 s before the first", baseline))
