@@ -51,6 +51,7 @@ STORAGE_PLUGINS: dict[str, StoragePlugin] = {
 
 _STOP = object()
 _ADD_TOPIC = object()
+_BATCH = object()
 
 
 def _describe_os_error(exc: OSError, path: Path) -> str:
@@ -83,6 +84,11 @@ class BagRecorder:
     Thread-safe for :meth:`add_topic` and :meth:`write` (any thread); all rosbags calls
     happen on the writer thread. Use as a context manager or call :meth:`open` /
     :meth:`close`.
+
+    ``threaded=False``: no writer thread; the caller's thread writes and flushes (with
+    :meth:`write_batch`, once per batch). For a recorder composed with other nodes on one
+    thread (``delta_compose``): a writer thread would take the GIL from their loops at
+    every batch, and make them wait for it up to the interpreter's switch interval (5 ms).
     """
 
     def __init__(
@@ -92,6 +98,7 @@ class BagRecorder:
         storage: str = "mcap",
         flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S,
         custom_data: Mapping[str, str] | None = None,
+        threaded: bool = True,
     ) -> None:
         if storage not in STORAGE_PLUGINS:
             raise RecorderError(
@@ -112,6 +119,8 @@ class BagRecorder:
         self._connections: dict[str, Any] = {}
         self._error: RecorderError | None = None
         self._closed = False
+        self.threaded = threaded
+        self._next_flush = 0.0
         self.stats = RecordStats()
 
     # -- life cycle ---------------------------------------------------------------------
@@ -129,6 +138,17 @@ class BagRecorder:
                 raise RecorderError(f"cannot create bag folder {parent}: {reason}") from None
         if not parent.is_dir():
             raise RecorderError(f"cannot create bag {self.path}: {parent} is not a folder")
+        if not self.threaded:
+            try:
+                self._writer = self._open_writer()
+            except RecorderError:
+                self._closed = True
+                raise
+            except Exception as exc:  # sqlite3.OperationalError and the like
+                self._closed = True
+                raise RecorderError(f"cannot create bag {self.path}: {exc}") from None
+            self._next_flush = time.monotonic() + self.flush_interval_s
+            return self
         # rosbags' sqlite3 writer must be used from the thread that opened it: the writer
         # thread opens the bag and reports the outcome here.
         opened = threading.Event()
@@ -202,12 +222,42 @@ class BagRecorder:
             self._topics[topic] = msgtype
             self.stats.received[topic] = 0
             self.stats.written[topic] = 0
-        self._queue.put((_ADD_TOPIC, topic, msgtype, tuple(offered_qos)))
+        self._submit((_ADD_TOPIC, topic, msgtype, tuple(offered_qos)))
 
     def write(self, topic: str, timestamp_ns: int, data: bytes) -> None:
         """Queue one serialized (CDR) message of ``topic`` received at ``timestamp_ns``."""
         self.stats.received[topic] = self.stats.received.get(topic, 0) + 1
-        self._queue.put((topic, timestamp_ns, data))
+        self._submit((topic, timestamp_ns, data))
+
+    def write_batch(self, items: list[tuple[str, int, bytes]]) -> None:
+        """Queue ``(topic, timestamp_ns, data)`` messages at once: the writer thread wakes
+        once for them all (a polling recorder hands over each poll's messages so; in a
+        composed process every wake-up of this thread takes the GIL from the loops)."""
+        if not items:
+            return
+        received = self.stats.received
+        for topic, _stamp, _data in items:
+            received[topic] = received.get(topic, 0) + 1
+        self._submit((_BATCH, items))
+
+    def _submit(self, item: tuple[Any, ...]) -> None:
+        """To the writer thread, or (``threaded=False``) written here and now."""
+        if self.threaded:
+            self._queue.put(item)
+            return
+        writer = self._writer
+        if writer is None or self._closed:
+            raise RecorderError(f"bag {self.path} is not open")
+        if item[0] is _BATCH:
+            for message in item[1]:
+                self._handle(writer, message)
+            if len(item[1]) > self.stats.max_queue_length:
+                self.stats.max_queue_length = len(item[1])
+        else:
+            self._handle(writer, item)
+        if time.monotonic() >= self._next_flush:
+            self._flush(writer)
+            self._next_flush = time.monotonic() + self.flush_interval_s
 
     def close(self, timeout_s: float | None = None) -> RecordStats:
         """Drain the queue, close the bag (metadata.yaml written), stop the thread.
@@ -219,6 +269,9 @@ class BagRecorder:
             self._closed = True
             self._queue.put(_STOP)
             self._thread.join(timeout_s)
+        if not self._closed and not self.threaded and self._writer is not None:
+            self._closed = True
+            self._finish(self._writer)
         self._closed = True
         if self._error is not None:
             raise self._error
@@ -251,8 +304,13 @@ class BagRecorder:
                 if item is _STOP:
                     stop = True
                     break
-                self._handle(writer, item)
-                batch += 1
+                if item[0] is _BATCH:
+                    for message in item[1]:
+                        self._handle(writer, message)
+                    batch += len(item[1])
+                else:
+                    self._handle(writer, item)
+                    batch += 1
                 try:
                     item = self._queue.get_nowait()
                 except queue.Empty:

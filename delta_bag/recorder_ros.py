@@ -49,6 +49,7 @@ from delta_bag.errors import (
 )
 from delta_bag.recorder import DEFAULT_FLUSH_INTERVAL_S, STORAGE_PLUGINS, BagRecorder
 from delta_bag.ros_glue import message_class, qos_to_bag, subscription_qos
+from delta_common import cooperative
 from delta_common.cdr import stamp_ns
 from delta_common.cooperative import pause
 from delta_common.fast_loop import FastLoop
@@ -187,8 +188,11 @@ class Recorder:
         if value("law").value:
             custom[graph.META_LAW] = value("law").value
         path = value("bag_path").value
+        # Composed with other nodes on one thread (delta_compose): write in this loop, no
+        # writer thread (BagRecorder, threaded=False).
         return BagRecorder(Path(path) if path else default_bag_path(), storage=self.storage,
-                           flush_interval_s=self.flush_interval_s, custom_data=custom)
+                           flush_interval_s=self.flush_interval_s, custom_data=custom,
+                           threaded=cooperative.current() is None)
 
     def _on_next_bag(self, _request: Trigger.Request, response: Trigger.Response) -> Any:
         """Close the bag with everything waiting; open the next (see the module doc)."""
@@ -275,10 +279,12 @@ class Recorder:
         return self._clock_sim[i - 1] if i else self._batch_start_sim_ns
 
     def take_all(self, order: list[tuple[TopicTap, Any]]) -> int:
-        """Take every waiting message of every subscription; ``/clock`` comes first."""
+        """Take every waiting message of every subscription; ``/clock`` comes first. The
+        batch goes to the bag writer at once (one wake-up of its thread per poll)."""
         taken = 0
         take = self.loop.take_with_info
-        write = self.recorder.write
+        batch: list[tuple[str, int, bytes]] = []
+        write = batch.append
         sim = self.use_sim_time
         self._batch_start_sim_ns = self.sim_time_ns
         clock_received, clock_sim = self._clock_received, self._clock_sim
@@ -305,9 +311,10 @@ class Recorder:
                     self._add(tap)
                 stamp = (self.sim_time_ns if is_clock else self._sim_time_at(received)) \
                     if sim else received
-                write(tap.name, stamp, data)
+                write((tap.name, stamp, data))
                 if tap.latched:
                     tap.last = data
+        self.recorder.write_batch(batch)
         return taken
 
     def run(self) -> None:

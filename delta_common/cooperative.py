@@ -46,6 +46,8 @@ from delta_common.stop import STOP, StopRequested
 __all__ = ["CooperativeScheduler", "Task", "current", "pause"]
 
 _SCHEDULER: dict[str, CooperativeScheduler | None] = {"current": None}
+#: Seconds between two looks at the parked loops' services while the hub never blocks.
+SERVICE_CHECK_S = 0.01
 
 
 def current() -> CooperativeScheduler | None:
@@ -116,6 +118,9 @@ class CooperativeScheduler:
         STOP.add_waker(self._guard.trigger, context)
         self._wait_set: Any = None
         self._capacity = (-1, -1)
+        #: Set once the hub saw a stop (signal, or the ROS context shut down): every
+        #: parked loop's wait then raises StopRequested.
+        self.stopping = False
         #: Hub iterations and waits that returned at once (for the benchmark's profile).
         self.iterations = 0
 
@@ -200,9 +205,17 @@ class CooperativeScheduler:
 
         ``after_first_pass`` is called once every loop has run up to its first wait (the
         nodes are made: e.g. to check what they declared).
+
+        One hub iteration: run every loop whose wait is over (rank order), then look at the
+        parked ones' subscriptions without blocking; only if none is ready (or
+        :data:`SERVICE_CHECK_S` after the last time) wait, blocking, for their
+        subscriptions and services at once. A lockstep graph is never idle (each step
+        readies the next loop at once), and the ~30 service handles of four nodes would
+        otherwise cost every iteration (measured: the largest item of the hub's own time).
         """
         tasks = self._tasks
         first = True
+        next_service_check = 0.0
         while True:
             for task in tasks:  # rank order
                 if task.state is TaskState.RUNNABLE:
@@ -221,31 +234,54 @@ class CooperativeScheduler:
                     return
                 continue
             self.iterations += 1
-            n_subs = sum(len(t.subscriptions) for t in waiting)
-            n_services = sum(len(t.services) for t in waiting)
-            ws = self._wait_set_for(n_subs, n_services)
-            ws.clear_entities()
-            for t in waiting:
-                for handle in t.subscriptions:
-                    ws.add_subscription(handle)
+            now = time.monotonic()
+            # First a look without blocking and without the services (the common case of
+            # a lockstep graph: the loop that just parked has readied another one).
+            stop = STOP.requested  # asked without a signal (STOP.request): no guard trigger
+            ready = False
+            if not stop and now < next_service_check:
+                ready = self._poll(waiting, 0.0, False, now)
+            if not ready:
+                next_service_check = now + SERVICE_CHECK_S
+                timeout = 0.0 if stop else max(0.0, min(t.deadline for t in waiting) - now)
+                self._poll(waiting, timeout, True, now, stop)
+
+    def _poll(self, waiting: list[Task], timeout: float, with_services: bool, now: float,
+              stop: bool = False) -> bool:
+        """One rcl wait over the parked loops (their services too if ``with_services``);
+        mark the loops whose wait is over runnable; whether any is."""
+        n_subs = sum(len(t.subscriptions) for t in waiting)
+        n_services = sum(len(t.services) for t in waiting) if with_services else 0
+        ws = self._wait_set_for(n_subs, n_services)
+        ws.clear_entities()
+        for t in waiting:
+            for handle in t.subscriptions:
+                ws.add_subscription(handle)
+            if with_services:
                 for handle in t.services:
                     ws.add_service(handle)
-            ws.add_guard_condition(self._guard.handle)
+        ws.add_guard_condition(self._guard.handle)
+        ws.wait(int(timeout * 1e9))
+        if timeout > 0.0:
             now = time.monotonic()
-            timeout = max(0.0, min(t.deadline for t in waiting) - now)
-            if STOP.requested:  # asked without a signal (STOP.request): no guard trigger
-                timeout = 0.0
-            ws.wait(int(timeout * 1e9))
-            now = time.monotonic()
-            stop = STOP.requested or not self.context.ok()
-            sub_slot = service_slot = 0
-            for t in waiting:
-                flags = [ws.is_ready("subscription", sub_slot + i)
-                         for i in range(len(t.subscriptions))]
-                sub_slot += len(t.subscriptions)
-                served = any(ws.is_ready("service", service_slot + i)
-                             for i in range(len(t.services)))
-                service_slot += len(t.services)
-                if stop or served or now >= t.deadline or any(flags):
-                    t.result = (flags, served)
-                    t.state = TaskState.RUNNABLE
+        is_ready = ws.is_ready
+        if is_ready("guard_condition", 0) or (with_services and not self.context.ok()):
+            stop = True
+        if stop:
+            self.stopping = True
+        sub_slot = service_slot = 0
+        any_runnable = False
+        for t in waiting:
+            count = len(t.subscriptions)
+            flags = [is_ready("subscription", sub_slot + i) for i in range(count)]
+            sub_slot += count
+            served = False
+            if with_services:
+                count = len(t.services)
+                served = any(is_ready("service", service_slot + i) for i in range(count))
+                service_slot += count
+            if stop or served or now >= t.deadline or True in flags:
+                t.result = (flags, served)
+                t.state = TaskState.RUNNABLE
+                any_runnable = True
+        return any_runnable

@@ -182,6 +182,8 @@ class FastLoop:
 
     def _rebuild_wait_set(self) -> None:
         self._position = {id(sub): i for i, sub in enumerate(self._subs)}
+        #: Subscription subsets of :meth:`wait` (by the subscriptions' ids) -> indices, handles.
+        self._subsets: dict[tuple[int, ...] | None, tuple[tuple[int, ...], list[Any]]] = {}
         self._wait_set = _rclpy.WaitSet(len(self._subs), 1, 0, 0, len(self._service_handles),
                                         0, self.context.handle)
         self._ready = [False] * len(self._subs)
@@ -204,23 +206,25 @@ class FastLoop:
         to a watched service is served here, and the wait returns (False unless a
         subscription has data too).
         """
-        self._check_stop()
+        if STOP.signal is not None:
+            raise StopRequested()
         if time.monotonic() >= self._next_housekeeping:
             self.housekeeping()
-        if subscriptions is None:
-            indices: Sequence[int] = range(len(self._sub_handles))
-        else:
-            position = self._position
-            indices = [position[id(sub)] for sub in subscriptions]
+        key = None if subscriptions is None else tuple(map(id, subscriptions))
+        subset = self._subsets.get(key)
+        if subset is None:
+            subset = self._subset(subscriptions)
+        indices, handles = subset
         scheduler = self._scheduler
         if scheduler is not None and scheduler.in_task():
-            flags, served = scheduler.block([self._sub_handles[i] for i in indices],
-                                            self._service_handles, timeout_s)
+            flags, served = scheduler.block(handles, self._service_handles, timeout_s)
+            if STOP.signal is not None or scheduler.stopping:
+                raise StopRequested()
         else:
             ws = self._wait_set
             ws.clear_entities()
-            for i in indices:
-                ws.add_subscription(self._sub_handles[i])
+            for handle in handles:
+                ws.add_subscription(handle)
             for handle in self._service_handles:
                 ws.add_service(handle)
             ws.add_guard_condition(self._guard.handle)
@@ -228,18 +232,30 @@ class FastLoop:
             flags = [ws.is_ready("subscription", slot) for slot in range(len(indices))]
             served = any(ws.is_ready("service", slot)
                          for slot in range(len(self._service_handles)))
-        self._check_stop()
+            self._check_stop()
         if served:
             self.serve()
-        any_ready = False
         ready_flags = self._ready
         for i in range(len(ready_flags)):
             ready_flags[i] = False
         for slot, i in enumerate(indices):
-            ready = flags[slot]
-            ready_flags[i] = ready
-            any_ready = any_ready or ready
-        return any_ready
+            ready_flags[i] = flags[slot]
+        return True in flags
+
+    def _subset(self, subscriptions: Sequence[Any] | None) -> tuple[tuple[int, ...],
+                                                                    list[Any]]:
+        """``(indices, handles)`` of ``subscriptions`` (None: all), kept for the next wait."""
+        if subscriptions is None:
+            indices = tuple(range(len(self._sub_handles)))
+            key = None
+        else:
+            position = self._position
+            indices = tuple(position[id(sub)] for sub in subscriptions)
+            key = tuple(map(id, subscriptions))
+        subset = (indices, [self._sub_handles[i] for i in indices])
+        if len(self._subsets) < 64:
+            self._subsets[key] = subset
+        return subset
 
     def ready(self, sub: Any) -> bool:
         """Whether ``sub`` had data at the last :meth:`wait` (it may still be empty)."""
