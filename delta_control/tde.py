@@ -194,7 +194,9 @@ class TimeDelayEstimator:
             delayed[:] = 0.0
         carry = self._carry
         np.subtract(self.torque_law, delayed, out=carry)
-        np.clip(carry, self._carry_lower, self._carry_upper, out=carry)
+        # Clipped with maximum/minimum: np.clip costs ~4x more on 3-vectors (1 kHz).
+        np.maximum(carry, self._carry_lower, out=carry)
+        np.minimum(carry, self._carry_upper, out=carry)
         np.add(delayed, carry, out=delayed)
 
     def update(
@@ -236,7 +238,8 @@ class TimeDelayEstimator:
         if self._literal:
             np.copyto(self.command, law)
         else:
-            np.clip(law, self._lower, self._upper, out=self.command)
+            np.maximum(law, self._lower, out=self.command)
+            np.minimum(self.command, self._upper, out=self.command)
         if sent:
             np.copyto(self.sent, self.command)
             self._command_age = 0
