@@ -18,7 +18,7 @@ CONSOLE_SCRIPTS = [
     "delta_visualizer = delta_common.node_main:delta_visualizer",
     "delta_compose = delta_common.compose:main",
     "delta_experiment = delta_experiment.cli:main",
-    "delta_bench = delta_experiment.bench:main",
+    "delta_bench = delta_bench.suite:main",
     "delta_study = delta_experiment.study:main",
 ]
 
@@ -29,7 +29,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml", "README.md"]),
-        (f"share/{PACKAGE}/config", glob("config/*.yaml")),
+        (f"share/{PACKAGE}/config", glob("config/*.yaml") + glob("config/*.xml")),
         (f"share/{PACKAGE}/config/can", glob("config/can/*.eds")),
         (f"share/{PACKAGE}/config/foxglove", glob("config/foxglove/*.json")),
         (f"share/{PACKAGE}/config/rviz", glob("config/rviz/*.rviz")),

@@ -22,13 +22,12 @@ from collections.abc import Collection
 from typing import Any, BinaryIO
 
 import numpy as np
+from mcap.opcode import Opcode
 from rosbags.rosbag2.storage_mcap import decompress
 
 from delta_bag.errors import BagFormatError
 from delta_common.cdr import MessageBlock
 
-_OP_MESSAGE = 0x05
-_OP_MESSAGE_INDEX = 0x07
 #: Message record: opcode(1) length(8) channel(2) sequence(4) log_time(8) publish_time(8).
 _MESSAGE_HEADER = 1 + 8 + 22
 _CHUNK_FIXED = 1 + 8 + 8 + 8 + 8 + 4  # op, length, start, end, uncompressed size, crc
@@ -66,7 +65,8 @@ def read_channels(
     for chunk in chunks:
         head = _read_exact(bio, chunk.chunk_start_offset, _CHUNK_FIXED, "chunk header")
         op, length, _t0, _t1, size, crc = struct.unpack("<BQQQQI", head)
-        if op != 0x06 or length + 9 != chunk.chunk_length or size != chunk.uncompressed_size:
+        if (op != Opcode.CHUNK or length + 9 != chunk.chunk_length
+                or size != chunk.uncompressed_size):
             raise BagFormatError(f"MCAP chunk at byte {chunk.chunk_start_offset} does not match "
                                  "the file's chunk index")
         data_at = chunk.chunk_start_offset + _CHUNK_FIXED + 4 + len(chunk.compression) + 8
@@ -82,7 +82,7 @@ def read_channels(
                 continue
             head = _read_exact(bio, index_at, 1 + 8 + 2 + 4, "message index")
             op, _length, channel, size = struct.unpack("<BQHI", head)
-            if op != _OP_MESSAGE_INDEX or channel != cid or size % 16:
+            if op != Opcode.MESSAGE_INDEX or channel != cid or size % 16:
                 raise BagFormatError(f"MCAP message index at byte {index_at} is damaged")
             pairs = np.frombuffer(_read_exact(bio, index_at + 15, size, "message index"),
                                   dtype="<u8").reshape(-1, 2)
@@ -92,7 +92,7 @@ def read_channels(
             if np.any(offsets < 0) or np.any(offsets + _MESSAGE_HEADER > buf.size):
                 raise BagFormatError(f"MCAP message index at byte {index_at} points outside "
                                      "its chunk")
-            if np.any(buf[offsets] != _OP_MESSAGE) or np.any(
+            if np.any(buf[offsets] != Opcode.MESSAGE) or np.any(
                 _gather_u16(buf, offsets + 9) != cid
             ):
                 raise BagFormatError(f"MCAP message index at byte {index_at} does not match "

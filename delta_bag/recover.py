@@ -3,9 +3,10 @@
 A recorder that is killed never writes ``metadata.yaml``, and its MCAP file has no summary
 and no footer (its sqlite3 file has no metadata row). Everything flushed before the kill
 is still in the storage file (:mod:`delta_bag.recorder` flushes every
-``flush_interval_s``): this module scans it record by record up to the last complete one
-(MCAP: every complete chunk; sqlite3: every committed message), and writes a complete bag
-with ``rosbags`` — the same job as ``ros2 bag reindex``, which is not available here.
+``flush_interval_s``): this module reads it record by record up to the last complete one
+(MCAP: every complete chunk, read with ``mcap``'s ``StreamReader``; sqlite3: every
+committed message), and writes a complete bag with ``rosbags`` — the same job as
+``ros2 bag reindex``, which is not available here.
 
 By default the bag is repaired in place: the recovered storage file and ``metadata.yaml``
 take the original's place, and the original file is kept beside them with the suffix
@@ -27,6 +28,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import EndOfFile, InvalidMagic
+from mcap.records import Channel, DataEnd, Message, Schema
+from mcap.stream_reader import StreamReader, read_magic
 from rosbags.interfaces import Qos
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.rosbag2.metadata import parse_qos
@@ -37,10 +42,6 @@ from delta_bag.errors import EXIT_BAD_INPUT, BagError, BagFormatError, BagNotFou
 from delta_bag.recorder import BAG_VERSION
 from delta_common.cdr import jazzy_typestore
 
-MCAP_MAGIC = b"\x89MCAP0\r\n"
-_U16 = struct.Struct("<H")
-_U32 = struct.Struct("<I")
-_U64 = struct.Struct("<Q")
 UNCLOSED_SUFFIX = ".unclosed"
 
 
@@ -64,122 +65,53 @@ class Salvage:
     stopped_at: str = ""
 
 
-def _string(buf: memoryview, pos: int) -> tuple[str, int]:
-    (n,) = _U32.unpack_from(buf, pos)
-    end = pos + 4 + n
-    if end > len(buf):
-        raise struct.error("string beyond record")
-    return bytes(buf[pos + 4:end]).decode(), end
-
-
-def _qos_from_channel_metadata(buf: memoryview) -> list[Qos]:
-    (size,) = _U32.unpack_from(buf, 0)
-    pos, end = 4, 4 + size
-    while pos < end:
-        key, pos = _string(buf, pos)
-        value, pos = _string(buf, pos)
-        if key == "offered_qos_profiles":
-            try:
-                return parse_qos(value)
-            except Exception:  # a damaged QoS string only loses the QoS
-                return []
-    return []
-
-
-def _decompress(data: bytes, compression: str) -> bytes:
-    if not compression:
-        return data
-    if compression == "zstd":
-        if sys.version_info >= (3, 14):  # pragma: no cover
-            from compression import zstd
-        else:
-            from backports import zstd
-        return zstd.decompress(data)
-    if compression == "lz4":
-        from lz4.frame import decompress  # type: ignore[import-untyped]
-
-        return decompress(data)
-    raise struct.error(f"chunk compression {compression!r}")
-
-
-class _McapScan:
-    def __init__(self) -> None:
-        self.schemas: dict[int, tuple[str, str]] = {}
-        self.channels: dict[int, SalvagedTopic] = {}
-        self.messages: list[tuple[str, int, bytes]] = []
-        self.stopped_at = ""
-
-    def records(self, buf: memoryview, pos: int, nested: bool) -> None:
-        while pos < len(buf):
-            if pos + 9 > len(buf):
-                self.stopped_at = f"incomplete record header at byte {pos}"
-                return
-            op = buf[pos]
-            (length,) = _U64.unpack_from(buf, pos + 1)
-            start, end = pos + 9, pos + 9 + length
-            if end > len(buf):
-                self.stopped_at = f"record truncated at byte {pos} (recorder killed)"
-                return
-            body = buf[start:end]
-            try:
-                if op in (0x02, 0x0F) and not nested:  # footer / data end: closed file
-                    self.stopped_at = "end of data section"
-                    return
-                self.record(op, body)
-            except (struct.error, UnicodeDecodeError, ValueError) as exc:
-                self.stopped_at = f"damaged record at byte {pos}: {exc}"
-                return
-            pos = end
-
-    def record(self, op: int, body: memoryview) -> None:
-        if op == 0x03:  # schema
-            (sid,) = _U16.unpack_from(body, 0)
-            name, pos = _string(body, 2)
-            _encoding, pos = _string(body, pos)
-            (n,) = _U32.unpack_from(body, pos)
-            self.schemas[sid] = (name, bytes(body[pos + 4:pos + 4 + n]).decode())
-        elif op == 0x04:  # channel
-            cid, sid = struct.unpack_from("<HH", body, 0)
-            topic, pos = _string(body, 4)
-            _encoding, pos = _string(body, pos)
-            msgtype, msgdef = self.schemas.get(sid, ("", ""))
-            if not msgtype:
-                raise ValueError(f"channel {topic} refers to unknown schema {sid}")
-            self.channels[cid] = SalvagedTopic(
-                topic, msgtype, msgdef, _qos_from_channel_metadata(body[pos:])
-            )
-        elif op == 0x05:  # message
-            cid, _seq, log_time = struct.unpack_from("<HIQ", body, 0)
-            channel = self.channels.get(cid)
-            if channel is None:
-                raise ValueError(f"message on unknown channel {cid}")
-            self.messages.append((channel.name, log_time, bytes(body[22:])))
-        elif op == 0x06:  # chunk
-            _t0, _t1, size, _crc = struct.unpack_from("<QQQI", body, 0)
-            compression, pos = _string(body, 28)
-            (n,) = _U64.unpack_from(body, pos)
-            if pos + 8 + n > len(body):
-                raise ValueError("chunk data beyond its record")
-            records = _decompress(bytes(body[pos + 8:pos + 8 + n]), compression)
-            if len(records) != size:
-                raise ValueError("chunk size mismatch")
-            inner = _McapScan()
-            inner.schemas, inner.channels = self.schemas, self.channels
-            inner.records(memoryview(records), 0, nested=True)
-            if inner.stopped_at:
-                raise ValueError(f"inside a chunk: {inner.stopped_at}")
-            self.messages.extend(inner.messages)
+def _qos_of(channel: Channel) -> list[Qos]:
+    try:
+        return parse_qos(channel.metadata.get("offered_qos_profiles", ""))
+    except Exception:  # a missing or damaged QoS string only loses the QoS
+        return []
 
 
 def salvage_mcap(path: Path) -> Salvage:
-    """Every complete record of an MCAP file (closed or not)."""
-    data = path.read_bytes()
-    if not data.startswith(MCAP_MAGIC):
-        raise BagFormatError(f"{path} is not an MCAP file (bad magic)")
-    scan = _McapScan()
-    scan.records(memoryview(data), len(MCAP_MAGIC), nested=False)
-    topics = {c.name: c for c in scan.channels.values()}
-    return Salvage("mcap", topics, scan.messages, scan.stopped_at)
+    """Every complete record of an MCAP file (closed or not), read in order by ``mcap``'s
+    :class:`~mcap.stream_reader.StreamReader` up to the first truncated or damaged one
+    (a chunk counts whole: a truncated chunk gives none of its messages)."""
+    schemas: dict[int, tuple[str, str]] = {}
+    channels: dict[int, SalvagedTopic] = {}
+    messages: list[tuple[str, int, bytes]] = []
+    stopped_at = ""
+    with path.open("rb") as stream:
+        try:
+            read_magic(ReadDataStream(stream))
+        except (InvalidMagic, EndOfFile, struct.error):
+            raise BagFormatError(f"{path} is not an MCAP file (bad magic)") from None
+        stream.seek(0)
+        records = StreamReader(stream, record_size_limit=path.stat().st_size).records
+        try:
+            for record in records:
+                if isinstance(record, Schema):
+                    schemas[record.id] = (record.name, record.data.decode())
+                elif isinstance(record, Channel):
+                    if record.schema_id not in schemas:
+                        raise ValueError(f"channel {record.topic} refers to unknown schema "
+                                         f"{record.schema_id}")
+                    msgtype, msgdef = schemas[record.schema_id]
+                    channels[record.id] = SalvagedTopic(record.topic, msgtype, msgdef,
+                                                        _qos_of(record))
+                elif isinstance(record, Message):
+                    if record.channel_id not in channels:
+                        raise ValueError(f"message on unknown channel {record.channel_id}")
+                    messages.append((channels[record.channel_id].name, record.log_time,
+                                     record.data))
+                elif isinstance(record, DataEnd):
+                    stopped_at = "end of data section"  # a closed file: the summary follows
+                    break
+        except EndOfFile:
+            stopped_at = f"record truncated after byte {stream.tell()} (recorder killed)"
+        except Exception as exc:  # damaged: mcap, struct, the decompressors raise assorted errors
+            stopped_at = f"damaged record before byte {stream.tell()}: {exc}"
+    topics = {c.name: c for c in channels.values()}
+    return Salvage("mcap", topics, messages, stopped_at)
 
 
 def salvage_sqlite(path: Path) -> Salvage:

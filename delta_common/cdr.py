@@ -12,7 +12,7 @@ numbers. :func:`layout_of` walks one message with the Jazzy type definitions of
   conversion, no serialization), :meth:`~FixedLayout.unpack` (the values read from a raw
   subscription's bytes) and :meth:`~FixedLayout.matches` (everything but stamp, values and
   alignment padding is byte for byte the template's; bytes of any other layout go to the
-  fallback of :mod:`delta_common.codecs`). Measured in scripts/bench_transport.py:
+  fallback of :mod:`delta_common.codecs`). Measured in delta_bench/transport.py:
   ``deserialize_message`` of a one-point JointTrajectory about 12-25 µs,
   ``publish(msg)`` about 5 µs; ``unpack`` and ``pack`` about 1-2 µs each,
   ``publish(bytes)`` about 1.5 µs.

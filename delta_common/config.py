@@ -46,10 +46,22 @@ def config_dir() -> Path:
 
 
 def config_path(name: str) -> Path:
-    """Path of a file in the config folder (``name`` with or without ``.yaml``)."""
-    if not name.endswith((".yaml", ".yml")):
+    """Path of a file in the config folder (``name`` without a suffix: ``name.yaml``)."""
+    if not Path(name).suffix:
         name += ".yaml"
     return config_dir() / name
+
+
+#: The environment variable Fast DDS reads its XML profiles from.
+FASTDDS_PROFILE_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
+
+
+def fastdds_profile_env() -> dict[str, str]:
+    """The environment that gives a node the graph's Fast DDS profile,
+    ``config/fastdds_profile.xml`` (larger shared memory, dead readers dropped fast;
+    docs/rosbags.md). The runner, the benchmarks and the node tests start every node with
+    it; nodes started by hand use Fast DDS's defaults unless it is set."""
+    return {FASTDDS_PROFILE_ENV: str(config_path("fastdds_profile.xml"))}
 
 
 def load_yaml(path: str | os.PathLike[str]) -> dict[str, Any]:

@@ -1,6 +1,6 @@
 """The 1 kHz loop of a node: one rclpy wait set, no executor. Uses rclpy.
 
-The choice (measured by scripts/bench_transport.py, docs/executor.md): the hot loop of a
+The choice (measured by delta_bench/transport.py, docs/executor.md): the hot loop of a
 1 kHz lockstep node uses no executor. :class:`FastLoop` keeps one rclpy wait set holding
 the node's hot subscriptions and a guard condition that the process's stop state
 (:data:`delta_common.stop.STOP`) triggers, blocks in ``rcl_wait`` (GIL released) and takes

@@ -14,7 +14,8 @@ use it to run every node as its own OS process, isolated in one ROS domain:
 * :class:`ProcessSet` is the context manager of a run: every process it started is stopped,
   in reverse start order, however the block ends.
 * :func:`lease_domain_id` picks a ROS domain ID nobody on this machine uses (no live DDS
-  participant on its ports, and no other lease held through a lock file) and holds it.
+  participant on its ports, and no other lease held: ``domain_coordinator``, the ROS 2
+  test tool, binds a port per domain ID) and holds it.
 
 Typical use (a test or the experiment runner)::
 
@@ -29,17 +30,17 @@ from __future__ import annotations
 
 import contextlib
 import errno
-import fcntl
 import os
 import signal
 import socket
 import subprocess
-import tempfile
 import time
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
+
+from domain_coordinator import domain_id as coordinated_domain_id
 
 #: Grace periods of :meth:`NodeProcess.stop`, seconds.
 DEFAULT_SIGINT_GRACE_S = 5.0
@@ -355,18 +356,25 @@ def domain_has_participants(domain_id: int, participants_checked: int = 4) -> bo
     return False
 
 
-class DomainLease:
-    """A ROS domain ID held through an exclusive lock file until :meth:`release`."""
+class _NoFreeDomain(Exception):  # noqa: N818 - internal signal of the selector
+    """Every candidate has a live participant."""
 
-    def __init__(self, domain_id: int, lock_file: IO[str]) -> None:
+
+class DomainLease:
+    """A ROS domain ID held until :meth:`release` (``domain_coordinator`` keeps a port bound)."""
+
+    def __init__(self, domain_id: int, held: contextlib.AbstractContextManager[int]) -> None:
         self.domain_id = domain_id
-        self._lock_file: IO[str] | None = lock_file
+        self._held: contextlib.AbstractContextManager[int] | None = held
 
     def release(self) -> None:
-        """Give the domain ID back (closing the file drops the lock)."""
-        if self._lock_file is not None:
-            self._lock_file.close()
-            self._lock_file = None
+        """Give the domain ID back."""
+        if self._held is not None:
+            # Always left without the exception: domain_coordinator's context manager
+            # catches an OSError (a TimeoutError too) raised in its body and then fails with
+            # "generator didn't stop after throw()", hiding the real error (docs/reliability.md).
+            held, self._held = self._held, None
+            held.__exit__(None, None, None)
 
     def __enter__(self) -> int:
         return self.domain_id
@@ -378,10 +386,20 @@ class DomainLease:
         return self.domain_id
 
 
-def _lock_dir() -> Path:
-    path = Path(tempfile.gettempdir()) / "delta_tdcfos_domains"
-    path.mkdir(exist_ok=True)
-    return path
+def _selector(ids: Sequence[int]) -> Callable[[], int]:
+    """``domain_coordinator``'s selector over ``ids``, in order and round again, skipping
+    the domains in which a DDS participant lives (a node started without a lease)."""
+    state = {"next": 0}
+
+    def select() -> int:
+        for _ in range(len(ids)):
+            domain_id = ids[state["next"] % len(ids)]
+            state["next"] += 1
+            if not domain_has_participants(domain_id):
+                return domain_id
+        raise _NoFreeDomain()
+
+    return select
 
 
 def lease_domain_id(
@@ -389,25 +407,20 @@ def lease_domain_id(
 ) -> DomainLease:
     """Lease the first free domain ID of ``candidates``; :class:`ProcessError` if none.
 
-    Free means: no other lease held (``flock`` on ``$TMPDIR/delta_tdcfos_domains/<id>.lock``,
-    released automatically when the holder dies) and no live DDS participant on its ports.
+    Free means: no other lease held (``domain_coordinator`` binds the port
+    ``32768 + domain ID`` for as long as the lease lasts; the kernel releases it when the
+    holder dies) and no live DDS participant on its ports.
     """
     ids = list(candidates)
+    for domain_id in ids:
+        _check_domain_id(domain_id)
     for _ in range(attempts):
-        for domain_id in ids:
-            _check_domain_id(domain_id)
-            lock_file = (_lock_dir() / f"{domain_id}.lock").open("w")
+        if ids:
+            held = coordinated_domain_id(_selector(ids))
             try:
-                fcntl.flock(lock_file, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                lock_file.close()
-                continue
-            if domain_has_participants(domain_id):
-                lock_file.close()
-                continue
-            lock_file.write(f"{os.getpid()}\n")
-            lock_file.flush()
-            return DomainLease(domain_id, lock_file)
+                return DomainLease(held.__enter__(), held)
+            except (_NoFreeDomain, RuntimeError):  # all busy, or all bound by other leases
+                pass
         time.sleep(retry_s)
     raise ProcessError(f"no free ROS domain ID among {ids[0]}..{ids[-1]}" if ids else "no IDs")
 

@@ -60,7 +60,6 @@ import dataclasses
 import functools
 import math
 import os
-import time
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from pathlib import Path
@@ -89,7 +88,6 @@ __all__ = [
     "TDCFOSLaw",
     "TDCIOSLaw",
     "TDCLaw",
-    "benchmark_step",
     "make_law",
 ]
 
@@ -690,40 +688,3 @@ def make_law(name: str, params: ControllerParams | None = None) -> ControlLaw:
     if params is None:
         params = ControllerParams.from_ros_params_file()
     return _LAWS[key](params)
-
-
-def benchmark_step(
-    law_name: str,
-    memory: int,
-    steps: int = 5000,
-    repeats: int = 3,
-    params: ControllerParams | None = None,
-) -> float:
-    """Microseconds per ``law.step`` at GL memory ``memory`` (best mean of ``repeats`` runs).
-
-    Inputs are precomputed (a 1 Hz sinusoidal reference and a lagging, quantised measured
-    position) so that only ``step`` is timed, as a node at 1 kHz would call it.
-    """
-    if steps < 1 or repeats < 1:
-        raise ValueError("steps and repeats must be >= 1")
-    base = params if params is not None else ControllerParams.from_ros_params_file()
-    law = make_law(law_name, base.replace(gl_memory=memory))
-    h = base.sampling_period
-    t = np.arange(steps)[:, None] * h
-    phase = np.array([0.0, 2.0, 4.0])
-    omega = 2.0 * np.pi
-    q_d = 1.0 + 0.2 * np.sin(omega * t + phase)
-    qd_d = 0.2 * omega * np.cos(omega * t + phase)
-    qdd_d = -0.2 * omega**2 * np.sin(omega * t + phase)
-    resolution = 2.0 * np.pi / 49152.0
-    q_meas = np.round((1.0 + 0.2 * np.sin(omega * (t - 0.002) + phase)) / resolution)
-    q_meas *= resolution
-    rows = [(q_meas[k], q_d[k], qd_d[k], qdd_d[k]) for k in range(steps)]
-    best = math.inf
-    for _ in range(repeats):
-        law.reset(q_meas[0])
-        start = time.perf_counter()
-        for q, qd, qv, qa in rows:
-            law.step(q, qd, qv, qa)
-        best = min(best, (time.perf_counter() - start) / steps * 1e6)
-    return best

@@ -24,9 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from delta_bag.fastdds import ENV_VAR as FASTDDS_PROFILE_ENV
-from delta_bag.fastdds import write_profile
-from delta_common.config import load_scenarios
+from delta_common.config import fastdds_profile_env, load_scenarios
 from delta_common.processes import ProcessSet, lease_domain_id
 from delta_common.realtime import DEFAULT_LOOP_PRIORITY, MAX_PRIORITY, fifo_permitted
 from delta_common.robot_config import RobotConfig, load_robot_config
@@ -365,8 +363,7 @@ def run_graph(args: argparse.Namespace) -> int:
     run_dir = args.run_dir = new_run_dir(args.out, "graph")
     # Larger Fast DDS shared-memory buffers for every node (docs/rosbags.md, "Loss under
     # overload"): without them a starved reader can lose a block of 1 kHz messages.
-    profile = write_profile(run_dir / "fastdds_profile.xml")
-    env = {FASTDDS_PROFILE_ENV: str(profile.resolve())}
+    env = fastdds_profile_env()
     composed = bool(getattr(args, "composed", False))
     episodes = [Episode(s, law, steps_for(s, args.settle, args.max_steps,
                                           getattr(args, "robot", None)),

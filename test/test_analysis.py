@@ -10,13 +10,13 @@ import sys
 
 import numpy as np
 import pytest
+from support.broken import make_broken_inputs
+from support.synthetic import make_run, run_messages, write_run_bag
 
 from delta_bag import topics as graph
 from delta_bag.analysis import analyse, load_run, markdown_report, split_label
 from delta_bag.analyze import main as analyze_main
 from delta_bag.bagio import open_bag
-from delta_bag.broken import make_broken_inputs
-from delta_bag.synthetic import make_run, run_messages, write_run_bag
 from delta_common.cdr import MessageBlock, check_messages, decode_columns, jazzy_typestore
 from delta_control.metrics import reduction_percent, tracking_metrics
 
@@ -194,16 +194,45 @@ def test_at_least_50_broken_inputs_each_one_line_and_status_2(broken, capsys):
         assert "Traceback" not in captured.err and captured.out == "", case.name
 
 
+#: The cases run through the console script, each by its exact name (all must exist), with
+#: what its one line must say.
+CONSOLE_CASES = {
+    "random .mcap file of 5000 bytes": "",
+    "MCAP truncated to 30 of": "",
+    "six joint robot": "a bag of another robot?",
+}
+#: Bags of another robot (joint names, count, or the recorder's robot id) and the reason.
+FOREIGN_ROBOT_CASES = {
+    "six joint robot": "names joints (joint_1, joint_2, joint_3, joint_4, joint_5, joint_6)",
+    "other joint names": "names joints (shoulder, elbow, wrist)",
+    "two joint robot": "names joints (joint_1, joint_2), this robot has",
+    "bag recorded on robot ur5e": "was recorded on robot 'ur5e', not delta_tdcfos",
+}
+
+
+def _case(broken, prefix: str):
+    found = [c for c in broken if c.name == prefix or c.name.startswith(prefix + " ")]
+    assert len(found) == 1, (prefix, [c.name for c in broken])
+    return found[0]
+
+
 def test_console_script_never_prints_a_traceback(broken):
-    picks = [c for c in broken if c.name in ("random .mcap file of 5000 bytes",
-                                              "MCAP truncated to 30 of", "six joint robot")
-             or c.name.startswith("MCAP truncated to 30 ")]
-    assert len(picks) >= 2
-    for case in picks:
+    for prefix, reason in CONSOLE_CASES.items():
+        case = _case(broken, prefix)
         result = subprocess.run([sys.executable, "-m", "delta_bag.analyze", str(case.path)],
                                 capture_output=True, text=True, timeout=60, check=False)
-        assert result.returncode == 2
-        assert len(result.stderr.strip().splitlines()) == 1 and "Traceback" not in result.stderr
+        lines = result.stderr.strip().splitlines()
+        assert result.returncode == 2, (case.name, result.stderr)
+        assert len(lines) == 1 and "Traceback" not in result.stderr, (case.name, lines)
+        assert reason in lines[0], (case.name, lines[0])
+
+
+def test_bags_of_another_robot_are_refused_as_such(broken, capsys):
+    for prefix, reason in FOREIGN_ROBOT_CASES.items():
+        case = _case(broken, prefix)
+        assert analyze_main([str(case.path), "--no-figures"]) == 2, case.name
+        err = capsys.readouterr().err.strip()
+        assert reason in err, (case.name, err)
 
 
 def test_compare_prints_paper_readings_reductions_and_the_split(tmp_path, capsys):

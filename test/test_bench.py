@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from delta_experiment.bench import (
+from delta_bench.suite import (
     BenchError,
     Mark,
     cpu_between,

@@ -3,7 +3,7 @@
 The test process plays the controller: it answers every /joint_states with an
 /effort_command, then stops answering (the watchdog trips, /diagnostics says why), then
 calls the ~/reset service. Generous timeouts: the 1 kHz contract itself is checked by
-the core tests and measured by delta_can.sync_bench, not asserted here.
+the core tests and measured by delta_bench.can_sync, not asserted here.
 """
 
 from __future__ import annotations
@@ -122,7 +122,7 @@ def test_bridge_node_publishes_takes_commands_trips_and_resets(
             assert spin_until(lambda: bridge_status().get("bridge state") == "running", 15.0), \
                 bridge_status()
             status = bridge_status()
-            # No rate assertion (machine load): the rate is measured by delta_can.sync_bench.
+            # No rate assertion (machine load): the rate is measured by delta_bench.can_sync.
             assert int(status["samples published"]) > 20, status
             assert int(status["commands accepted"]) > 10, status
             drive_names = {s.name for s in reports[-1].status}

@@ -8,7 +8,13 @@ step whose newest command is older than ``watchdog_timeout`` (5 ms + at most one
 after the last command; ``/joint_states`` effort is the torque applied during the step
 that ends at its stamp, and the simulator logs the stamp of the last command it had),
 ``/diagnostics`` counts the trip, the recorder keeps recording, and the new controller
-takes over. The plant is made sluggish for this test (see :func:`fault_test_configs`)."""
+takes over. The plant is made sluggish for this test (see :func:`fault_test_configs`).
+
+Before the kill, the test process publishes rogue ``/effort_command`` messages stamped
+like the live controller's (the newest state's stamp), kind by kind (NaN decoded in
+place, infinity, two values, an unknown joint name, a stamp ahead of the plant): the
+simulator's count rises by exactly the number of each kind, and its log gives each
+kind's reason (so none was accepted, or rejected for another cause)."""
 
 from __future__ import annotations
 
@@ -21,13 +27,13 @@ import numpy as np
 import pytest
 import yaml
 from diagnostic_msgs.msg import DiagnosticArray
-from faults_helpers import MS, GraphProbe, wait_until
+from faults_helpers import MS, GraphProbe, joint_state, wait_for_report, wait_until
 from graph_helpers import node_argv
 from sensor_msgs.msg import JointState
 
-from delta_bag.fastdds import ENV_VAR, write_profile
 from delta_common import qos
-from delta_common.config import load_robot, load_scenarios
+from delta_common.cdr import stamp_ns
+from delta_common.config import fastdds_profile_env, load_robot, load_scenarios
 from delta_common.processes import ProcessSet, lease_domain_id
 
 pytestmark = pytest.mark.nodes
@@ -45,6 +51,56 @@ HAVE_RECORDER = importlib.util.find_spec("delta_bag.recorder_node") is not None
 LOOKAHEAD = 20
 HOLD_S = 60.0  # scenario 1 rests this long at its start point (a) before moving
 SLUGGISH_VISCOUS = 4.0  # N*m*s/rad, instead of robot.yaml's 0.01 (see fault_test_configs)
+ROGUE_REPEAT = 5  # rogue commands of each kind
+#: At least this long per kind: the simulator logs one rejection per second.
+KIND_SPACING_S = 1.2
+#: The rogue kinds and the reason the simulator must log for each.
+ROGUE_KINDS = {
+    "nan": "effort[0] is not finite (nan)",
+    "inf": "effort[1] is not finite (inf)",
+    "length": "effort has 2 values, expected 3",
+    "names": "joint names ['joint_1', 'joint_2', 'joint_X'] are not",
+    "future": "is in the future",
+}
+
+
+def rogue_command(kind: str, stamp: int) -> JointState:
+    """A bad /effort_command stamped ``stamp`` (the newest state's), of ``kind``."""
+    ok = (0.05, -0.05, 0.05)
+    if kind == "nan":
+        msg = joint_state(stamp, effort=(float("nan"), 0.0, 0.0))
+        msg.header.frame_id = ""  # the graph's own layout: decoded in place
+        return msg
+    if kind == "inf":
+        return joint_state(stamp, effort=(0.0, float("inf"), 0.0))
+    if kind == "length":
+        return joint_state(stamp, effort=ok[:2])
+    if kind == "names":
+        return joint_state(stamp, effort=ok, names=("joint_1", "joint_2", "joint_X"))
+    return joint_state(stamp + 1_000 * MS, effort=ok)  # a second ahead of the plant
+
+
+def send_rogue_commands(probe: GraphProbe) -> dict[str, int]:
+    """Each kind ROGUE_REPEAT times, stamped like the newest state; the simulator's new
+    rejections after each kind (from the first report that came after it)."""
+    before = probe.reports("delta_simulator")
+    base = before[-1].count("rejected messages") if before else 0
+    counts: dict[str, int] = {}
+    for i, kind in enumerate(ROGUE_KINDS):
+        started = time.monotonic()
+        for _ in range(ROGUE_REPEAT):
+            _, raw = probe.raw[qos.JOINT_STATES][-1]
+            probe.effort_pub.publish(rogue_command(kind, stamp_ns(raw)))
+            time.sleep(0.01)
+        sent = time.monotonic()
+        report = wait_for_report(
+            probe, "delta_simulator",
+            lambda r, t=sent, n=base + ROGUE_REPEAT * (i + 1):
+            r.t > t + 0.05 and r.count("rejected messages") >= n, 30,
+            f"the rejections of the {kind} commands")
+        counts[kind] = report.count("rejected messages") - base
+        time.sleep(max(0.0, started + KIND_SPACING_S - time.monotonic()))
+    return counts
 
 
 def fault_test_configs(folder) -> tuple[str, str]:
@@ -82,7 +138,7 @@ def realtime_run(tmp_path_factory):
     robot, scenarios = fault_test_configs(logs)
     # The graph runner's Fast DDS profile (large shared-memory buffers, docs/rosbags.md):
     # without it, a recorder starved of CPU on a loaded machine loses blocks of samples.
-    env = {ENV_VAR: str(write_profile(logs / "fastdds_profile.xml"))}
+    env = fastdds_profile_env()
     # Its own domains (95-99): the other fault tests SIGKILL nodes in theirs, and Fast DDS
     # leaves their shared-memory ports behind; a writer that later meets such a port number
     # spends its publishes cleaning it up (seen: the simulator at 0.2x real time).
@@ -107,6 +163,7 @@ def realtime_run(tmp_path_factory):
                     f"robot_config:={robot}"))
                 wait_until(lambda: probe.count(qos.EFFORT_COMMAND) >= RUN_COMMANDS, 90,
                            f"{RUN_COMMANDS} commands of the first controller")
+                run["rogue_counts"] = send_rogue_commands(probe)
                 run["t_kill"] = time.monotonic()
                 procs["controller"].send_signal(signal.SIGKILL)
                 run["log_at_kill"] = procs["simulator"].read_log()
@@ -162,6 +219,19 @@ def _outage(run) -> tuple[dict, int, int, int]:
             zero_from = None  # a short watchdog trip of the live controller: not the outage
     raise AssertionError(f"no zero-torque outage of {OUTAGE_MIN_NS / 1e9} s after the last "
                          f"command ({last_cmd} ns) followed by torque again")
+
+
+def test_rogue_commands_rejected_per_kind_in_realtime(realtime_run) -> None:
+    counts = realtime_run["rogue_counts"]
+    assert list(counts.values()) == [ROGUE_REPEAT * (i + 1) for i in range(len(ROGUE_KINDS))], \
+        counts
+    # Rejected for their content or stamp: each kind's first rejection is logged.
+    rejections = [line for line in realtime_run["log_at_kill"].splitlines()
+                  if "rejected /effort_command" in line]
+    for kind, reason in ROGUE_KINDS.items():
+        assert any(reason in line for line in rejections), (kind, rejections)
+    assert not any("not newer than the last command" in line for line in rejections), \
+        rejections
 
 
 def test_plant_held_before_the_kill(realtime_run) -> None:

@@ -17,7 +17,6 @@ from delta_control.laws import (
     ControllerInputError,
     ControllerParameterError,
     ControllerParams,
-    benchmark_step,
     make_law,
 )
 
@@ -403,5 +402,7 @@ def test_non_finite_torque_raises(params: ControllerParams) -> None:
 
 
 def test_benchmark_step_reports_microseconds() -> None:
+    from delta_bench.law_step import benchmark_step
+
     value = benchmark_step("tdcfos", memory=10, steps=50, repeats=1)
     assert math.isfinite(value) and value > 0.0

@@ -23,10 +23,10 @@ from rosbags.typesys import Stores, get_typestore
 from delta_bag import topics as graph
 from delta_bag.bagio import open_bag
 from delta_bag.errors import RecorderError, UnclosedBagError
-from delta_bag.fastdds import ENV_VAR, write_profile
 from delta_bag.recorder import BagRecorder
 from delta_bag.recover import recover_bag, salvage_mcap, salvage_sqlite
 from delta_common.cdr import decode_columns
+from delta_common.config import fastdds_profile_env
 from delta_common.processes import ProcessSet, lease_domain_id
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
@@ -231,8 +231,7 @@ def dds_env(tmp_path_factory):
     """The large-shared-memory Fast DDS profile for the recorder and the traffic, so that
     the load other tests put on this 2-core machine cannot make DDS drop messages (the
     recorder is what is tested here; docs/rosbags.md shows the loss without it)."""
-    profile = write_profile(tmp_path_factory.mktemp("dds") / "profile.xml")
-    return {ENV_VAR: str(profile)}
+    return fastdds_profile_env()
 
 
 def recorder_argv(bag: Path, *params: str) -> list[str]:
@@ -243,7 +242,7 @@ def recorder_argv(bag: Path, *params: str) -> list[str]:
 
 
 def traffic_argv(*args: str) -> list[str]:
-    return [PY, "-m", "delta_bag.traffic", *args]
+    return [PY, str(Path(__file__).parent / "support" / "traffic.py"), *args]
 
 
 def published(proc) -> dict[str, int]:
@@ -335,9 +334,11 @@ def test_node_sigint_sigterm_at_random_moments_leave_gap_free_bags(tmp_path, dom
                 time.sleep(rng.uniform(0.3, 1.5))
             rec.send_signal(signal.SIGINT if i % 2 else signal.SIGTERM)
             code = rec.wait(15)
+            log = rec.read_log()
+            # A clean stop whenever it came, start-up included (a crash is never one).
+            assert code == 0 and "Traceback" not in log, (i, code, log)
             if not bag.exists():
-                continue  # stopped while Python was still importing: no bag, nothing lost
-            assert code == 0, rec.read_log()
+                continue  # stopped before the bag was opened: no bag, nothing lost
             assert (bag / "metadata.yaml").exists()
             counts = bag_counts(bag)
             recorded += bool(counts.get(graph.JOINT_STATES))

@@ -9,14 +9,14 @@ import time
 
 import numpy as np
 import pytest
+from support.broken import make_broken_inputs
+from support.synthetic import make_run, write_run_bag
 
 from delta_bag import topics as graph
 from delta_bag.bagio import open_bag
-from delta_bag.broken import make_broken_inputs
-from delta_bag.fastdds import ENV_VAR, write_profile
 from delta_bag.replay import main as replay_main
-from delta_bag.synthetic import make_run, write_run_bag
 from delta_common.cdr import decode_columns
+from delta_common.config import fastdds_profile_env
 from delta_common.processes import ProcessSet, lease_domain_id
 
 PY = sys.executable
@@ -63,8 +63,7 @@ def domain():
 
 @pytest.fixture(scope="module")
 def dds_env(tmp_path_factory):
-    profile = write_profile(tmp_path_factory.mktemp("dds") / "profile.xml")
-    return {ENV_VAR: str(profile)}
+    return fastdds_profile_env()
 
 
 def recorder(bag, topics):

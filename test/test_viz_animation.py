@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from support.synthetic import SyntheticRun, make_run, write_run_bag
 
 from delta_bag.analyze import main as analyze_main
-from delta_bag.synthetic import SyntheticRun, make_run, write_run_bag
 from delta_common.config import load_scenarios
 from delta_common.robot_config import load_robot_config
 from delta_traj.kinematics import DeltaGeometry

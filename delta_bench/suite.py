@@ -32,7 +32,7 @@ Sections (``--only`` picks some; all are measured in the same run, in this order
     published. Levels ``--recorder-topics`` (messages/s = 1000 N); the recorder's CPU share
     is its CPU seconds per wall second over the publishing window.
 ``analysis``
-    ``delta_analyze`` on a 60 s bag of the full graph (``delta_bag.synthetic``, plus the
+    ``delta_analyze`` on a 60 s bag of the full graph (``test/support/synthetic.py``, plus the
     realtime section's real bag when it ran): wall seconds of the command (start-up
     included) and the analysis time it reports (``--timing``).
 
@@ -66,7 +66,9 @@ from typing import Any
 import numpy as np
 
 from delta_bag.topics import GRAPH_TOPICS, VISUAL_TOPICS
+from delta_bench.fixtures import fixture
 from delta_common.cdr import stamp_ns
+from delta_common.config import fastdds_profile_env
 
 #: Domain IDs of the benchmark's graphs (tests and the runner use others).
 BENCH_DOMAINS = range(140, 160)
@@ -256,7 +258,7 @@ def linearity(costs: dict[int, float]) -> dict[str, Any]:
 
 def bench_controller(args: argparse.Namespace, figures: dict[str, Any]) -> dict[str, Any]:
     """Microseconds per law step against the GL memory length, and the linearity check."""
-    from delta_control.laws import benchmark_step
+    from delta_bench.law_step import benchmark_step
 
     out: dict[str, Any] = {}
     memories = (100, 1000, 10000)
@@ -318,7 +320,7 @@ class GraphVariant:
     simulator: tuple[str, ...] = ()
     controller: tuple[str, ...] = ()
     trajectory: tuple[str, ...] = ()
-    #: delta_bag.fastdds's large-shared-memory profile for every node, as the runner does.
+    #: config/fastdds_profile.xml (large shared memory) for every node, as the runner does.
     large_shm_profile: bool = True
     #: ``--realtime-priority`` of the runner: ``auto`` (as delta_experiment), ``off``, N.
     priorities: str = "auto"
@@ -451,10 +453,7 @@ def run_lockstep_once(domain: int, out_dir: Path, steps: int, recorder: bool,
 
     env = dict(variant.env)
     if variant.large_shm_profile:
-        from delta_bag.fastdds import ENV_VAR, write_profile
-
-        out_dir.mkdir(parents=True, exist_ok=True)
-        env[ENV_VAR] = str(write_profile(out_dir / "fastdds_profile.xml"))
+        env.update(fastdds_profile_env())
     logs = out_dir / "logs"
     load_before = load_average()
     prio = _priorities(variant.priorities, "lockstep")
@@ -794,10 +793,7 @@ def run_realtime_once(domain: int, out_dir: Path, args: argparse.Namespace,
     recorder = not args.realtime_no_recorder
     env: dict[str, str] = {}
     if not args.realtime_fastdds_defaults:
-        from delta_bag.fastdds import ENV_VAR, write_profile
-
-        out_dir.mkdir(parents=True, exist_ok=True)
-        env[ENV_VAR] = str(write_profile(out_dir / "fastdds_profile.xml"))
+        env.update(fastdds_profile_env())
     load_before = load_average()
     steal_before = steal_ms()
     from delta_experiment.graph import start_in_order
@@ -939,7 +935,7 @@ def floor_child(argv: Sequence[str]) -> int:
 def platform_floor(seconds: float, priority: int, idle_poll: str = "off") -> dict[str, Any]:
     """:func:`floor_child` in a new process; its figures and the load around it."""
     load = load_average()
-    done = subprocess.run([sys.executable, "-m", "delta_experiment.bench", FLOOR_CHILD,
+    done = subprocess.run([sys.executable, "-m", "delta_bench.suite", FLOOR_CHILD,
                            str(seconds), str(priority), idle_poll], capture_output=True,
                           text=True,
                           timeout=seconds * 3 + 60, check=False)
@@ -1085,7 +1081,7 @@ def run_recorder_once(domain: int, out_dir: Path, topics: int, seconds: float,
                       large_shm: bool = False) -> dict[str, Any]:
     """The recorder against ``topics`` JointState topics at 1 kHz; loss and CPU share.
 
-    ``large_shm``: both processes get :mod:`delta_bag.fastdds`'s profile (16 MB shared
+    ``large_shm``: both processes get config/fastdds_profile.xml (16 MB shared
     memory segment), which docs/rosbags.md found to remove loss under overload.
     """
     from delta_common.processes import ProcessSet
@@ -1094,10 +1090,7 @@ def run_recorder_once(domain: int, out_dir: Path, topics: int, seconds: float,
     bag = out_dir / "bag"
     env: dict[str, str] = {}
     if large_shm:
-        from delta_bag.fastdds import ENV_VAR, write_profile
-
-        out_dir.mkdir(parents=True, exist_ok=True)
-        env[ENV_VAR] = str(write_profile(out_dir / "fastdds_profile.xml"))
+        env.update(fastdds_profile_env())
     load_before = load_average()
     with ProcessSet(domain, out_dir / "logs", extra_env=env) as procs:
         rec = procs.start("recorder", _node_argv(
@@ -1105,7 +1098,7 @@ def run_recorder_once(domain: int, out_dir: Path, topics: int, seconds: float,
             # Types come from the graph (the recorder polls it): -p topic_types:=[...] is
             # refused by the recorder's parameter declaration (BYTE_ARRAY expected).
             "topics:=[" + ",".join(f"'{t}'" for t in names) + "]"))
-        pub = procs.start("publisher", [sys.executable, "-m", "delta_experiment.bench",
+        pub = procs.start("publisher", [sys.executable, "-m", "delta_bench.suite",
                                         PUBLISHER_CHILD, str(topics), "1000", str(seconds)])
         tail = LogTail(pub.log_path)
         cpu0 = cpu1 = pcpu0 = pcpu1 = None
@@ -1221,13 +1214,13 @@ def time_analyze(bag: Path, out: Path | None, repeats: int) -> dict[str, Any]:
 
 def bench_analysis(args: argparse.Namespace, figures: dict[str, Any]) -> dict[str, Any]:
     """Seconds to analyse a 60 s bag of the full graph with ``delta_analyze``."""
-    from delta_bag.synthetic import make_run, write_run_bag
+    synthetic = fixture("synthetic")
 
     root = Path(args.workdir) / "analysis"
     root.mkdir(parents=True, exist_ok=True)
     bag = root / "synthetic_60s"
     if not bag.exists():
-        write_run_bag(bag, make_run(args.analysis_seconds))
+        synthetic.write_run_bag(bag, synthetic.make_run(args.analysis_seconds))
     out: dict[str, Any] = {"bag_seconds": args.analysis_seconds, "bags": {}}
     cases = [("synthetic, tables only", bag, None),
              ("synthetic, tables + CSV/JSON + figures", bag, root / "out_synthetic")]

@@ -1,6 +1,6 @@
 """Synthetic 1 kHz traffic on the graph's topics, for the recorder's tests and benchmark.
 
-``python -m delta_bag.traffic --duration 60 --mode realtime`` publishes, at every step k
+``python test/support/traffic.py --duration 60 --mode realtime`` publishes, at every step k
 (period 1 ms), one message on each selected topic whose header stamp (or ``/clock``
 time, or ``/controller/state`` data[0]) encodes k, so that a bag can be checked message
 by message for gaps. It waits until every publisher is matched by a subscriber before

@@ -1,10 +1,9 @@
-#!/usr/bin/env python3
 """Memory soak of the realtime graph (issue 8, item 8): not a unit test, it takes minutes.
 
 Runs simulator and controller in ``mode:=realtime``, the trajectory node (scenario 1
 repeated for the whole run) and, when ``delta_bag.recorder_node`` exists, the recorder,
 each its own process in a leased ROS domain with the graph runner's Fast DDS profile
-(``delta_bag.fastdds``; ``--fastdds-defaults`` to run without), for ``--minutes``
+(``config/fastdds_profile.xml``; ``--fastdds-defaults`` to run without), for ``--minutes``
 (default 10). Every
 ``--interval`` seconds it samples the resident memory (``VmRSS`` of /proc/<pid>/status) of
 every node process and prints a line. At the end it prints the table, the plant's state
@@ -15,7 +14,7 @@ recorded ``/joint_states`` stamps), and checks that every node's RSS stayed with
 Exit status 0 if every node stayed within the tolerance (and the recorder lost nothing,
 with ``--strict-recorder``), 1 otherwise, 2 for bad arguments.
 
-    .venv/bin/python scripts/soak_memory.py --minutes 2
+    .venv/bin/python -m delta_bench.soak_memory --minutes 2
 """
 
 from __future__ import annotations
@@ -31,7 +30,7 @@ from pathlib import Path
 
 import yaml
 
-from delta_common.config import load_scenarios
+from delta_common.config import fastdds_profile_env, load_scenarios
 from delta_common.processes import ProcessSet, lease_domain_id
 from delta_experiment.graph import node_argv
 from delta_traj.trajectory import PickAndPlaceTrajectory
@@ -91,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--strict-recorder", action="store_true",
                         help="also fail if the recorder lost /joint_states samples")
     parser.add_argument("--fastdds-defaults", action="store_true",
-                        help="run without delta_bag.fastdds's profile (the runner uses it)")
+                        help="run without config/fastdds_profile.xml (the runner uses it)")
     parser.add_argument("--out", type=Path, default=None, help="folder for logs and the bag")
     args = parser.parse_args(argv)
     if args.minutes <= args.baseline or args.interval <= 0 or not 0 < args.tolerance < 1:
@@ -109,9 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     print("   t [s]  " + "  ".join(f"{n:>10}" for n in names) + "   (RSS, MiB)", flush=True)
     env = {}
     if not args.fastdds_defaults:
-        from delta_bag.fastdds import ENV_VAR, write_profile
-
-        env[ENV_VAR] = str(write_profile(out / "fastdds_profile.xml"))
+        env.update(fastdds_profile_env())
     with lease_domain_id(SOAK_DOMAINS) as domain, \
             ProcessSet(domain, out, extra_env=env) as procs:
         readers = 2

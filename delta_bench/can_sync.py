@@ -1,4 +1,4 @@
-"""Measure the realtime CAN chain: ``python -m delta_can.sync_bench``.
+"""Measure the realtime CAN chain: ``python -m delta_bench.can_sync``.
 
 Starts ``delta_virtual_drives`` as its own process (own process group, always ended), or
 with ``--interface virtual`` hosts the simulated drives in this process, runs the bridge
@@ -12,7 +12,7 @@ the drives' own SYNC statistics (receiving side). No ROS. The figures are over t
 
 Example::
 
-    .venv/bin/python -m delta_can.sync_bench --duration 10 --sync-source drive
+    .venv/bin/python -m delta_bench.can_sync --duration 10 --sync-source drive
 """
 
 from __future__ import annotations
@@ -157,7 +157,7 @@ def run(duration_s: float, interface: str, channel: str, port: int,
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m delta_can.sync_bench",
+    parser = argparse.ArgumentParser(prog="python -m delta_bench.can_sync",
                                      description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=10.0, help="measured seconds")
     parser.add_argument("--interface", default="udp_multicast")

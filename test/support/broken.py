@@ -18,11 +18,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from ruamel.yaml import YAML
+import yaml
 
 from delta_bag import topics as graph
-from delta_bag.synthetic import make_run, run_messages, write_bag, write_run_bag
 from delta_common.cdr import encode_columns
+from support.synthetic import make_run, run_messages, write_bag, write_run_bag
 
 
 @dataclass(frozen=True)
@@ -41,13 +41,12 @@ def _good(path: Path, **kwargs: object) -> Path:
 
 
 def _yaml_edit(bag: Path, edit: Callable[[dict], object]) -> None:
-    yaml = YAML(typ="safe")
     meta_path = bag / "metadata.yaml"
-    data = yaml.load(meta_path.read_text())
+    data = yaml.safe_load(meta_path.read_text())
     result = edit(data)
     with meta_path.open("w") as stream:
         if result is None:
-            yaml.dump(data, stream)
+            yaml.safe_dump(data, stream, sort_keys=False)
         else:
             stream.write(str(result))
 

@@ -1,14 +1,14 @@
-#!/usr/bin/env python3
 """Analysis benchmark: time ``delta_analyze`` on a 60 s bag of the full graph at 1 kHz.
 
-Generates the bag with :mod:`delta_bag.synthetic` (7 topics at 1 kHz + /diagnostics at
-10 Hz, 420 600 messages, MCAP; optionally sqlite3 too), then times, best and median of
+Generates the bag with the synthetic-bag fixture (``test/support/synthetic.py``: 7 topics at
+1 kHz + /diagnostics at 10 Hz, 420 600 messages, MCAP; optionally sqlite3 too), then
+times, best and median of
 ``--repeat`` runs: the analysis in-process (open, read, decode, pair, metrics, tables),
 the figures, and the whole console script in a fresh process (Python start-up and
 imports included). Wall and CPU time are both printed: on a shared machine the wall time
 is noisy, the CPU time less so.
 
-    .venv/bin/python scripts/bench_analysis.py [--duration 60] [--repeat 5] [--sqlite]
+    .venv/bin/python -m delta_bench.analysis [--duration 60] [--repeat 5] [--sqlite]
 """
 
 from __future__ import annotations
@@ -22,12 +22,12 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from delta_bag.analysis import analyse, markdown_report
+from delta_bag.figures import write_figures
+from delta_bench.fixtures import fixture
 
-from delta_bag.analysis import analyse, markdown_report  # noqa: E402
-from delta_bag.figures import write_figures  # noqa: E402
-from delta_bag.synthetic import make_run, write_run_bag  # noqa: E402
+synthetic = fixture("synthetic")
+make_run, write_run_bag = synthetic.make_run, synthetic.write_run_bag
 
 
 def timed(fn, repeat: int) -> tuple[list[float], list[float], object]:
@@ -72,8 +72,7 @@ def main() -> int:
             for _ in range(max(1, args.repeat // 2)):
                 w0 = time.perf_counter()
                 result = subprocess.run([sys.executable, "-m", "delta_bag.analyze", str(bag),
-                                         "--no-figures"], capture_output=True, check=False,
-                                        cwd=ROOT)
+                                         "--no-figures"], capture_output=True, check=False)
                 cli.append(time.perf_counter() - w0)
                 assert result.returncode == 0, result.stderr
             print(f"  {'delta_analyze BAG (new process)':34s} wall best {min(cli):6.3f} s  "

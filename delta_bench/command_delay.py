@@ -5,7 +5,7 @@ plant with the command held back (docs/can_bridge.md, "End to end").
 previous one acts (what a realtime loop that misses its period does); ``delay``: every
 command acts d steps late. Prints the RMSE norm of each case (rad).
 
-    .venv/bin/python scripts/bench_command_delay.py
+    .venv/bin/python -m delta_bench.command_delay
 """
 
 from __future__ import annotations

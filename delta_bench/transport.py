@@ -1,4 +1,3 @@
-#!/usr/bin/env python3
 """Lockstep ping-pong over DDS between two rclpy processes: which executor / loop to use.
 
 The "simulator" publishes ``sensor_msgs/JointState`` stamped t_k (positions, velocities,
@@ -32,9 +31,9 @@ matching answer taken), CPU microseconds per step of each process, how the contr
 stopped on SIGINT and whether an idle controller stops on SIGTERM. A second table gives
 in-process message costs (construction, reuse, array.array vs list, serialization).
 
-    .venv/bin/python scripts/bench_transport.py                 # all variants, 5000 steps
-    .venv/bin/python scripts/bench_transport.py --steps 20000 --variants waitset raw_cdr
-    .venv/bin/python scripts/bench_transport.py --json out.json
+    .venv/bin/python -m delta_bench.transport                   # all variants, 5000 steps
+    .venv/bin/python -m delta_bench.transport --steps 20000 --variants waitset raw_cdr
+    .venv/bin/python -m delta_bench.transport --json out.json
 """
 
 from __future__ import annotations
@@ -54,13 +53,9 @@ from typing import Any
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parent.parent
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
-
-from delta_common.processes import lease_domain_id, start_process  # noqa: E402
-from delta_common.timebase import join_stamp, split_stamp, step_stamp_ns  # noqa: E402
-from delta_common.topic_names import JOINT_NAMES  # noqa: E402
+from delta_common.processes import lease_domain_id, start_process
+from delta_common.timebase import join_stamp, split_stamp, step_stamp_ns
+from delta_common.topic_names import JOINT_NAMES
 
 VARIANTS = (
     "spin_once",
@@ -559,7 +554,7 @@ def message_costs(number: int = 20000) -> list[tuple[str, float]]:
 # ======================================================================================
 def _role_argv(role: str, variant: str, steps: int, warmup: int, result: Path) -> list[str]:
     return [
-        sys.executable, str(Path(__file__).resolve()), "--role", role, "--variant", variant,
+        sys.executable, "-m", "delta_bench.transport", "--role", role, "--variant", variant,
         "--steps", str(steps), "--warmup", str(warmup), "--result", str(result),
     ]
 

@@ -9,7 +9,7 @@ CPU µs per step by thread, and the share of the Python thread's on-CPU samples 
 each part of the loop (a sample counts for the innermost part of :data:`PARTS` on its
 stack), plus the top leaf functions.
 
-    .venv/bin/python scripts/bench_profile.py --seconds 20 --profile-seconds 8
+    .venv/bin/python -m delta_bench.perf_profile --seconds 20 --profile-seconds 8
 
 py-spy (in .venv) samples only on-CPU stacks (no ``--idle``), so idle waiting is excluded.
 ``--native`` adds C/C++ frames (py-spy then pauses the process at each sample: slower).
@@ -30,13 +30,13 @@ from pathlib import Path
 
 import numpy as np
 
-from delta_common.processes import lease_domain_id
-from delta_experiment.bench import (
+from delta_bench.suite import (
     BENCH_DOMAINS,
     GRAPH_VARIANTS,
     load_average,
     run_lockstep_once,
 )
+from delta_common.processes import lease_domain_id
 
 PY_SPY = Path(sys.executable).with_name("py-spy")
 #: (part name, substring of a py-spy frame "function (file:line)"), innermost match wins.

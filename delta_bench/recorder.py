@@ -1,7 +1,6 @@
-#!/usr/bin/env python3
 """Recorder benchmark: 1 kHz traffic on the graph's 7 topics for >= 60 s, bag vs published.
 
-For each mode, starts ``delta_recorder`` and the traffic generator (``delta_bag.traffic``)
+For each mode, starts ``delta_recorder`` and the traffic generator (``test/support/traffic.py``)
 as separate processes in their own process groups in one leased ROS domain (50..59),
 publishes ``--duration`` seconds of steps (realtime: paced on the wall clock; lockstep:
 ``/clock`` first, sim time, ``--lockstep-rate`` times real time, 0 = as fast as possible),
@@ -9,13 +8,13 @@ stops the recorder with SIGINT and compares, per topic, the count in the bag wit
 count published and the step sequence for gaps. Prints the recorder's CPU use, its
 resident memory, the time it took to close, and the bag size.
 
-    .venv/bin/python scripts/bench_recorder.py                       # 60 s realtime + lockstep
-    .venv/bin/python scripts/bench_recorder.py --duration 10 --hogs 4 [--profile]
-    .venv/bin/python scripts/bench_recorder.py --modes realtime --duration 5 --signal-runs 20
+    .venv/bin/python -m delta_bench.recorder                         # 60 s realtime + lockstep
+    .venv/bin/python -m delta_bench.recorder --duration 10 --hogs 4 [--profile]
+    .venv/bin/python -m delta_bench.recorder --modes realtime --duration 5 --signal-runs 20
 
 ``--hogs N`` adds N busy-looping processes (an overloaded machine); ``--profile`` runs the
 recorder and the traffic with the large-shared-memory Fast DDS profile of
-:mod:`delta_bag.fastdds` (default: Fast DDS defaults, as the graph's nodes use).
+config/fastdds_profile.xml (default: Fast DDS defaults, as nodes started by hand use).
 """
 
 from __future__ import annotations
@@ -32,16 +31,16 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-
-from delta_bag import topics as graph  # noqa: E402
-from delta_bag.bagio import open_bag  # noqa: E402
-from delta_bag.fastdds import ENV_VAR, write_profile  # noqa: E402
-from delta_common.cdr import decode_columns  # noqa: E402
-from delta_common.processes import ProcessSet, lease_domain_id  # noqa: E402
+from delta_bag import topics as graph
+from delta_bag.bagio import open_bag
+from delta_bench.fixtures import TEST_DIR
+from delta_common.cdr import decode_columns
+from delta_common.config import fastdds_profile_env
+from delta_common.processes import ProcessSet, lease_domain_id
 
 PY = sys.executable
+#: The synthetic traffic publisher (a test fixture, run as a script).
+TRAFFIC = str(TEST_DIR / "support" / "traffic.py")
 TICK = os.sysconf("SC_CLK_TCK")
 
 
@@ -77,7 +76,7 @@ def run_mode(mode: str, args: argparse.Namespace, domain: int, work: Path,
     bag = work / f"bench_{mode}"
     rec_argv = [PY, "-m", "delta_bag.recorder_node", "--ros-args", "-p", f"bag_path:={bag}",
                 "-p", f"storage:={args.storage}"]
-    traffic_argv = [PY, "-m", "delta_bag.traffic", "--duration", str(args.duration),
+    traffic_argv = [PY, TRAFFIC, "--duration", str(args.duration),
                     "--mode", mode, "--wait-subscribers", "60"]
     if mode == "lockstep":
         rec_argv += ["-p", "use_sim_time:=true"]
@@ -130,7 +129,7 @@ def signal_runs(n: int, domain: int, work: Path, env: dict[str, str]) -> bool:
     rng = random.Random(8)
     ok = True
     with ProcessSet(domain, work / "logs_signals", extra_env=env) as procs:
-        traffic = procs.start("traffic", [PY, "-m", "delta_bag.traffic", "--duration",
+        traffic = procs.start("traffic", [PY, TRAFFIC, "--duration",
                                           str(10 + 7 * n), "--wait-subscribers", "60"])
         for i in range(n):
             bag = work / f"signal_{i}"
@@ -181,7 +180,7 @@ def main() -> int:
     work = Path(tempfile.mkdtemp(prefix="bench_recorder_"))
     env = {}
     if args.profile:
-        env[ENV_VAR] = str(write_profile(work / "fastdds.xml"))
+        env.update(fastdds_profile_env())
     print(f"bench_recorder: {args.duration:g} s per mode, storage {args.storage}, "
           f"{args.hogs} CPU hogs, Fast DDS profile {'on' if args.profile else 'off'}, "
           f"{os.cpu_count()} cores; bags in {work}")

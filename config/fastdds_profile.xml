@@ -1,0 +1,51 @@
+<?xml version="1.0" encoding="UTF-8"?>
+<!--
+  Fast DDS profile of the node graph: larger shared-memory buffers, for lossless 1 kHz
+  traffic on an overloaded machine (measured in docs/rosbags.md, "Loss under overload"),
+  and dead readers dropped fast. Used by the experiment runner, the benchmarks and the
+  node tests (FASTRTPS_DEFAULT_PROFILES_FILE=<this file> for every node); opt-in for nodes
+  started by hand. Installed as share/delta_tdcfos/config/fastdds_profile.xml.
+
+  segment_size 16 MiB (default 512 kB): shared-memory segment per participant. With the
+    defaults a subscriber that gets no CPU for ~100 ms while ~7000 messages/s arrive loses
+    a block of messages (the publisher's segment runs out of buffers, and a reliable
+    keep-last writer cannot repair the gap).
+  port_queue_capacity 16384 (default 512): descriptors a listening port can queue.
+  healthy_check_timeout_ms 10 (default 1000): how long a writer waits for a full port's
+    listener to show it is alive. A port stays full when its reader's process died
+    (SIGKILL): with the default, every write to that reader stalled the writer, and the
+    realtime simulator fell to 0.2x real time after its controller was killed
+    (test_faults_realtime).
+  leaseDuration 5 s, announced every 1 s (default 20 s): a killed node's readers are
+    dropped after this, so its writers stop sending to them.
+-->
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <transport_descriptors>
+    <transport_descriptor>
+      <transport_id>delta_shm</transport_id>
+      <type>SHM</type>
+      <segment_size>16777216</segment_size>
+      <port_queue_capacity>16384</port_queue_capacity>
+      <healthy_check_timeout_ms>10</healthy_check_timeout_ms>
+    </transport_descriptor>
+    <transport_descriptor>
+      <transport_id>delta_udp</transport_id>
+      <type>UDPv4</type>
+    </transport_descriptor>
+  </transport_descriptors>
+  <participant profile_name="delta_large_shm" is_default_profile="true">
+    <rtps>
+      <builtin>
+        <discovery_config>
+          <leaseDuration><sec>5</sec></leaseDuration>
+          <leaseAnnouncement><sec>1</sec></leaseAnnouncement>
+        </discovery_config>
+      </builtin>
+      <userTransports>
+        <transport_id>delta_shm</transport_id>
+        <transport_id>delta_udp</transport_id>
+      </userTransports>
+      <useBuiltinTransports>false</useBuiltinTransports>
+    </rtps>
+  </participant>
+</profiles>
