@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from delta_common.config import load_robot
 from delta_experiment.cli import main
 from delta_experiment.headless import run_episode
 
@@ -41,10 +42,15 @@ def test_tracking_errors_are_small_and_tdcfos_beats_tdcios(short_runs: dict[str,
     assert fos.rmse_norm < ios.rmse_norm
 
 
-def test_same_seed_same_run() -> None:
-    a = run_episode("tdcfos", "scenario2", max_steps=300, seed=3)
-    b = run_episode("tdcfos", "scenario2", max_steps=300, seed=3)
+def test_same_seed_same_run_other_seed_other_run() -> None:
+    """With encoder noise on (robot.yaml has none), the seed decides the noise: the same
+    seed gives the same run bit for bit, another seed another run."""
+    robot = load_robot()
+    robot["encoder"]["noise_std_counts"] = 0.5
+    a, b, c = (run_episode("tdcfos", "scenario2", robot_cfg=robot, max_steps=300, seed=seed)
+               for seed in (3, 3, 4))
     assert np.array_equal(a.q, b.q) and np.array_equal(a.tau, b.tau)
+    assert not np.array_equal(a.q, c.q) and not np.array_equal(a.tau, c.tau)
 
 
 def test_cli_headless_writes_tables_json_csv(tmp_path, capsys) -> None:

@@ -3,23 +3,28 @@
 Lockstep graphs over real DDS (deterministic whatever the load):
 
 * ``rogue_run``: simulator, controller and trajectory run scenario 1 while a rogue node in
-  the test process publishes effort commands and joint states with NaN, infinity, the
-  wrong number of values, unknown joint names, stamps from the past and the far future.
-  Each one is rejected and counted on ``/diagnostics``; the run stays bit-identical to the
-  headless run (no rogue value reached the physics or the law). Then the controller is
-  SIGKILLed: the simulator stops after ``lockstep_timeout`` with exit status 3 and one
-  line on stderr instead of hanging.
+  the test process publishes joint states with NaN, infinity, the wrong number of values,
+  unknown joint names, stamps from the past and the far future, and effort commands
+  stamped in the past and the far future. Each one is rejected and counted on
+  ``/diagnostics``; the run stays bit-identical to the headless run (no rogue value
+  reached the physics or the law). Then the controller is SIGKILLed: the simulator stops
+  after ``lockstep_timeout`` with exit status 3 and one line on stderr instead of hanging.
 * ``rogue_controller_run``: the rogue node is the controller. For the first steps it
-  answers each state with four bad commands of the awaited stamp (rejected, counted)
-  before a good one; it always commands 5 N*m, beyond the drives: the applied torque is
-  clamped to the joint-side peak torque, the arms leave their range, and the simulator
-  goes to its safe state (zero torque) and says why (log, ``/diagnostics`` ERROR).
+  answers each state with one bad command *of the awaited stamp* before the good one, kind
+  by kind (NaN decoded in place, infinity, two values, an unknown joint name), so each is
+  rejected for its content, never for its stamp; the test holds the graph between the
+  kinds until the simulator's ``/diagnostics`` count shows exactly that kind's rejections,
+  and the simulator's log names each kind's reason. It always commands 5 N*m, beyond the
+  drives: the applied torque is the joint-side peak torque at every one of those steps
+  (an accepted bad command would show), the arms leave their range, and the simulator goes
+  to its safe state (zero torque) and says why (log, ``/diagnostics`` ERROR).
 """
 
 from __future__ import annotations
 
 import math
 import signal
+import threading
 import time
 
 import numpy as np
@@ -57,18 +62,38 @@ COMMAND = 5.0  # N*m, the rogue controller's torque (beyond the drives' ~1.9 N*m
 
 
 def _rogue_commands(stamp: int) -> list[JointState]:
-    """One of each bad /effort_command, built around the plant's current stamp."""
+    """The /effort_command stamped off the awaited step: from the past, the far future."""
     ok = (0.1, 0.1, 0.1)
-    nan_fast = joint_state(stamp + 1, effort=(NAN, 0.0, 0.0))
-    nan_fast.header.frame_id = ""  # the graph's own layout: decoded in place
     return [
-        nan_fast,
-        joint_state(stamp, effort=(INF, 0.0, 0.0)),
-        joint_state(stamp, effort=(0.1, 0.1)),
-        joint_state(stamp, effort=ok, names=BAD_NAMES),
         joint_state(stamp - PAST_NS, effort=ok),
         joint_state(stamp, effort=ok, sec=stamp // 10**9 + FAR_FUTURE_S),
     ]
+
+
+#: The bad /effort_command contents, in the order the rogue controller sends them (one per
+#: step at the awaited stamp, REPEAT steps each), with the reason the simulator must give.
+BAD_KINDS = {
+    "nan": "effort[0] is not finite (nan)",
+    "inf": "effort[1] is not finite (inf)",
+    "length": "effort has 2 values, expected 3",
+    "names": "joint names ['joint_1', 'joint_2', 'joint_X'] are not",
+}
+#: The unknown-name command's torque: within the drives, so that it would be applied as is
+#: (not clamped to the peak like the good command) if the names were not checked.
+NAMES_TORQUE = 0.3
+
+
+def bad_command(kind: str, stamp: int) -> JointState:
+    """The bad /effort_command of ``kind`` for the step stamped ``stamp``."""
+    if kind == "nan":
+        msg = joint_state(stamp, effort=(NAN, COMMAND, COMMAND))
+        msg.header.frame_id = ""  # the graph's own layout: decoded in place
+        return msg
+    if kind == "inf":
+        return joint_state(stamp, effort=(COMMAND, INF, COMMAND))
+    if kind == "length":
+        return joint_state(stamp, effort=(COMMAND, COMMAND))
+    return joint_state(stamp, effort=(NAMES_TORQUE,) * 3, names=BAD_NAMES)
 
 
 def _rogue_states(stamp: int) -> list[tuple[str, JointState]]:
@@ -181,8 +206,8 @@ def rogue_run(tmp_path_factory):
 
 def test_every_rogue_message_rejected_and_counted(rogue_run) -> None:
     expected, reports = rogue_run["expected"], rogue_run["reports"]
-    assert expected["sim rejected"] == expected["ctl rejected"] + expected["ctl stale"] \
-        == 6 * REPEAT
+    assert expected["sim rejected"] == 2 * REPEAT
+    assert expected["ctl rejected"] + expected["ctl stale"] == 6 * REPEAT
     sim, ctl, traj = (reports[n] for n in ("delta_simulator", "delta_controller",
                                            "delta_trajectory"))
     # Exactly: nothing else of the graph is rejected in a lockstep run.
@@ -228,6 +253,7 @@ def test_dead_controller_stops_lockstep_simulator(rogue_run) -> None:
              if line.startswith("delta_simulator: ")]
     assert len(lines) == 1, lines
     assert "no /effort_command for step" in lines[0] and f"{LOCKSTEP_TIMEOUT_S}" in lines[0]
+    print(lines[0])
     assert "Traceback" not in rogue_run["sim_log"]
 
 
@@ -242,8 +268,15 @@ def test_simulator_without_controller_stops_at_startup() -> None:
     assert "Traceback" not in out + err
 
 
-# -- item 5 ---------------------------------------------------------------------------------
-BAD_STEPS = 10  # steps answered with four bad commands before the good one
+# -- item 5, and bad commands at the awaited stamp ---------------------------------------------
+#: Steps of one kind: REPEAT steps answered with a bad command before the good one, then one
+#: step held unanswered (the graph waits, then reports: see RogueController).
+KIND_STEPS = REPEAT + 1
+BAD_STEPS = KIND_STEPS * len(BAD_KINDS)
+#: How long the held step waits: more than the simulator's report period (1 s) and its
+#: rejection-log throttle (1 s), so its next step reports, and each kind's first
+#: rejection is logged.
+HOLD_S = 1.2
 
 
 def peak_drive_torque(robot: dict) -> float:
@@ -253,31 +286,73 @@ def peak_drive_torque(robot: dict) -> float:
     return motor["peak_current"] * motor["torque_constant"] * gear["ratio"]
 
 
-def _rogue_controller(probe: GraphProbe, state: JointState) -> None:
-    stamp = header_stamp_ns(state)
-    if stamp < BAD_STEPS * MS:
-        nan_fast = joint_state(stamp, effort=(NAN, COMMAND, COMMAND))
-        nan_fast.header.frame_id = ""  # the graph's own layout: decoded in place
-        for bad in (nan_fast, joint_state(stamp, effort=(COMMAND, INF, COMMAND)),
-                    joint_state(stamp, effort=(COMMAND, COMMAND)),
-                    joint_state(stamp, effort=(COMMAND,) * 3, names=BAD_NAMES)):
-            probe.effort_pub.publish(bad)
-    good = joint_state(stamp, effort=(COMMAND,) * 3)
-    probe.effort_pub.publish(good)
+def bad_kind_of_step(k: int) -> str | None:
+    """The kind of bad command step ``k`` gets before its good one (None: none)."""
+    if not 1 <= k <= BAD_STEPS or k % KIND_STEPS == 0:
+        return None
+    return list(BAD_KINDS)[(k - 1) // KIND_STEPS]
+
+
+class RogueController:
+    """Answers every state with COMMAND on every joint. Steps 1..BAD_STEPS go kind by
+    kind: REPEAT steps get one bad command of the awaited stamp first, then one step is
+    held unanswered until :meth:`release` (the simulator waits; more than a report period
+    later, the step after the release publishes its report, which holds exactly the
+    rejections made so far)."""
+
+    def __init__(self) -> None:
+        self.held: tuple[GraphProbe, JointState] | None = None
+        self.released: set[int] = set()
+        self.lock = threading.Lock()
+
+    def __call__(self, probe: GraphProbe, state: JointState) -> None:
+        k = header_stamp_ns(state) // MS
+        if 1 <= k <= BAD_STEPS and k % KIND_STEPS == 0 and k not in self.released:
+            with self.lock:
+                self.held = (probe, state)
+            return
+        self.answer(probe, state)
+
+    @staticmethod
+    def answer(probe: GraphProbe, state: JointState) -> None:
+        stamp = header_stamp_ns(state)
+        kind = bad_kind_of_step(stamp // MS)
+        if kind is not None:
+            probe.effort_pub.publish(bad_command(kind, stamp))
+        probe.effort_pub.publish(joint_state(stamp, effort=(COMMAND,) * 3))
+
+    def release(self) -> None:
+        """Answer the held state (from the test's thread: the graph waits for it)."""
+        with self.lock:
+            assert self.held is not None
+            probe, state = self.held
+            self.held = None
+            self.released.add(header_stamp_ns(state) // MS)
+        self.answer(probe, state)
 
 
 @pytest.fixture(scope="module")
 def rogue_controller_run(tmp_path_factory):
     logs = tmp_path_factory.mktemp("faults_limits")
     record = ((qos.JOINT_STATES, JointState), (qos.DIAGNOSTICS, DiagnosticArray))
-    run: dict = {}
+    rogue = RogueController()
+    run: dict = {"counts": {}}
     with lease_domain_id(range(85, 90)) as domain:
-        probe = GraphProbe(domain, record, answer=_rogue_controller)
+        probe = GraphProbe(domain, record, answer=rogue)
         run["probe"] = probe
         try:
             with ProcessSet(domain, logs) as procs:
                 procs.start("simulator", node_argv("delta_sim.node", "expected_subscribers:=1",
                                                    "startup_settle:=0.5"))
+                for kind in BAD_KINDS:
+                    wait_until(lambda: rogue.held is not None, 90, f"the end of kind {kind}")
+                    time.sleep(HOLD_S)
+                    released_at = time.monotonic()
+                    rogue.release()
+                    report = wait_for_report(probe, "delta_simulator",
+                                             lambda r, t=released_at: r.t > t, 30,
+                                             f"the report after kind {kind}")
+                    run["counts"][kind] = report.count("rejected messages")
                 run["error"] = wait_for_report(probe, "delta_simulator",
                                                lambda r: r.level == 2, 90,
                                                "an ERROR report of the simulator")
@@ -289,6 +364,25 @@ def rogue_controller_run(tmp_path_factory):
             probe.close()
     assert not probe.errors, probe.errors
     return run
+
+
+def test_bad_commands_at_the_awaited_stamp_rejected_per_kind(rogue_controller_run) -> None:
+    run = rogue_controller_run
+    # Counts after each kind: exactly REPEAT more each time.
+    assert list(run["counts"].values()) == [REPEAT * (i + 1) for i in range(len(BAD_KINDS))], \
+        run["counts"]
+    # Rejected for their content (the simulator logs the first rejection of each kind).
+    rejections = [line for line in run["sim_log"].splitlines()
+                  if "rejected /effort_command" in line]
+    for kind, reason in BAD_KINDS.items():
+        assert any(reason in line for line in rejections), (kind, rejections)
+    assert not any("not the step awaited" in line or "does not answer step" in line
+                   for line in rejections), rejections
+    # None was applied: the torque of each of those steps is the good command's (clamped).
+    peak = peak_joint_torque(load_robot())
+    states = run["probe"].by_stamp(qos.JOINT_STATES)
+    applied = np.array([states[(k + 1) * MS].effort for k in range(1, BAD_STEPS + 1)])
+    assert np.abs(applied - peak).max() < 1e-9, applied
 
 
 def test_torque_clamped_to_motor_limit(rogue_controller_run) -> None:
@@ -306,11 +400,12 @@ def test_joint_range_fault_gives_safe_state(rogue_controller_run) -> None:
     run = rogue_controller_run
     assert run["alive"] and run["results"]["simulator"].clean, run["results"]
     error = run["error"]
+    print(f"simulator: {error.message}")
     assert error.message.startswith("safe state (zero torque): step ")
     assert "above its upper limit 1.9 rad" in error.message
     assert error.count("plant faults") == 1
-    # The four bad commands of each of the first steps were rejected, nothing else.
-    assert error.count("rejected messages") == 4 * BAD_STEPS
+    # The bad command of each of the first steps was rejected, nothing else.
+    assert error.count("rejected messages") == REPEAT * len(BAD_KINDS)
     log_lines = [line for line in run["sim_log"].splitlines() if "plant fault" in line]
     assert len(log_lines) == 1 and "[ERROR]" in log_lines[0], log_lines
     fault_step = int(error.message.split("step ")[1].split(":")[0])
@@ -330,7 +425,6 @@ def test_rogue_messages_serialise_as_intended() -> None:
 
     state_layout = joint_states_codec().layout
     command_layout = effort_command_codec().layout
-    assert command_layout.matches(serialize_message(_rogue_commands(ROGUE_FROM_STEP * MS)[0]))
+    assert command_layout.matches(serialize_message(bad_command("nan", ROGUE_FROM_STEP * MS)))
     assert state_layout.matches(serialize_message(_rogue_states(ROGUE_FROM_STEP * MS)[0][1]))
-    assert not command_layout.matches(serialize_message(
-        _rogue_commands(ROGUE_FROM_STEP * MS)[1]))
+    assert not command_layout.matches(serialize_message(bad_command("inf", ROGUE_FROM_STEP * MS)))

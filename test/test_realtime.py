@@ -111,14 +111,23 @@ def test_node_priorities_layout_per_mode():
     assert realtime == {"simulator": 60, "controller": 60, "trajectory": 59, "recorder": 50,
                         "visualizer": 0}
     assert node_priorities("off") == dict.fromkeys(NODES, 0)
-    auto = node_priorities("auto")
-    assert set(auto) == set(NODES)
-    assert (auto["simulator"] == 50) is fifo_permitted(50)
     assert "normal scheduling" in describe_priorities(node_priorities("off"))
     assert "recorder 51" in describe_priorities(lockstep)
     for bad in ("fast", 10, 98):
         with pytest.raises(ValueError, match="realtime-priority"):
             node_priorities(bad)
+
+
+@pytest.mark.skipif(shutil.which("chrt") is None, reason="no chrt (util-linux) to ask the "
+                    "kernel independently of delta_common.realtime")
+def test_auto_priorities_follow_what_the_kernel_permits():
+    """``auto`` is ``50`` where the kernel lets a process take SCHED_FIFO 50, else ``off``;
+    the kernel is asked here through util-linux's chrt, not through the function that
+    node_priorities itself calls."""
+    permitted = subprocess.run(["chrt", "-f", "50", "true"], capture_output=True,
+                               timeout=30, check=False).returncode == 0
+    expected = node_priorities(50) if permitted else dict.fromkeys(NODES, 0)
+    assert node_priorities("auto") == expected, permitted
 
 
 def test_cpu_wakeup_latency_request_is_written_and_held_while_the_block_runs(tmp_path):
