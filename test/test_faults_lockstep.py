@@ -48,6 +48,7 @@ from delta_common.config import load_robot
 from delta_common.messages import header_stamp_ns
 from delta_common.processes import ProcessSet, lease_domain_id
 from delta_experiment.headless import run_episode
+from delta_sim.node import NOT_AWAITED
 
 pytestmark = pytest.mark.nodes
 
@@ -376,10 +377,9 @@ def test_bad_commands_at_the_awaited_stamp_rejected_per_kind(rogue_controller_ru
                   if "rejected /effort_command" in line]
     for kind, reason in BAD_KINDS.items():
         assert any(reason in line for line in rejections), (kind, rejections)
-    assert not any("not the step awaited" in line or "does not answer step" in line
-                   for line in rejections), rejections
+    assert not any(NOT_AWAITED in line for line in rejections), rejections
     # None was applied: the torque of each of those steps is the good command's (clamped).
-    peak = peak_joint_torque(load_robot())
+    peak = peak_drive_torque(load_robot())
     states = run["probe"].by_stamp(qos.JOINT_STATES)
     applied = np.array([states[(k + 1) * MS].effort for k in range(1, BAD_STEPS + 1)])
     assert np.abs(applied - peak).max() < 1e-9, applied

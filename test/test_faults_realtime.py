@@ -10,11 +10,12 @@ that ends at its stamp, and the simulator logs the stamp of the last command it 
 ``/diagnostics`` counts the trip, the recorder keeps recording, and the new controller
 takes over. The plant is made sluggish for this test (see :func:`fault_test_configs`).
 
-Before the kill, the test process publishes rogue ``/effort_command`` messages stamped
-like the live controller's (the newest state's stamp), kind by kind (NaN decoded in
-place, infinity, two values, an unknown joint name, a stamp ahead of the plant): the
-simulator's count rises by exactly the number of each kind, and its log gives each
-kind's reason (so none was accepted, or rejected for another cause)."""
+In a second, shorter realtime run the test process is the only writer of
+``/effort_command``: before a good command of the newest state's stamp it sends one rogue
+command of the same stamp (the one the simulator would take), kind by kind (NaN decoded in
+place, infinity, two values, an unknown joint name, a stamp 100 s ahead of the plant): the
+simulator's count rises by exactly the number of each kind, and its log gives each kind's
+reason (so none was accepted, or rejected for another cause)."""
 
 from __future__ import annotations
 
@@ -27,7 +28,13 @@ import numpy as np
 import pytest
 import yaml
 from diagnostic_msgs.msg import DiagnosticArray
-from faults_helpers import MS, GraphProbe, joint_state, wait_for_report, wait_until
+from faults_helpers import (
+    MS,
+    GraphProbe,
+    joint_state,
+    wait_for_report,
+    wait_until,
+)
 from graph_helpers import node_argv
 from sensor_msgs.msg import JointState
 
@@ -35,6 +42,7 @@ from delta_common import qos
 from delta_common.cdr import stamp_ns
 from delta_common.config import fastdds_profile_env, load_robot, load_scenarios
 from delta_common.processes import ProcessSet, lease_domain_id
+from delta_sim.node import IN_THE_FUTURE, NOT_NEWER
 
 pytestmark = pytest.mark.nodes
 
@@ -60,7 +68,7 @@ ROGUE_KINDS = {
     "inf": "effort[1] is not finite (inf)",
     "length": "effort has 2 values, expected 3",
     "names": "joint names ['joint_1', 'joint_2', 'joint_X'] are not",
-    "future": "is in the future",
+    "future": IN_THE_FUTURE,
 }
 
 
@@ -77,30 +85,68 @@ def rogue_command(kind: str, stamp: int) -> JointState:
         return joint_state(stamp, effort=ok[:2])
     if kind == "names":
         return joint_state(stamp, effort=ok, names=("joint_1", "joint_2", "joint_X"))
-    return joint_state(stamp + 1_000 * MS, effort=ok)  # a second ahead of the plant
+    return joint_state(stamp + 100_000 * MS, effort=ok)  # 100 s ahead of the plant
 
 
-def send_rogue_commands(probe: GraphProbe) -> dict[str, int]:
-    """Each kind ROGUE_REPEAT times, stamped like the newest state; the simulator's new
-    rejections after each kind (from the first report that came after it)."""
-    before = probe.reports("delta_simulator")
-    base = before[-1].count("rejected messages") if before else 0
+def send_rogue_kinds(probe: GraphProbe) -> dict[str, int]:
+    """Each kind ROGUE_REPEAT times; the simulator's rejections after each kind (from the
+    first report that came after it).
+
+    The test process is the only writer of ``/effort_command``: each rogue command goes out
+    with the newest state's stamp, followed by a good command of the same stamp, so the
+    rogue one always carries the stamp the simulator would take (newer than the last command
+    applied, not ahead of the plant: the simulator checks the stamp first) and is rejected
+    for what it holds (the future kind: for its stamp, 100 s ahead)."""
     counts: dict[str, int] = {}
+    last = -1
     for i, kind in enumerate(ROGUE_KINDS):
         started = time.monotonic()
         for _ in range(ROGUE_REPEAT):
-            _, raw = probe.raw[qos.JOINT_STATES][-1]
-            probe.effort_pub.publish(rogue_command(kind, stamp_ns(raw)))
-            time.sleep(0.01)
+            wait_until(lambda last=last: _newest_state_stamp(probe) > last, 30, "a newer state")
+            last = _newest_state_stamp(probe)
+            probe.effort_pub.publish(rogue_command(kind, last))
+            probe.effort_pub.publish(joint_state(last, effort=(0.0, 0.0, 0.0)))
+            time.sleep(0.02)
         sent = time.monotonic()
         report = wait_for_report(
             probe, "delta_simulator",
-            lambda r, t=sent, n=base + ROGUE_REPEAT * (i + 1):
+            lambda r, t=sent, n=ROGUE_REPEAT * (i + 1):
             r.t > t + 0.05 and r.count("rejected messages") >= n, 30,
             f"the rejections of the {kind} commands")
-        counts[kind] = report.count("rejected messages") - base
+        counts[kind] = report.count("rejected messages")
         time.sleep(max(0.0, started + KIND_SPACING_S - time.monotonic()))
     return counts
+
+
+def _newest_state_stamp(probe: GraphProbe) -> int:
+    store = probe.raw[qos.JOINT_STATES]
+    return stamp_ns(store[-1][1]) if store else -1
+
+
+@pytest.fixture(scope="module")
+def realtime_rogue_run(tmp_path_factory):
+    """The realtime simulator alone (zero torque, the sluggish plant holds still) and the
+    test process sending the commands."""
+    logs = tmp_path_factory.mktemp("faults_realtime_rogue")
+    robot, scenarios = fault_test_configs(logs)
+    run: dict = {}
+    with lease_domain_id(range(95, 100)) as domain:
+        probe = GraphProbe(domain, ((qos.JOINT_STATES, JointState),
+                                    (qos.DIAGNOSTICS, DiagnosticArray)))
+        try:
+            with ProcessSet(domain, logs, extra_env=fastdds_profile_env()) as procs:
+                procs.start("simulator", node_argv(
+                    "delta_sim.node", "mode:=realtime", "expected_subscribers:=1",
+                    f"scenarios_config:={scenarios}", f"robot_config:={robot}"))
+                wait_until(lambda: probe.count(qos.JOINT_STATES) >= 200, 60, "200 states")
+                run["counts"] = send_rogue_kinds(probe)
+                run["alive"] = procs["simulator"].running()
+                run["results"] = procs.stop_all()
+                run["sim_log"] = procs["simulator"].read_log()
+        finally:
+            probe.close()
+    assert not probe.errors, probe.errors
+    return run
 
 
 def fault_test_configs(folder) -> tuple[str, str]:
@@ -163,7 +209,6 @@ def realtime_run(tmp_path_factory):
                     f"robot_config:={robot}"))
                 wait_until(lambda: probe.count(qos.EFFORT_COMMAND) >= RUN_COMMANDS, 90,
                            f"{RUN_COMMANDS} commands of the first controller")
-                run["rogue_counts"] = send_rogue_commands(probe)
                 run["t_kill"] = time.monotonic()
                 procs["controller"].send_signal(signal.SIGKILL)
                 run["log_at_kill"] = procs["simulator"].read_log()
@@ -221,17 +266,18 @@ def _outage(run) -> tuple[dict, int, int, int]:
                          f"command ({last_cmd} ns) followed by torque again")
 
 
-def test_rogue_commands_rejected_per_kind_in_realtime(realtime_run) -> None:
-    counts = realtime_run["rogue_counts"]
+def test_rogue_commands_rejected_per_kind_in_realtime(realtime_rogue_run) -> None:
+    run = realtime_rogue_run
+    assert run["alive"] and run["results"]["simulator"].clean, run["results"]
+    counts = run["counts"]
     assert list(counts.values()) == [ROGUE_REPEAT * (i + 1) for i in range(len(ROGUE_KINDS))], \
         counts
     # Rejected for their content or stamp: each kind's first rejection is logged.
-    rejections = [line for line in realtime_run["log_at_kill"].splitlines()
+    rejections = [line for line in run["sim_log"].splitlines()
                   if "rejected /effort_command" in line]
     for kind, reason in ROGUE_KINDS.items():
         assert any(reason in line for line in rejections), (kind, rejections)
-    assert not any("not newer than the last command" in line for line in rejections), \
-        rejections
+    assert not any(NOT_NEWER in line for line in rejections), rejections
 
 
 def test_plant_held_before_the_kill(realtime_run) -> None:
