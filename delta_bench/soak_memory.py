@@ -51,11 +51,11 @@ def rss_kib(pid: int) -> int | None:
 
 def repeating_scenarios(folder: Path, scenario: str, minutes: float) -> Path:
     """scenarios.yaml with ``scenario`` repeated long enough to keep the robot moving."""
-    cfg = load_scenarios()
-    duration = PickAndPlaceTrajectory.from_config(cfg, scenario).duration
-    cfg["scenarios"][scenario]["cycles"] = math.ceil(minutes * 60.0 / duration) + 1
+    scenarios = load_scenarios()
+    duration = PickAndPlaceTrajectory.from_config(scenarios, scenario).duration
+    scenarios["scenarios"][scenario]["cycles"] = math.ceil(minutes * 60.0 / duration) + 1
     path = folder / "scenarios_soak.yaml"
-    path.write_text(yaml.safe_dump(cfg))
+    path.write_text(yaml.safe_dump(scenarios))
     return path
 
 
