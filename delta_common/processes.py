@@ -87,6 +87,28 @@ def ros_environment(
     return env
 
 
+#: Entry points (``python -m <module>``) whose first act is to install the stop state
+#: (:mod:`delta_common.stop`): a process of one of them starts with SIGINT and SIGTERM
+#: blocked, so that a stop signal even while the interpreter itself starts stays pending
+#: until the node's handler takes it, and the node ends cleanly (exit 0) whenever it came.
+STOP_STATE_ENTRY_MODULES = frozenset({"delta_common.node_main", "delta_bag.recorder_node",
+                                      "delta_bag.replay"})
+
+
+@contextlib.contextmanager
+def _stop_signals_blocked(blocked: bool) -> Iterator[None]:
+    """SIGINT and SIGTERM blocked in this thread for the block (a child forked meanwhile
+    inherits the mask; signals to this process stay pending until the block ends)."""
+    if not blocked:
+        yield
+        return
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
 class NodeProcess:
     """One node process in its own process group, its output going to ``log_path``."""
 
@@ -107,6 +129,10 @@ class NodeProcess:
         #: ``python -m delta_...``: one of our nodes, which dumps its stacks on SIGUSR1.
         self._dump_stacks_on_stall = len(self.argv) > 2 and self.argv[1] == "-m" and \
             self.argv[2].startswith("delta_")
+        #: An entry point that installs the stop state first: started with SIGINT and
+        #: SIGTERM blocked, which the stop state unblocks once it catches them.
+        self._defer_stop_signals = self._dump_stacks_on_stall and \
+            self.argv[2] in STOP_STATE_ENTRY_MODULES
         self.domain_id = domain_id
         self.log_path = Path(log_path) if log_path is not None else None
         self._env = ros_environment(domain_id, extra_env)
@@ -127,15 +153,16 @@ class NodeProcess:
         else:
             out = subprocess.DEVNULL
         try:
-            self._popen = subprocess.Popen(
-                self.argv,
-                env=self._env,
-                cwd=self._cwd,
-                stdin=subprocess.DEVNULL,
-                stdout=out,
-                stderr=subprocess.STDOUT,
-                start_new_session=True,
-            )
+            with _stop_signals_blocked(self._defer_stop_signals):
+                self._popen = subprocess.Popen(
+                    self.argv,
+                    env=self._env,
+                    cwd=self._cwd,
+                    stdin=subprocess.DEVNULL,
+                    stdout=out,
+                    stderr=subprocess.STDOUT,
+                    start_new_session=True,
+                )
         except OSError as exc:
             self._close_log()
             raise ProcessError(f"cannot start '{self.name}' ({self.argv[0]}): {exc}") from None

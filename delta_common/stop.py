@@ -88,6 +88,9 @@ class StopState:
             return
         for signum in STOP_SIGNALS:
             signal.signal(signum, self._on_signal)
+        # A process started with them blocked (delta_common.processes, so that a signal
+        # during the interpreter's own start-up waits for this handler): take them now.
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
         with contextlib.suppress(AttributeError, ValueError, OSError):  # stderr has no fd
             faulthandler.register(signal.SIGUSR1, all_threads=True)
         if self._waker_thread is None:
