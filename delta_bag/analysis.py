@@ -159,6 +159,15 @@ def _names(bag: Bag, path: Path, scenario: str | None, law: str | None,
     return scenario, law, law
 
 
+def _per_joint(values: np.ndarray, path: Path, whose: str, what: str) -> np.ndarray:
+    """``values`` if it holds one column per joint of this robot, else
+    :class:`ForeignRobotError` ("<whose> <n> <what>, this robot has 3")."""
+    if values.ndim != 2 or values.shape[1] != JOINTS:
+        count = values.shape[-1] if values.ndim == 2 else 0
+        raise ForeignRobotError(f"bag {path}: {whose} {count} {what}, this robot has {JOINTS}")
+    return values
+
+
 def _check_robot(bag: Bag, names: list[list[str]], topic: str) -> None:
     robot = bag.custom_data.get(graph.META_ROBOT)
     if robot is not None and robot != graph.ROBOT_ID:
@@ -217,11 +226,8 @@ def load_run(
             raise WrongTypeError(f"bag {path}: {graph.JOINT_STATES}: {exc}") from None
         js_cols = _decode(bag, js, ["header.stamp.sec", "header.stamp.nanosec", "position",
                                     "effort"])
-        position = js_cols.numeric["position"]
-        if position.ndim != 2 or position.shape[1] != JOINTS:
-            raise ForeignRobotError(f"bag {path}: {graph.JOINT_STATES} has "
-                                    f"{position.shape[-1] if position.ndim == 2 else 0} "
-                                    f"positions per sample, this robot has {JOINTS}")
+        position = _per_joint(js_cols.numeric["position"], path,
+                              f"{graph.JOINT_STATES} has", "positions per sample")
         _finite(bag, graph.JOINT_STATES, "position", position)
         try:
             ref_cols = _decode(bag, ref, ["header.stamp.sec", "header.stamp.nanosec",
@@ -231,11 +237,8 @@ def load_run(
                 raise WrongTypeError(f"bag {path}: {graph.REFERENCE} has a message without "
                                      "a trajectory point") from None
             raise
-        q_d_all = ref_cols.numeric["points[0].positions"]
-        if q_d_all.ndim != 2 or q_d_all.shape[1] != JOINTS:
-            raise ForeignRobotError(f"bag {path}: {graph.REFERENCE} points have "
-                                    f"{q_d_all.shape[-1] if q_d_all.ndim == 2 else 0} "
-                                    f"positions, this robot has {JOINTS}")
+        q_d_all = _per_joint(ref_cols.numeric["points[0].positions"], path,
+                             f"{graph.REFERENCE} points have", "positions")
         _finite(bag, graph.REFERENCE, "positions", q_d_all)
         js_stamps = _stamps(js_cols)
         ref_stamps = _stamps(ref_cols)

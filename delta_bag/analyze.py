@@ -33,7 +33,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from delta_bag.errors import EXIT_BAD_INPUT, BagError, one_line
+from delta_bag.errors import EXIT_BAD_INPUT, BagError, bad_input, one_line
 
 PROG = "delta_analyze"
 
@@ -166,17 +166,8 @@ def run(argv: Sequence[str] | None = None) -> int:
                 written += animations.result()
             except AnimationError as exc:
                 raise BagError(f"animation: {exc}") from None
-    except BagError as exc:
-        if args.debug:
-            raise
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
     except Exception as exc:  # never a traceback for bad input
-        if args.debug:
-            raise
-        print(f"{PROG}: error: cannot analyse {', '.join(args.bags)}: "
-              f"{type(exc).__name__}: {one_line(exc)}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return bad_input(PROG, f"analyse {', '.join(args.bags)}", exc, args.debug)
     sys.stdout.write(report)
     for path in written:
         print(f"wrote {path}")

@@ -7,6 +7,8 @@ The command-line tools (``delta_recorder``, ``delta_analyze``, ``delta_replay``)
 
 from __future__ import annotations
 
+import sys
+
 #: Exit status of the tools for bad input (missing, empty, corrupt or foreign bag).
 EXIT_BAD_INPUT = 2
 #: Exit status of the recorder for a failure while recording (disk full, I/O error).
@@ -52,3 +54,17 @@ class ForeignRobotError(BagError):
 
 class RecorderError(BagError):
     """The recorder cannot create or write its bag (exists, unwritable folder, disk full)."""
+
+
+def bad_input(prog: str, doing: str, exc: BaseException, debug: bool) -> int:
+    """In a tool's ``except`` block: the one stderr line for ``exc`` (a :class:`BagError`
+    as it is, anything else as ``cannot <doing>: <type>: <message>``, never a traceback)
+    and :data:`EXIT_BAD_INPUT`; ``debug``: re-raise instead."""
+    if debug:
+        raise exc
+    if isinstance(exc, BagError):
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+    else:
+        print(f"{prog}: error: cannot {doing}: {type(exc).__name__}: {one_line(exc)}",
+              file=sys.stderr)
+    return EXIT_BAD_INPUT

@@ -23,7 +23,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from delta_bag import topics as graph
-from delta_bag.errors import EXIT_BAD_INPUT, BagError, MissingTopicError, WrongTypeError, one_line
+from delta_bag.errors import (
+    EXIT_BAD_INPUT,
+    BagError,
+    MissingTopicError,
+    WrongTypeError,
+    bad_input,
+    one_line,
+)
 from delta_common.cdr import CdrError, MessageBlock, check_messages
 from delta_common.stop import STOP
 
@@ -149,17 +156,8 @@ def run(argv: Sequence[str] | None = None) -> int:
         from delta_bag.ros_glue import message_class
 
         classes = [message_class(t) for t in schedule.msgtypes]
-    except BagError as exc:
-        if args.debug:
-            raise
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
     except Exception as exc:  # never a traceback for bad input
-        if args.debug:
-            raise
-        print(f"{PROG}: error: cannot replay {args.bag}: {type(exc).__name__}: "
-              f"{one_line(exc)}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return bad_input(PROG, f"replay {args.bag}", exc, args.debug)
     from delta_bag.replay_ros import play
 
     return play(schedule, classes, args)

@@ -42,7 +42,6 @@ import argparse
 import array
 import json
 import os
-import platform
 import signal
 import sys
 import tempfile
@@ -53,6 +52,7 @@ from typing import Any
 
 import numpy as np
 
+from delta_bench.suite import cpu_model
 from delta_common.processes import lease_domain_id, start_process
 from delta_common.timebase import join_stamp, split_stamp, step_stamp_ns
 from delta_common.topic_names import JOINT_NAMES
@@ -696,7 +696,7 @@ def main(argv: list[str] | None = None) -> int:
     rmw = os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp (default)")
     print(f"lockstep ping-pong, {args.steps} steps (+{args.warmup} warm-up) x {args.repeat}"
           " runs (median shown), reliable keep-last"
-          f" 10, {os.cpu_count()} cores, {_cpu_model()}, rclpy {_version('ros-jazzy-rclpy')},"
+          f" 10, {os.cpu_count()} cores, {cpu_model()}, rclpy {_version('ros-jazzy-rclpy')},"
           f" RMW {rmw}, load avg {os.getloadavg()[0]:.2f}", flush=True)
     runs: dict[str, list[dict[str, Any]]] = {v: [] for v in args.variants}
     with tempfile.TemporaryDirectory(prefix="bench_transport_") as tmp:
@@ -734,16 +734,6 @@ def main(argv: list[str] | None = None) -> int:
             "message_costs_us": dict(costs),
         }, indent=2))
     return 0
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def _version(dist: str) -> str:

@@ -14,7 +14,20 @@ from collections.abc import Sequence
 from typing import Any
 
 from delta_common.cooperative import pause
+from delta_common.ros_params import ParamSpec
 from delta_common.stop import STOP
+
+#: The ``recorders`` parameter of the nodes that publish what a recorder records: how many
+#: extra readers each output topic must have before its first message.
+RECORDERS_PARAM = ParamSpec("recorders", 0, "extra readers (recorders) every output topic "
+                            "must have before its first message", range=(0, 10),
+                            read_only=True)
+
+
+def startup_timeout_param(waits_for: str, default_s: float = 120.0) -> ParamSpec:
+    """The ``startup_timeout`` parameter: seconds to wait for ``waits_for`` at start."""
+    return ParamSpec("startup_timeout", default_s, f"seconds to wait for {waits_for}",
+                     range=(0.1, 3600.0), unit="s", read_only=True)
 
 
 class DiscoveryTimeoutError(TimeoutError):

@@ -167,6 +167,20 @@ class RosSession:
             rclpy.try_shutdown(context=self.context)
 
 
+def setup_node(session: RosSession, name: str, specs: Sequence[Any]) -> tuple[Any, Any, Any]:
+    """``(node, logger, parameters)``: the node ``name`` made in ``session``, its parameter
+    table ``specs`` declared and validated (:func:`~delta_common.ros_params.declare_parameters`),
+    and its process moved to SCHED_FIFO if the table has ``realtime_priority``."""
+    from delta_common.realtime import apply_realtime_priority
+    from delta_common.ros_params import declare_parameters
+
+    node = session.create_node(name)
+    params = declare_parameters(node, specs)
+    if "realtime_priority" in params:
+        apply_realtime_priority(node, params.realtime_priority)
+    return node, node.get_logger(), params
+
+
 def run_node(
     name: str,
     body: Callable[[RosSession], NodeObject | int | None],

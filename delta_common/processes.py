@@ -38,7 +38,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 from domain_coordinator import domain_id as coordinated_domain_id
 
@@ -271,20 +271,12 @@ class NodeProcess:
         return f"NodeProcess({self.name!r}, {state}, domain {self.domain_id})"
 
 
-def start_process(
-    name: str,
-    argv: Sequence[str],
-    *,
-    domain_id: int,
-    log_dir: str | os.PathLike[str] | None = None,
-    extra_env: Mapping[str, str] | None = None,
-    cwd: str | os.PathLike[str] | None = None,
-) -> NodeProcess:
-    """Start ``argv`` as node process ``name``; output to ``log_dir/<name>.log`` if given."""
+def start_process(name: str, argv: Sequence[str], *,
+                  log_dir: str | os.PathLike[str] | None = None, **kwargs: Any) -> NodeProcess:
+    """Start ``argv`` as node process ``name``; output to ``log_dir/<name>.log`` if given;
+    ``kwargs`` (``domain_id``, ``extra_env``, ``cwd``) as for :class:`NodeProcess`."""
     log_path = Path(log_dir) / f"{name}.log" if log_dir is not None else None
-    return NodeProcess(
-        name, argv, domain_id=domain_id, log_path=log_path, extra_env=extra_env, cwd=cwd
-    ).start()
+    return NodeProcess(name, argv, log_path=log_path, **kwargs).start()
 
 
 class ProcessSet:

@@ -75,22 +75,17 @@ def data_qos(depth: int = DEFAULT_DATA_DEPTH) -> QoSProfile:
     """Reliable, keep last ``depth``, volatile: the profile of every data topic."""
     if not isinstance(depth, int) or isinstance(depth, bool) or depth < 1:
         raise QoSError(f"QoS depth must be a positive integer: {depth!r}")
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST,
-        depth=depth,
-        reliability=ReliabilityPolicy.RELIABLE,
-        durability=DurabilityPolicy.VOLATILE,
-    )
+    return _reliable_keep_last(depth, DurabilityPolicy.VOLATILE)
+
+
+def _reliable_keep_last(depth: int, durability: DurabilityPolicy) -> QoSProfile:
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                      reliability=ReliabilityPolicy.RELIABLE, durability=durability)
 
 
 def default_qos() -> QoSProfile:
     """The ROS 2 default profile (reliable, keep last 10, volatile)."""
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST,
-        depth=10,
-        reliability=ReliabilityPolicy.RELIABLE,
-        durability=DurabilityPolicy.VOLATILE,
-    )
+    return _reliable_keep_last(10, DurabilityPolicy.VOLATILE)
 
 
 def diagnostics_qos() -> QoSProfile:
@@ -105,12 +100,7 @@ def clock_qos() -> QoSProfile:
 
 def latched_qos() -> QoSProfile:
     """``/robot_description``: reliable, keep last 1, transient local (late readers get it)."""
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST,
-        depth=1,
-        reliability=ReliabilityPolicy.RELIABLE,
-        durability=DurabilityPolicy.TRANSIENT_LOCAL,
-    )
+    return _reliable_keep_last(1, DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 #: Topics published once and kept for late readers (transient local).

@@ -50,7 +50,12 @@ from trajectory_msgs.msg import JointTrajectory
 
 from delta_common import qos
 from delta_common.diagnostics import REJECTED, LoopDiagnostics, RejectionLog
-from delta_common.discovery import wait_for_matched, wait_for_subscribers
+from delta_common.discovery import (
+    RECORDERS_PARAM,
+    startup_timeout_param,
+    wait_for_matched,
+    wait_for_subscribers,
+)
 from delta_common.fast_loop import FastLoop, freeze_heap
 from delta_common.messages import (
     effort_command_codec,
@@ -58,10 +63,9 @@ from delta_common.messages import (
     joint_states_codec,
     reference_codec,
 )
-from delta_common.node_main import RosSession, run_node
-from delta_common.realtime import REALTIME_PRIORITY_PARAM, apply_realtime_priority
-from delta_common.ros_params import ParameterValidationError, ParamSpec, declare_parameters
-from delta_common.stop import StopRequested
+from delta_common.node_main import RosSession, run_node, setup_node
+from delta_common.realtime import REALTIME_PRIORITY_PARAM
+from delta_common.ros_params import ParameterValidationError, ParamSpec
 from delta_common.timebase import stamp_to_seconds
 from delta_control.laws import (
     DIAGNOSTIC_NAMES,
@@ -144,10 +148,8 @@ def controller_param_specs(defaults: ControllerParams | None = None) -> tuple[Pa
                   range=(0.0, 1e6)),
         ParamSpec("mode", "lockstep", "timing mode", choices=("lockstep", "realtime"),
                   read_only=True),
-        ParamSpec("recorders", 0, "extra readers (recorders) every output topic must have before "
-                  "its first message", range=(0, 10), read_only=True),
-        ParamSpec("startup_timeout", 120.0, "seconds to wait for a /reference publisher",
-                  range=(0.1, 3600.0), unit="s", read_only=True),
+        RECORDERS_PARAM,
+        startup_timeout_param("a /reference publisher"),
         qos.QOS_DEPTH_PARAM,
     )
 
@@ -156,11 +158,7 @@ class ControllerNode:
     """Pairs states and references by stamp and answers each state once."""
 
     def __init__(self, session: RosSession) -> None:
-        node = session.create_node(NODE_NAME)
-        self.node = node
-        self.log = node.get_logger()
-        self.p = declare_parameters(node, controller_param_specs())
-        apply_realtime_priority(node, self.p.realtime_priority)
+        self.node, self.log, self.p = setup_node(session, NODE_NAME, controller_param_specs())
         try:
             params = ControllerParams(**{k: self.p[k] for k in ControllerParams.FIELD_NAMES})
             self.law = make_law(self.p.law, params)
@@ -172,7 +170,7 @@ class ControllerNode:
         # reference that was published before this node had matched the trajectory.
         self.cmd_pub = None
         self.state_pub = None
-        self.loop = FastLoop(node, housekeeping_period_s=0.25 if self.p.mode == "lockstep"
+        self.loop = FastLoop(self.node, housekeeping_period_s=0.25 if self.p.mode == "lockstep"
                              else None)
         session.on_close(self.loop.close)
         # Raw subscriptions, serialized publishing in place (delta_common.cdr).
@@ -183,7 +181,7 @@ class ControllerNode:
                                                      qos.data_qos(max(depth, 100)), raw=True)
         self.cmd_layout = effort_command_codec().layout
         self.ctl_layout = float_array_layout(STATE_LAYOUT)
-        self.diag = LoopDiagnostics(node, counters=(REJECTED, STALE, LAW_ERRORS, OBSERVED),
+        self.diag = LoopDiagnostics(self.node, counters=(REJECTED, STALE, LAW_ERRORS, OBSERVED),
                                     warn_counters=(REJECTED, LAW_ERRORS))
         self.diag.set_value("law", self.p.law)
         self.diag.set_value("mode", self.p.mode)
@@ -196,8 +194,8 @@ class ControllerNode:
         self.armed = False
         self.realtime = self.p.mode == "realtime"
         self._next_law: object | None = None
-        node.add_on_set_parameters_callback(self._check_law_change)
-        node.add_post_set_parameters_callback(self._apply_law_change)
+        self.node.add_on_set_parameters_callback(self._check_law_change)
+        self.node.add_post_set_parameters_callback(self._apply_law_change)
         self.reset_service = self.loop.create_service(Trigger, "~/reset", self._on_reset)
 
     # -- run-time changes -------------------------------------------------------------------
@@ -375,24 +373,22 @@ class ControllerNode:
                              timeout_s=self.p.startup_timeout)
 
     def run(self) -> int:
-        try:
-            self.open_outputs()
-            freeze_heap()
-            # Wake for states only: references come ahead and are taken with the next
-            # state, so a /reference arriving while this node waits does not wake it (one
-            # wake-up fewer per step, docs/benchmarks.md). Only while a state waits for its
-            # reference does the reference wake it.
-            states_only = [self.joint_sub]
-            both = [self.joint_sub, self.ref_sub]
-            while True:
-                if not self.loop.wait(1.0, both if self.states else states_only):
-                    continue
-                self.take_references()
-                self.take_states()
-                if self.states:
-                    self.answer_ready()
-        except StopRequested:
-            return 0
+        """The loop; a stop signal ends it (StopRequested, exit 0 through run_node)."""
+        self.open_outputs()
+        freeze_heap()
+        # Wake for states only: references come ahead and are taken with the next
+        # state, so a /reference arriving while this node waits does not wake it (one
+        # wake-up fewer per step, docs/benchmarks.md). Only while a state waits for its
+        # reference does the reference wake it.
+        states_only = [self.joint_sub]
+        both = [self.joint_sub, self.ref_sub]
+        while True:
+            if not self.loop.wait(1.0, both if self.states else states_only):
+                continue
+            self.take_references()
+            self.take_states()
+            if self.states:
+                self.answer_ready()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -57,7 +57,12 @@ from delta_common.diagnostics import (
     LoopDiagnostics,
     RejectionLog,
 )
-from delta_common.discovery import wait_for_matched, wait_for_subscribers
+from delta_common.discovery import (
+    RECORDERS_PARAM,
+    startup_timeout_param,
+    wait_for_matched,
+    wait_for_subscribers,
+)
 from delta_common.fast_loop import FastLoop, freeze_heap
 from delta_common.messages import (
     clock_layout,
@@ -65,12 +70,11 @@ from delta_common.messages import (
     joint_states_codec,
     pose_layout,
 )
-from delta_common.node_main import RosSession, run_node
-from delta_common.realtime import REALTIME_PRIORITY_PARAM, apply_realtime_priority
+from delta_common.node_main import RosSession, run_node, setup_node
+from delta_common.realtime import REALTIME_PRIORITY_PARAM
 from delta_common.robot_config import load_robot_config
 from delta_common.ros_params import (
     ParamSpec,
-    declare_parameters,
     load_config,
 )
 from delta_common.stop import StopRequested
@@ -102,12 +106,10 @@ SIMULATOR_PARAMS = (
               "is applied", range=(0.001, 1.0), unit="s"),
     ParamSpec("expected_subscribers", 1, "readers of /joint_states to wait for before step 0",
               range=(0, 100), read_only=True),
-    ParamSpec("startup_timeout", 60.0, "seconds to wait for the peers at start",
-              range=(0.1, 3600.0), unit="s", read_only=True),
+    startup_timeout_param("the peers at start", 60.0),
     ParamSpec("startup_settle", 1.0, "seconds to wait after discovery, for peers to match "
               "each other", range=(0.0, 60.0), unit="s", read_only=True),
-    ParamSpec("recorders", 0, "extra readers (recorders) every output topic must have before "
-              "its first message", range=(0, 10), read_only=True),
+    RECORDERS_PARAM,
     ParamSpec("publish_clock", True, "lockstep: publish /clock at every step", read_only=True),
     qos.QOS_DEPTH_PARAM,
 )
@@ -207,11 +209,7 @@ class SimulatorNode:
     """The node: parameters, publishers, the plant, and one loop per timing mode."""
 
     def __init__(self, session: RosSession) -> None:
-        node = session.create_node(NODE_NAME)
-        self.node = node
-        self.log = node.get_logger()
-        self.p = declare_parameters(node, SIMULATOR_PARAMS)
-        apply_realtime_priority(node, self.p.realtime_priority)
+        self.node, self.log, self.p = setup_node(session, NODE_NAME, SIMULATOR_PARAMS)
         robot_cfg = load_config(load_robot_config, "robot_config", self.p.robot_config)
         scenarios_cfg = load_config(load_scenarios, "scenarios_config", self.p.scenarios_config)
         self.period_ns = robot_cfg.period_ns
@@ -224,14 +222,15 @@ class SimulatorNode:
         self.geometry = self.plant.geometry
         self.q0 = path_start_joints(self.geometry, scenarios_cfg)
         depth = self.p.qos_depth
-        self.state_pub = node.create_publisher(JointState, qos.JOINT_STATES, qos.data_qos(depth))
-        self.pose_pub = node.create_publisher(PointStamped, qos.PLATFORM_POSE,
-                                              qos.data_qos(depth))
+        self.state_pub = self.node.create_publisher(JointState, qos.JOINT_STATES,
+                                                    qos.data_qos(depth))
+        self.pose_pub = self.node.create_publisher(PointStamped, qos.PLATFORM_POSE,
+                                                   qos.data_qos(depth))
         self.clock_pub = None
         if self.p.mode == "lockstep" and self.p.publish_clock:
-            self.clock_pub = node.create_publisher(Clock, qos.CLOCK, qos.clock_qos())
+            self.clock_pub = self.node.create_publisher(Clock, qos.CLOCK, qos.clock_qos())
         housekeeping = 0.25 if self.p.mode == "lockstep" else None
-        self.loop = FastLoop(node, housekeeping_period_s=housekeeping)
+        self.loop = FastLoop(self.node, housekeeping_period_s=housekeeping)
         session.on_close(self.loop.close)
         self.cmd_sub = self.loop.create_subscription(JointState, qos.EFFORT_COMMAND,
                                                      qos.data_qos(depth), raw=True)
@@ -241,7 +240,7 @@ class SimulatorNode:
         self.clock_layout = clock_layout()
         self.gate = CommandGate(round(self.p.watchdog_timeout * 1e9))
         nominal = self.period_ns / 1e9 if self.p.mode == "realtime" else None
-        self.diag = LoopDiagnostics(node, nominal_period_s=nominal,
+        self.diag = LoopDiagnostics(self.node, nominal_period_s=nominal,
                                     counters=(REJECTED, WATCHDOG_TRIPS, MISSED_CYCLES,
                                               PLANT_FAULTS),
                                     warn_counters=(WATCHDOG_TRIPS, REJECTED, MISSED_CYCLES))

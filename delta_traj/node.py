@@ -32,19 +32,17 @@ from delta_common import qos
 from delta_common.cdr import peek_stamp_ns
 from delta_common.config import load_scenarios
 from delta_common.diagnostics import LoopDiagnostics, RejectionLog
-from delta_common.discovery import wait_for_subscribers
+from delta_common.discovery import RECORDERS_PARAM, startup_timeout_param, wait_for_subscribers
 from delta_common.fast_loop import FastLoop, freeze_heap
 from delta_common.messages import pose_layout, reference_codec
-from delta_common.node_main import RosSession, run_node
-from delta_common.realtime import REALTIME_PRIORITY_PARAM, apply_realtime_priority
+from delta_common.node_main import RosSession, run_node, setup_node
+from delta_common.realtime import REALTIME_PRIORITY_PARAM
 from delta_common.robot_config import load_robot_config
 from delta_common.ros_params import (
     ParameterValidationError,
     ParamSpec,
-    declare_parameters,
     load_config,
 )
-from delta_common.stop import StopRequested
 from delta_common.timebase import stamp_to_seconds
 from delta_traj.kinematics import DeltaGeometry
 from delta_traj.trajectory import JointReference, PickAndPlaceTrajectory, scenario_names
@@ -69,10 +67,8 @@ TRAJECTORY_PARAMS = (
               read_only=True),
     ParamSpec("lookahead", 20, "publish the point this many steps ahead of the plant",
               range=(0, 100), read_only=True),
-    ParamSpec("recorders", 0, "extra readers (recorders) every output topic must have before "
-              "its first message", range=(0, 10), read_only=True),
-    ParamSpec("startup_timeout", 120.0, "seconds to wait for a /reference reader",
-              range=(0.1, 3600.0), unit="s", read_only=True),
+    RECORDERS_PARAM,
+    startup_timeout_param("a /reference reader"),
     qos.QOS_DEPTH_PARAM,
 )
 
@@ -82,11 +78,7 @@ class TrajectoryNode:
     """Publishes reference points ahead of the plant's time."""
 
     def __init__(self, session: RosSession) -> None:
-        node = session.create_node(NODE_NAME)
-        self.node = node
-        self.log = node.get_logger()
-        self.p = declare_parameters(node, TRAJECTORY_PARAMS)
-        apply_realtime_priority(node, self.p.realtime_priority)
+        self.node, self.log, self.p = setup_node(session, NODE_NAME, TRAJECTORY_PARAMS)
         robot_cfg = load_config(load_robot_config, "robot_config", self.p.robot_config)
         scenarios_cfg = load_config(load_scenarios, "scenarios_config", self.p.scenarios_config)
         if self.p.scenario not in scenario_names(scenarios_cfg):
@@ -101,17 +93,17 @@ class TrajectoryNode:
         depth = self.p.qos_depth
         # Room for the first burst (lookahead + 1 points) without dropping any.
         ref_depth = max(depth, self.p.lookahead + 2)
-        self.ref_pub = node.create_publisher(JointTrajectory, qos.REFERENCE,
-                                             qos.data_qos(ref_depth))
-        self.pose_pub = node.create_publisher(PointStamped, qos.REFERENCE_POSE,
-                                              qos.data_qos(ref_depth))
-        self.loop = FastLoop(node)
+        self.ref_pub = self.node.create_publisher(JointTrajectory, qos.REFERENCE,
+                                                  qos.data_qos(ref_depth))
+        self.pose_pub = self.node.create_publisher(PointStamped, qos.REFERENCE_POSE,
+                                                   qos.data_qos(ref_depth))
+        self.loop = FastLoop(self.node)
         session.on_close(self.loop.close)
         self.state_sub = self.loop.create_subscription(JointState, qos.JOINT_STATES,
                                                        qos.data_qos(depth), raw=True)
         self.ref_layout = reference_codec().layout
         self.pose_layout = pose_layout()
-        self.diag = LoopDiagnostics(node)
+        self.diag = LoopDiagnostics(self.node)
         self.rejections = RejectionLog(self.log, self.diag)
         self.diag.set_value("scenario", self.p.scenario)
         self.diag.set_value("duration [s]", f"{self.trajectory.duration:.4f}")
@@ -194,14 +186,11 @@ class TrajectoryNode:
             self.on_state(stamp)
 
     def run(self) -> int:
+        """The loop; a stop signal ends it (StopRequested, exit 0 through run_node)."""
         freeze_heap()
-        try:
-            while True:
-                if not self.loop.wait(1.0):
-                    continue
+        while True:
+            if self.loop.wait(1.0):
                 self.take_states()
-        except StopRequested:
-            return 0
 
 
 def main(argv: list[str] | None = None) -> int:

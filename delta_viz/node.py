@@ -48,15 +48,18 @@ from delta_common import qos
 from delta_common.config import load_scenarios
 from delta_common.cooperative import pause
 from delta_common.diagnostics import REJECTED, LoopDiagnostics
-from delta_common.discovery import DiscoveryTimeoutError, wait_for_subscribers
+from delta_common.discovery import (
+    DiscoveryTimeoutError,
+    startup_timeout_param,
+    wait_for_subscribers,
+)
 from delta_common.fast_loop import FastLoop, freeze_heap
 from delta_common.messages import joint_states_codec, reference_codec, set_stamp
-from delta_common.node_main import RosSession, run_node
+from delta_common.node_main import RosSession, run_node, setup_node
 from delta_common.robot_config import load_robot_config
 from delta_common.ros_params import (
     ParameterValidationError,
     ParamSpec,
-    declare_parameters,
     load_config,
 )
 from delta_common.stop import STOP, StopRequested
@@ -112,8 +115,7 @@ VISUALIZER_PARAMS = (
               "readers: DDS serves a writer's readers in matching order, so the runner "
               "(3: controller, trajectory, recorder) keeps this one last",
               range=(0, 10), read_only=True),
-    ParamSpec("startup_timeout", 60.0, "seconds to wait for those readers",
-              range=(0.1, 3600.0), unit="s", read_only=True),
+    startup_timeout_param("those readers", 60.0),
 )
 
 
@@ -171,28 +173,25 @@ class VisualizerNode:
     """Parameters, publishers, and the polling loop."""
 
     def __init__(self, session: RosSession) -> None:
-        node = session.create_node(NODE_NAME)
-        self.node = node
-        self.log = node.get_logger()
-        self.p = declare_parameters(node, VISUALIZER_PARAMS)
+        self.node, self.log, self.p = setup_node(session, NODE_NAME, VISUALIZER_PARAMS)
         self.robot_cfg = load_config(load_robot_config, "robot_config", self.p.robot_config)
         self.style = SceneStyle.from_config(self.robot_cfg)
         self.scene = self.make_scene(self.p.scenario, self.p.law)
         self.urdf = build_urdf(self.robot_cfg)
         self.arrays = MarkerArrayBuilder()
-        self.markers_pub = node.create_publisher(MarkerArray, qos.ROBOT_MARKERS,
-                                                 qos.default_qos())
-        self.error_pub = node.create_publisher(Float64MultiArray, qos.TRACKING_ERROR,
-                                               qos.default_qos())
-        self.description_pub = node.create_publisher(String, qos.ROBOT_DESCRIPTION,
-                                                     qos.latched_qos())
-        self.loop = FastLoop(node, housekeeping_period_s=0.5)
+        self.markers_pub = self.node.create_publisher(MarkerArray, qos.ROBOT_MARKERS,
+                                                      qos.default_qos())
+        self.error_pub = self.node.create_publisher(Float64MultiArray, qos.TRACKING_ERROR,
+                                                    qos.default_qos())
+        self.description_pub = self.node.create_publisher(String, qos.ROBOT_DESCRIPTION,
+                                                          qos.latched_qos())
+        self.loop = FastLoop(self.node, housekeeping_period_s=0.5)
         session.on_close(self.loop.close)
         self.state_sub: Any = None
         self.ref_sub: Any = None
         self.state_codec = joint_states_codec()
         self.ref_codec = reference_codec()
-        self.diag = LoopDiagnostics(node, counters=(REJECTED, FRAMES),
+        self.diag = LoopDiagnostics(self.node, counters=(REJECTED, FRAMES),
                                     warn_counters=(REJECTED,))
         self.diag.set_value("marker rate [Hz]", self.p.marker_rate)
         self.readers_ready = self.p.recorders == 0

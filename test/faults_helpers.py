@@ -15,15 +15,13 @@ import math
 import os
 import signal
 import subprocess
-import threading
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.executors import SingleThreadedExecutor
+from graph_helpers import SpinningNode
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 
@@ -75,15 +73,13 @@ class Report:
         return int(self.values[key])
 
 
-class GraphProbe:
+class GraphProbe(SpinningNode):
     """Records topics, publishes rogue messages, optionally answers states (own context)."""
 
     def __init__(self, domain_id: int, record: Iterable[tuple[str, Any]], *,
                  answer: Callable[[GraphProbe, JointState], None] | None = None,
                  name: str = "fault_probe") -> None:
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=domain_id)
-        self.node = rclpy.create_node(name, context=self.context)
+        super().__init__(domain_id, name)
         self.types: dict[str, Any] = {}
         self.raw: dict[str, list[tuple[float, bytes]]] = {}
         self.subscriptions: dict[str, Any] = {}
@@ -100,15 +96,10 @@ class GraphProbe:
                                                     qos.data_qos())
         self._answer = answer
         self.answered = 0
-        self.errors: list[str] = []  # exceptions raised in the spin thread
         if answer is not None:
             self.node.create_subscription(JointState, qos.JOINT_STATES, self._on_state,
                                           qos.data_qos(1000))
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self._stop = threading.Event()
-        self.thread = threading.Thread(target=self._spin, daemon=True)
-        self.thread.start()
+        self.start_spinning()
 
     # -- spinning ---------------------------------------------------------------------------
     def _on_state(self, msg: JointState) -> None:
@@ -117,21 +108,6 @@ class GraphProbe:
         assert self._answer is not None
         self._answer(self, msg)
         self.answered += 1
-
-    def _spin(self) -> None:
-        while not self._stop.is_set() and self.context.ok():
-            try:
-                self.executor.spin_once(timeout_sec=0.05)
-            except Exception as exc:  # kept for the test to see (a bug in a callback)
-                if self.context.ok() and not self._stop.is_set():
-                    self.errors.append(f"{type(exc).__name__}: {exc}")
-
-    def close(self) -> None:
-        self._stop.set()
-        self.thread.join(timeout=5)
-        self.executor.shutdown(timeout_sec=1)
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
 
     # -- graph ------------------------------------------------------------------------------
     def wait_for_publishers(self, topics: Iterable[str], timeout_s: float = 60.0, *,
@@ -186,6 +162,19 @@ class GraphProbe:
                         status.level, bytes) else int(status.level), status.message,
                         {kv.key: kv.value for kv in status.values}))
         return out
+
+
+@contextlib.contextmanager
+def graph_probe(domain_id: int, record: Iterable[tuple[str, Any]],
+                **kwargs: Any) -> Iterator[GraphProbe]:
+    """A :class:`GraphProbe` for the block, closed at its end; an exception of its spin
+    thread (a bug in a callback) fails the test."""
+    probe = GraphProbe(domain_id, record, **kwargs)
+    try:
+        yield probe
+    finally:
+        probe.close()
+    assert not probe.errors, probe.errors
 
 
 def wait_for_report(probe: GraphProbe, node_name: str, predicate: Callable[[Report], bool],

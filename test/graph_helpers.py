@@ -18,18 +18,50 @@ from delta_common import qos
 from delta_common.messages import header_stamp_ns
 from delta_experiment.graph import node_argv
 
-__all__ = ["PY", "STATE_TOPICS", "TopicListener", "node_argv"]
+__all__ = ["PY", "STATE_TOPICS", "SpinningNode", "TopicListener", "node_argv"]
 
 PY = sys.executable
 
 
-class TopicListener:
-    """An rclpy node in the test process that stores messages by stamp, spun in a thread."""
+class SpinningNode:
+    """An rclpy node with its own context in the test process; :meth:`start_spinning` runs
+    its callbacks in a thread until :meth:`close` (exceptions of a callback are kept in
+    ``errors`` for the test to see)."""
 
-    def __init__(self, domain_id: int, topics: Iterable[tuple[str, Any]]) -> None:
+    def __init__(self, domain_id: int, name: str) -> None:
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=domain_id)
-        self.node = rclpy.create_node("test_listener", context=self.context)
+        self.node = rclpy.create_node(name, context=self.context)
+        self.errors: list[str] = []
+
+    def start_spinning(self) -> None:
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.thread.start()
+
+    def _spin(self) -> None:
+        while not self._stop.is_set() and self.context.ok():
+            try:
+                self.executor.spin_once(timeout_sec=0.05)
+            except Exception as exc:  # kept for the test to see (a bug in a callback)
+                if self.context.ok() and not self._stop.is_set():
+                    self.errors.append(f"{type(exc).__name__}: {exc}")
+
+    def close(self) -> None:
+        self._stop.set()
+        self.thread.join(timeout=5)
+        self.executor.shutdown(timeout_sec=1)
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+class TopicListener(SpinningNode):
+    """Stores the messages of ``topics`` by stamp."""
+
+    def __init__(self, domain_id: int, topics: Iterable[tuple[str, Any]]) -> None:
+        super().__init__(domain_id, "test_listener")
         self.raw: dict[str, list[bytes]] = {}
         self.types: dict[str, Any] = {}
         self.subscriptions: dict[str, Any] = {}
@@ -38,11 +70,7 @@ class TopicListener:
             self.types[topic] = msg_type
             self.subscriptions[topic] = self.node.create_subscription(
                 msg_type, topic, self.raw[topic].append, qos.data_qos(1000), raw=True)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self._stop = threading.Event()
-        self.thread = threading.Thread(target=self._spin, daemon=True)
-        self.thread.start()
+        self.start_spinning()
 
     def wait_for_publishers(self, topics: Iterable[str], timeout_s: float = 60.0) -> None:
         """Block until each topic has a matched publisher (so nothing is missed)."""
@@ -64,16 +92,6 @@ class TopicListener:
                         (deserialize_message(r, self.types[topic]) for r in raw)}
                 for topic, raw in self.raw.items()}
 
-    def _spin(self) -> None:
-        while not self._stop.is_set() and self.context.ok():
-            self.executor.spin_once(timeout_sec=0.05)
-
-    def close(self) -> None:
-        self._stop.set()
-        self.thread.join(timeout=5)
-        self.executor.shutdown(timeout_sec=1)
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
 
 
 STATE_TOPICS = ((qos.JOINT_STATES, JointState), (qos.EFFORT_COMMAND, JointState),

@@ -10,7 +10,6 @@ import sys
 
 import numpy as np
 import pytest
-from support.broken import make_broken_inputs
 from support.synthetic import make_run, run_messages, write_run_bag
 
 from delta_bag import topics as graph
@@ -177,11 +176,6 @@ def test_cli_prints_markdown_writes_csv_json_and_figures(tmp_path, capsys):
 
 
 # -- broken inputs ------------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def broken(tmp_path_factory):
-    return make_broken_inputs(tmp_path_factory.mktemp("broken"))
-
-
 def test_at_least_50_broken_inputs_each_one_line_and_status_2(broken, capsys):
     cases = [c for c in broken if c.analyze_rejects]
     assert len(cases) >= 50
@@ -216,6 +210,7 @@ def _case(broken, prefix: str):
     return found[0]
 
 
+@pytest.mark.nodes
 def test_console_script_never_prints_a_traceback(broken):
     for prefix, reason in CONSOLE_CASES.items():
         case = _case(broken, prefix)

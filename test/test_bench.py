@@ -95,6 +95,7 @@ def test_recorder_counts_from_the_closing_log_line() -> None:
     assert recorder_counts("no closing line") == {}
 
 
+@pytest.mark.nodes
 def test_platform_floor_probe_measures_every_tick_of_a_bare_1khz_loop() -> None:
     fig = platform_floor(0.3, 0)  # normal scheduling: runs anywhere
     assert fig["cycles"] == 300 and fig["fifo"] is False

@@ -51,6 +51,7 @@ def test_settings_name_the_bad_key() -> None:
             EffortSettings.from_config(**{key: value})
 
 
+@pytest.mark.nodes
 @pytest.mark.slow
 def test_short_study_writes_tables_and_figures(tmp_path) -> None:
     settings = EffortSettings.from_config(k_d=[900.0, 3600.0], lambda_order=[0.2], seeds=2,

@@ -53,6 +53,7 @@ def test_same_seed_same_run_other_seed_other_run() -> None:
     assert not np.array_equal(a.q, c.q) and not np.array_equal(a.tau, c.tau)
 
 
+@pytest.mark.nodes  # the seeded statistics run in worker processes
 def test_cli_headless_writes_tables_json_csv(tmp_path, capsys) -> None:
     code = main(["--headless", "--scenarios", "scenario1", "--laws", "tdcfos", "tdcios",
                  "--max-steps", "400", "--out", str(tmp_path)])

@@ -57,15 +57,19 @@ def _cases(f):
         ("bad value in params file", ["--params-file", f["bad_lambda"]],
          "parameter 'lambda_order'"),
     ]
-    simulator = [
-        ("bad mode", ["-p", "mode:=fast"], "parameter 'mode'"),
-        ("negative watchdog", ["-p", "watchdog_timeout:=-0.005"], "parameter 'watchdog_timeout'"),
+    # Both nodes that read the robot and params files.
+    files = [
         ("missing params file", ["--params-file", f["missing"]], "params file not found"),
         ("malformed params file", ["--params-file", f["malformed"]], "malformed YAML"),
         ("missing robot config", ["-p", f"robot_config:={f['missing']}"],
          "parameter 'robot_config'"),
         ("bad value in robot config", ["-p", f"robot_config:={f['bad_robot']}"],
          "gear.ratio: must be > 0"),
+    ]
+    simulator = [
+        ("bad mode", ["-p", "mode:=fast"], "parameter 'mode'"),
+        ("negative watchdog", ["-p", "watchdog_timeout:=-0.005"], "parameter 'watchdog_timeout'"),
+        *files,
         ("malformed scenarios config", ["-p", f"scenarios_config:={f['malformed']}"],
          "parameter 'scenarios_config'"),
     ]
@@ -74,12 +78,7 @@ def _cases(f):
         ("scenario not in its file", ["-p", f"scenarios_config:={f['no_scenario']}"],
          "parameter 'scenario'"),
         ("mode is not its parameter", ["-p", "mode:=realtime"], "unknown parameter 'mode'"),
-        ("missing params file", ["--params-file", f["missing"]], "params file not found"),
-        ("malformed params file", ["--params-file", f["malformed"]], "malformed YAML"),
-        ("missing robot config", ["-p", f"robot_config:={f['missing']}"],
-         "parameter 'robot_config'"),
-        ("bad value in robot config", ["-p", f"robot_config:={f['bad_robot']}"],
-         "gear.ratio: must be > 0"),
+        *files,
     ]
     return [(f"{node}: {name}", node, args, fragment)
             for node, rows in (("delta_controller", controller), ("delta_simulator", simulator),

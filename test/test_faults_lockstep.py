@@ -34,6 +34,7 @@ from faults_helpers import (
     MS,
     ROGUE_FRAME,
     GraphProbe,
+    graph_probe,
     joint_state,
     run_cli,
     wait_for_report,
@@ -161,47 +162,43 @@ def rogue_run(tmp_path_factory):
               (qos.DIAGNOSTICS, DiagnosticArray))
     rogue = Rogue()
     run: dict = {"rogue": rogue}
-    with lease_domain_id(range(85, 90)) as domain:
-        probe = GraphProbe(domain, record, answer=rogue)
+    with lease_domain_id(range(85, 90)) as domain, \
+            graph_probe(domain, record, answer=rogue) as probe:
         run["probe"] = probe
-        try:
-            with ProcessSet(domain, logs) as procs:
-                procs.start("controller", node_argv("delta_control.node", "law:=tdcfos"))
-                procs.start("trajectory", node_argv("delta_traj.node", "scenario:=scenario1"))
-                # The controller's command publisher (the probe's own is the other one).
-                probe.wait_for_publishers([qos.EFFORT_COMMAND], count=2)
-                procs.start("simulator", node_argv(
-                    "delta_sim.node", "expected_subscribers:=3",
-                    f"lockstep_timeout:={LOCKSTEP_TIMEOUT_S}"))
-                # Readers of the rogue: simulator (+ own recorder), controller and
-                # trajectory (+ own recorder and answer subscription).
-                probe.wait_for_readers(commands=2, states=4)
-                rogue.armed = True
-                wait_until(lambda: rogue.done, 120, "the rogue traffic")
-                expected = dict(rogue.expected)
-                run["expected"] = expected
-                # Reports carry totals: wait for the ones that hold every rogue message.
-                for node, key, label in (
-                        ("delta_simulator", "rejected messages", "sim rejected"),
-                        ("delta_controller", "rejected messages", "ctl rejected"),
-                        ("delta_controller", "stale messages", "ctl stale"),
-                        ("delta_trajectory", "rejected messages", "traj rejected")):
-                    wait_for_report(probe, node, lambda r, key=key, n=expected[label]:
-                                    r.count(key) >= n, 60, f"{node} {key} >= {expected[label]}")
-                run["reports"] = {n: probe.reports(n)[-1] for n in
-                                  ("delta_simulator", "delta_controller", "delta_trajectory")}
-                run["alive"] = {p.name: p.running() for p in procs}
-                # Item 2: the controller dies in the middle of a lockstep run.
-                procs["controller"].send_signal(signal.SIGKILL)
-                t_kill = time.monotonic()
-                run["sim_code"] = procs["simulator"].wait(LOCKSTEP_TIMEOUT_S + 30)
-                run["sim_exit_after_s"] = time.monotonic() - t_kill
-                run["sim_log"] = procs["simulator"].read_log()
-                run["trajectory_alive"] = procs["trajectory"].running()
-                run["results"] = procs.stop_all()
-        finally:
-            probe.close()
-    assert not probe.errors, probe.errors
+        with ProcessSet(domain, logs) as procs:
+            procs.start("controller", node_argv("delta_control.node", "law:=tdcfos"))
+            procs.start("trajectory", node_argv("delta_traj.node", "scenario:=scenario1"))
+            # The controller's command publisher (the probe's own is the other one).
+            probe.wait_for_publishers([qos.EFFORT_COMMAND], count=2)
+            procs.start("simulator", node_argv(
+                "delta_sim.node", "expected_subscribers:=3",
+                f"lockstep_timeout:={LOCKSTEP_TIMEOUT_S}"))
+            # Readers of the rogue: simulator (+ own recorder), controller and
+            # trajectory (+ own recorder and answer subscription).
+            probe.wait_for_readers(commands=2, states=4)
+            rogue.armed = True
+            wait_until(lambda: rogue.done, 120, "the rogue traffic")
+            expected = dict(rogue.expected)
+            run["expected"] = expected
+            # Reports carry totals: wait for the ones that hold every rogue message.
+            for node, key, label in (
+                    ("delta_simulator", "rejected messages", "sim rejected"),
+                    ("delta_controller", "rejected messages", "ctl rejected"),
+                    ("delta_controller", "stale messages", "ctl stale"),
+                    ("delta_trajectory", "rejected messages", "traj rejected")):
+                wait_for_report(probe, node, lambda r, key=key, n=expected[label]:
+                                r.count(key) >= n, 60, f"{node} {key} >= {expected[label]}")
+            run["reports"] = {n: probe.reports(n)[-1] for n in
+                              ("delta_simulator", "delta_controller", "delta_trajectory")}
+            run["alive"] = {p.name: p.running() for p in procs}
+            # Item 2: the controller dies in the middle of a lockstep run.
+            procs["controller"].send_signal(signal.SIGKILL)
+            t_kill = time.monotonic()
+            run["sim_code"] = procs["simulator"].wait(LOCKSTEP_TIMEOUT_S + 30)
+            run["sim_exit_after_s"] = time.monotonic() - t_kill
+            run["sim_log"] = procs["simulator"].read_log()
+            run["trajectory_alive"] = procs["trajectory"].running()
+            run["results"] = procs.stop_all()
     return run
 
 
@@ -338,32 +335,28 @@ def rogue_controller_run(tmp_path_factory):
     record = ((qos.JOINT_STATES, JointState), (qos.DIAGNOSTICS, DiagnosticArray))
     rogue = RogueController()
     run: dict = {"counts": {}}
-    with lease_domain_id(range(85, 90)) as domain:
-        probe = GraphProbe(domain, record, answer=rogue)
+    with lease_domain_id(range(85, 90)) as domain, \
+            graph_probe(domain, record, answer=rogue) as probe:
         run["probe"] = probe
-        try:
-            with ProcessSet(domain, logs) as procs:
-                procs.start("simulator", node_argv("delta_sim.node", "expected_subscribers:=1",
-                                                   "startup_settle:=0.5"))
-                for kind in BAD_KINDS:
-                    wait_until(lambda: rogue.held is not None, 90, f"the end of kind {kind}")
-                    time.sleep(HOLD_S)
-                    released_at = time.monotonic()
-                    rogue.release()
-                    report = wait_for_report(probe, "delta_simulator",
-                                             lambda r, t=released_at: r.t > t, 30,
-                                             f"the report after kind {kind}")
-                    run["counts"][kind] = report.count("rejected messages")
-                run["error"] = wait_for_report(probe, "delta_simulator",
-                                               lambda r: r.level == 2, 90,
-                                               "an ERROR report of the simulator")
-                wait_until(lambda: probe.answered > 300, 60, "300 steps")
-                run["alive"] = procs["simulator"].running()
-                run["results"] = procs.stop_all()
-                run["sim_log"] = procs["simulator"].read_log()
-        finally:
-            probe.close()
-    assert not probe.errors, probe.errors
+        with ProcessSet(domain, logs) as procs:
+            procs.start("simulator", node_argv("delta_sim.node", "expected_subscribers:=1",
+                                               "startup_settle:=0.5"))
+            for kind in BAD_KINDS:
+                wait_until(lambda: rogue.held is not None, 90, f"the end of kind {kind}")
+                time.sleep(HOLD_S)
+                released_at = time.monotonic()
+                rogue.release()
+                report = wait_for_report(probe, "delta_simulator",
+                                         lambda r, t=released_at: r.t > t, 30,
+                                         f"the report after kind {kind}")
+                run["counts"][kind] = report.count("rejected messages")
+            run["error"] = wait_for_report(probe, "delta_simulator",
+                                           lambda r: r.level == 2, 90,
+                                           "an ERROR report of the simulator")
+            wait_until(lambda: probe.answered > 300, 60, "300 steps")
+            run["alive"] = procs["simulator"].running()
+            run["results"] = procs.stop_all()
+            run["sim_log"] = procs["simulator"].read_log()
     return run
 
 

@@ -31,6 +31,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from faults_helpers import (
     MS,
     GraphProbe,
+    graph_probe,
     joint_state,
     wait_for_report,
     wait_until,
@@ -44,7 +45,7 @@ from delta_common.config import fastdds_profile_env, load_robot, load_scenarios
 from delta_common.processes import ProcessSet, lease_domain_id
 from delta_sim.node import IN_THE_FUTURE, NOT_NEWER
 
-pytestmark = pytest.mark.nodes
+pytestmark = [pytest.mark.nodes, pytest.mark.slow]  # a module fixture of > 20 s
 
 WATCHDOG_S = 0.005  # the simulator's default watchdog_timeout
 PERIOD_NS = MS
@@ -130,22 +131,17 @@ def realtime_rogue_run(tmp_path_factory):
     logs = tmp_path_factory.mktemp("faults_realtime_rogue")
     robot, scenarios = fault_test_configs(logs)
     run: dict = {}
-    with lease_domain_id(range(95, 100)) as domain:
-        probe = GraphProbe(domain, ((qos.JOINT_STATES, JointState),
-                                    (qos.DIAGNOSTICS, DiagnosticArray)))
-        try:
-            with ProcessSet(domain, logs, extra_env=fastdds_profile_env()) as procs:
-                procs.start("simulator", node_argv(
-                    "delta_sim.node", "mode:=realtime", "expected_subscribers:=1",
-                    f"scenarios_config:={scenarios}", f"robot_config:={robot}"))
-                wait_until(lambda: probe.count(qos.JOINT_STATES) >= 200, 60, "200 states")
-                run["counts"] = send_rogue_kinds(probe)
-                run["alive"] = procs["simulator"].running()
-                run["results"] = procs.stop_all()
-                run["sim_log"] = procs["simulator"].read_log()
-        finally:
-            probe.close()
-    assert not probe.errors, probe.errors
+    record = ((qos.JOINT_STATES, JointState), (qos.DIAGNOSTICS, DiagnosticArray))
+    with lease_domain_id(range(95, 100)) as domain, graph_probe(domain, record) as probe, \
+            ProcessSet(domain, logs, extra_env=fastdds_profile_env()) as procs:
+        procs.start("simulator", node_argv(
+            "delta_sim.node", "mode:=realtime", "expected_subscribers:=1",
+            f"scenarios_config:={scenarios}", f"robot_config:={robot}"))
+        wait_until(lambda: probe.count(qos.JOINT_STATES) >= 200, 60, "200 states")
+        run["counts"] = send_rogue_kinds(probe)
+        run["alive"] = procs["simulator"].running()
+        run["results"] = procs.stop_all()
+        run["sim_log"] = procs["simulator"].read_log()
     return run
 
 
@@ -188,45 +184,41 @@ def realtime_run(tmp_path_factory):
     # Its own domains (95-99): the other fault tests SIGKILL nodes in theirs, and Fast DDS
     # leaves their shared-memory ports behind; a writer that later meets such a port number
     # spends its publishes cleaning it up (seen: the simulator at 0.2x real time).
-    with lease_domain_id(range(95, 100)) as domain:
-        probe = GraphProbe(domain, record)
+    with lease_domain_id(range(95, 100)) as domain, \
+            graph_probe(domain, record) as probe:
         run["probe"] = probe
-        try:
-            with ProcessSet(domain, logs, extra_env=env) as procs:
-                readers = 3  # controller, trajectory, probe
-                if HAVE_RECORDER:
-                    procs.start("recorder", node_argv("delta_bag.recorder_node",
-                                                      f"bag_path:={bag}"))
-                    readers += 1
-                procs.start("controller", node_argv("delta_control.node", "mode:=realtime"))
-                procs.start("trajectory", node_argv("delta_traj.node", "scenario:=scenario1",
-                                                     f"scenarios_config:={scenarios}",
-                                                     f"lookahead:={LOOKAHEAD}"))
-                probe.wait_for_publishers([qos.EFFORT_COMMAND])
-                procs.start("simulator", node_argv(
-                    "delta_sim.node", "mode:=realtime", f"expected_subscribers:={readers}",
-                    f"watchdog_timeout:={WATCHDOG_S}", f"scenarios_config:={scenarios}",
-                    f"robot_config:={robot}"))
-                wait_until(lambda: probe.count(qos.EFFORT_COMMAND) >= RUN_COMMANDS, 90,
-                           f"{RUN_COMMANDS} commands of the first controller")
-                run["t_kill"] = time.monotonic()
-                procs["controller"].send_signal(signal.SIGKILL)
-                run["log_at_kill"] = procs["simulator"].read_log()
-                assert procs["controller"].wait(10) == -signal.SIGKILL
-                time.sleep(DEAD_S)
-                run["t_restart"] = time.monotonic()
-                procs.start("controller_restarted",
-                            node_argv("delta_control.node", "mode:=realtime"))
-                wait_until(lambda: probe.count(qos.EFFORT_COMMAND, since=run["t_restart"])
-                           >= RESTART_COMMANDS, 90,
-                           f"{RESTART_COMMANDS} commands of the restarted controller")
-                time.sleep(0.3)
-                run["alive"] = {p.name: p.running() for p in procs}
-                run["results"] = procs.stop_all()
-                run["sim_log"] = procs["simulator"].read_log()
-        finally:
-            probe.close()
-    assert not probe.errors, probe.errors
+        with ProcessSet(domain, logs, extra_env=env) as procs:
+            readers = 3  # controller, trajectory, probe
+            if HAVE_RECORDER:
+                procs.start("recorder", node_argv("delta_bag.recorder_node",
+                                                  f"bag_path:={bag}"))
+                readers += 1
+            procs.start("controller", node_argv("delta_control.node", "mode:=realtime"))
+            procs.start("trajectory", node_argv("delta_traj.node", "scenario:=scenario1",
+                                                 f"scenarios_config:={scenarios}",
+                                                 f"lookahead:={LOOKAHEAD}"))
+            probe.wait_for_publishers([qos.EFFORT_COMMAND])
+            procs.start("simulator", node_argv(
+                "delta_sim.node", "mode:=realtime", f"expected_subscribers:={readers}",
+                f"watchdog_timeout:={WATCHDOG_S}", f"scenarios_config:={scenarios}",
+                f"robot_config:={robot}"))
+            wait_until(lambda: probe.count(qos.EFFORT_COMMAND) >= RUN_COMMANDS, 90,
+                       f"{RUN_COMMANDS} commands of the first controller")
+            run["t_kill"] = time.monotonic()
+            procs["controller"].send_signal(signal.SIGKILL)
+            run["log_at_kill"] = procs["simulator"].read_log()
+            assert procs["controller"].wait(10) == -signal.SIGKILL
+            time.sleep(DEAD_S)
+            run["t_restart"] = time.monotonic()
+            procs.start("controller_restarted",
+                        node_argv("delta_control.node", "mode:=realtime"))
+            wait_until(lambda: probe.count(qos.EFFORT_COMMAND, since=run["t_restart"])
+                       >= RESTART_COMMANDS, 90,
+                       f"{RESTART_COMMANDS} commands of the restarted controller")
+            time.sleep(0.3)
+            run["alive"] = {p.name: p.running() for p in procs}
+            run["results"] = procs.stop_all()
+            run["sim_log"] = procs["simulator"].read_log()
     return run
 
 

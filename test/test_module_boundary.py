@@ -59,6 +59,7 @@ def _ros_modules_after_import(module: str) -> list[str]:
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.nodes
 def test_numpy_cores_import_no_rclpy() -> None:
     with ThreadPoolExecutor(max_workers=4) as pool:
         found = dict(zip(CORE_MODULES, pool.map(_ros_modules_after_import, CORE_MODULES),

@@ -51,6 +51,7 @@ def test_every_config_number_is_tagged_paper_or_assumption() -> None:
                 assert "[paper" in line or "[assumption" in line, f"{name}:{lineno}: {line}"
 
 
+@pytest.mark.nodes
 @pytest.mark.slow
 def test_colcon_build_installs_console_scripts_and_ament_index(tmp_path: Path) -> None:
     colcon = Path(sys.executable).with_name("colcon")

@@ -75,6 +75,7 @@ def test_policy_of_this_thread_is_named():
     assert current_policy().startswith("SCHED_")
 
 
+@pytest.mark.nodes
 @pytest.mark.skipif(not fifo_permitted(7), reason="SCHED_FIFO not permitted on this machine")
 def test_every_thread_moves_and_new_threads_inherit_it():
     report = run_child([])
@@ -85,6 +86,7 @@ def test_every_thread_moves_and_new_threads_inherit_it():
     assert all(p == [7, sched_fifo] for p in report["policies"].values()), report
 
 
+@pytest.mark.nodes
 def test_refused_gives_the_reason_and_leaves_normal_scheduling():
     prefix = refusing_prefix()
     if prefix is None:
@@ -95,6 +97,7 @@ def test_refused_gives_the_reason_and_leaves_normal_scheduling():
     assert all(p == [0, 0] for p in report["policies"].values()), report  # SCHED_OTHER
 
 
+@pytest.mark.nodes
 def test_fifo_permitted_agrees_with_the_kernel():
     prefix = refusing_prefix()
     if prefix is None:
@@ -120,6 +123,7 @@ def test_node_priorities_layout_per_mode():
 
 @pytest.mark.skipif(shutil.which("chrt") is None, reason="no chrt (util-linux) to ask the "
                     "kernel independently of delta_common.realtime")
+@pytest.mark.nodes
 def test_auto_priorities_follow_what_the_kernel_permits():
     """``auto`` is ``50`` where the kernel lets a process take SCHED_FIFO 50, else ``off``;
     the kernel is asked here through util-linux's chrt, not through the function that

@@ -9,24 +9,17 @@ import time
 
 import numpy as np
 import pytest
-from support.broken import make_broken_inputs
 from support.synthetic import make_run, write_run_bag
 
 from delta_bag import topics as graph
 from delta_bag.bagio import open_bag
 from delta_bag.replay import main as replay_main
 from delta_common.cdr import decode_columns
-from delta_common.config import fastdds_profile_env
-from delta_common.processes import ProcessSet, lease_domain_id
+from delta_common.processes import ProcessSet
 
 PY = sys.executable
 RECORDED = [graph.JOINT_STATES, graph.REFERENCE, graph.EFFORT_COMMAND, graph.CONTROLLER_STATE,
             graph.PLATFORM_POSE, graph.REFERENCE_POSE, graph.CLOCK]
-
-
-@pytest.fixture(scope="module")
-def broken(tmp_path_factory):
-    return make_broken_inputs(tmp_path_factory.mktemp("broken"))
 
 
 def test_at_least_50_broken_inputs_rejected_before_publishing(broken, capsys):
@@ -55,17 +48,6 @@ def test_bad_options_are_one_line_errors(tmp_path, capsys, options):
 
 
 # -- over DDS -------------------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def domain():
-    with lease_domain_id(range(50, 60)) as domain_id:
-        yield domain_id
-
-
-@pytest.fixture(scope="module")
-def dds_env(tmp_path_factory):
-    return fastdds_profile_env()
-
-
 def recorder(bag, topics):
     quoted = ",".join(f"'{t}'" for t in topics)
     return [PY, "-m", "delta_bag.recorder_node", "--ros-args", "-p", f"bag_path:={bag}",
@@ -73,11 +55,12 @@ def recorder(bag, topics):
 
 
 @pytest.mark.nodes
-def test_recorded_replay_gives_the_same_messages_with_recorded_timing(tmp_path, domain, dds_env):
+def test_recorded_replay_gives_the_same_messages_with_recorded_timing(tmp_path, bag_domain,
+                                                                     dds_env):
     source = write_run_bag(tmp_path / "scenario1_tdcfos", make_run(1.0, seed=9),
                            reference_lead=2)
     copy = tmp_path / "copy"
-    with ProcessSet(domain, tmp_path / "logs", extra_env=dds_env) as procs:
+    with ProcessSet(bag_domain, tmp_path / "logs", extra_env=dds_env) as procs:
         rec = procs.start("recorder", recorder(copy, RECORDED))
         play = procs.start("replay", [PY, "-m", "delta_bag.replay", str(source), "--rate", "2",
                                       "--clock", "200", "--exclude", graph.DIAGNOSTICS,
@@ -102,10 +85,10 @@ def test_recorded_replay_gives_the_same_messages_with_recorded_timing(tmp_path, 
 
 
 @pytest.mark.nodes
-def test_loop_and_topic_selection_until_sigint(tmp_path, domain, dds_env):
+def test_loop_and_topic_selection_until_sigint(tmp_path, bag_domain, dds_env):
     source = write_run_bag(tmp_path / "short", make_run(0.2, seed=10))
     copy = tmp_path / "copy"
-    with ProcessSet(domain, tmp_path / "logs", extra_env=dds_env) as procs:
+    with ProcessSet(bag_domain, tmp_path / "logs", extra_env=dds_env) as procs:
         rec = procs.start("recorder", recorder(copy, [graph.JOINT_STATES, graph.REFERENCE]))
         play = procs.start("replay", [PY, "-m", "delta_bag.replay", str(source), "--loop",
                                       "--rate", "4", "--topics", graph.JOINT_STATES,

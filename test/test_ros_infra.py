@@ -372,6 +372,7 @@ def test_diagnostics_published_once_per_period_and_fast_loop_takes_it(make_node)
 # ======================================================================================
 # processes (ROS-free)
 # ======================================================================================
+@pytest.mark.nodes
 def test_process_environment_and_log_capture(tmp_path, domain_id):
     env = ros_environment(domain_id)
     assert env["ROS_DOMAIN_ID"] == str(domain_id)
@@ -392,6 +393,7 @@ def test_process_environment_and_log_capture(tmp_path, domain_id):
     assert (tmp_path / "child.log").read_text().startswith("domain")
 
 
+@pytest.mark.nodes
 def test_stubborn_process_group_is_killed(tmp_path, domain_id):
     code = """
         import signal, subprocess, sys, time
@@ -425,6 +427,7 @@ def _alive(pid: int) -> bool:
         return False
 
 
+@pytest.mark.nodes
 def test_start_errors_and_set_rules(tmp_path, domain_id):
     with pytest.raises(ProcessError, match="cannot start"):
         start_process("missing", ["/nonexistent/program"], domain_id=domain_id)
@@ -475,6 +478,7 @@ CHILD_NODE = """
 """
 
 
+@pytest.mark.nodes
 def test_bad_parameters_stop_the_node_with_one_line(tmp_path, domain_id):
     bad_yaml = tmp_path / "bad.yaml"
     bad_yaml.write_text("infra_child:\n  ros__parameters:\n    gain: [1,\n")
@@ -508,6 +512,7 @@ def test_bad_parameters_stop_the_node_with_one_line(tmp_path, domain_id):
                 proc.wait()
 
 
+@pytest.mark.nodes
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
 def test_node_stops_cleanly_on_signal(tmp_path, domain_id, signum):
     with start_process(f"node_{signum}", [*_python_child(CHILD_NODE), "--ros-args", "-p",
@@ -578,6 +583,7 @@ LOCKSTEP_PAIR = """
 """
 
 
+@pytest.mark.nodes
 def test_lockstep_pair_over_dds_answers_every_step_once(tmp_path, domain_id):
     with ProcessSet(domain_id, tmp_path, extra_env=_child_env()) as procs:
         ctl = procs.start("ctl", [*_python_child(LOCKSTEP_PAIR), "ctl", "0"])
@@ -652,6 +658,7 @@ def test_housekeeping_serves_other_entities_but_not_the_fast_subscriptions(make_
     loop.close()
 
 
+@pytest.mark.nodes
 def test_lockstep_pair_stops_cleanly_mid_run(tmp_path, domain_id):
     with ProcessSet(domain_id, tmp_path, extra_env=_child_env()) as procs:
         ctl = procs.start("ctl", [*_python_child(LOCKSTEP_PAIR), "ctl", "0"])

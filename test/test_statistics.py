@@ -79,6 +79,7 @@ def test_a_seed_changes_the_run_and_repeats_bit_for_bit() -> None:
     assert a.rmse_norm != c.rmse_norm
 
 
+@pytest.mark.nodes
 @pytest.mark.slow
 def test_tdcios_equals_the_lambda_to_zero_limit_of_tdcfos_on_the_plant() -> None:
     """Issue 12: with ``edot_source = sampled_error`` (the default) TDCIOS is TDCFOS at

@@ -55,6 +55,7 @@ def test_format_choice() -> None:
         pick_format("avi")
 
 
+@pytest.mark.nodes
 @pytest.mark.skipif(ffmpeg_executable() is None, reason="no ffmpeg (imageio-ffmpeg)")
 def test_animate_writes_an_mp4_of_the_expected_frames(bag, tmp_path, capsys) -> None:
     code = analyze_main([str(bag), "--animate", "--out", str(tmp_path), "--speed", "2",

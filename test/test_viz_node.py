@@ -28,7 +28,7 @@ from delta_viz.markers import SceneStyle, robot_pose
 STEPS = 1000
 RATE_HZ = 30.0
 MS = 1_000_000
-pytestmark = pytest.mark.nodes
+pytestmark = [pytest.mark.nodes, pytest.mark.slow]  # a module fixture of > 20 s
 
 
 def _ns(stamp: Any) -> int:
