@@ -14,7 +14,7 @@ import pytest
 from rosbags.highlevel import AnyReader
 
 from delta_bag.analysis import load_run
-from delta_bag.fastdds import ENV_VAR, write_profile
+from delta_common.config import fastdds_profile_env
 from delta_common.processes import lease_domain_id
 from delta_experiment.graph import Episode, node_priorities, run_episodes
 from delta_experiment.headless import run_episode
@@ -29,7 +29,7 @@ def _run(tmp_path, composed: bool) -> tuple[list[Episode], dict[str, float]]:
     run_dir = tmp_path / ("composed" if composed else "processes")
     run_dir.mkdir()
     episodes = [Episode(s, law, STEPS, run_dir / "bags" / f"{s}_{law}") for s, law in EPISODES]
-    env = {ENV_VAR: str(write_profile(run_dir / "profile.xml"))}
+    env = fastdds_profile_env()
     with lease_domain_id(range(60, 70)) as domain:
         walls = run_episodes(domain, episodes, run_dir, env, node_priorities("auto"),
                              visualizer=False, composed=composed)

@@ -191,6 +191,7 @@ def test_the_hardware_like_profile_tags_every_effect_with_its_class() -> None:
         assert len(tag) == 2 and tag[1].startswith(":") and len(tag[1]) > 20, line
 
 
+@pytest.mark.nodes  # runs delta_experiment (seeded statistics in worker processes)
 def test_delta_experiment_runs_the_robot_config_file_it_is_given(tmp_path: pathlib.Path) -> None:
     from delta_experiment.cli import main
 
