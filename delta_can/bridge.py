@@ -237,8 +237,8 @@ class JointFeedback:
     stamp_ns: int  # the stamp clock at that SYNC (ROS time in the node)
     position: FloatArray  # rad
     velocity: FloatArray  # rad/s
-    effort: FloatArray  # N*m, applied joint torque (torque actual 0x6077 at the gear output,
-    #                     the simulator's tau_applied)
+    effort: FloatArray  # N*m, drive torque at the joint before the gear's losses (torque
+    #                     actual 0x6077 x ratio: the simulator's effort, the TDE's tau)
     statuswords: tuple[int, ...]
     running: bool = True  # the bridge was RUNNING (tracking) at that SYNC
 
@@ -869,7 +869,7 @@ class DriveBridge:
             stamp_ns=stamp_ns,
             position=q,
             velocity=qd,
-            effort=self.units.permille_to_output_torque(torque),
+            effort=self.units.permille_to_drive_torque(torque),
             statuswords=tuple(link.statusword for link in self.links),
             running=self.state is BridgeState.RUNNING and self._manual_torque is None,
         )

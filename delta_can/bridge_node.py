@@ -4,11 +4,12 @@ A thin shell around :class:`delta_can.bridge.DriveBridge` (all CAN, CiA 402 and 
 logic lives there, ROS-free):
 
 * publishes ``/joint_states`` (``sensor_msgs/JointState``, ``joint_1..3``, position rad,
-  velocity rad/s, effort = applied joint torque N*m), one message per SYNC sample while
-  the bridge runs (not during the soft start), from the CAN receive thread, stamped like
-  the simulator's samples: plant time ``k * sync_period`` (delta_common.timebase), k the
-  SYNC slot since start on the wall clock, so the trajectory and controller nodes pair
-  states and references by stamp exactly as with the simulator;
+  velocity rad/s, effort = the drive torque at the joint before the gear's losses, N*m,
+  as the simulator), one message per SYNC sample while the bridge runs (not during the
+  soft start), from the CAN receive thread, stamped like the simulator's samples: plant
+  time ``k * sync_period`` (delta_common.timebase), k the SYNC slot since start on the
+  wall clock, so the trajectory and controller nodes pair states and references by stamp
+  exactly as with the simulator;
 * takes ``/effort_command`` (``sensor_msgs/JointState``, names ``joint_1..3``, efforts),
   decoded and checked by the simulator's codec (:func:`delta_common.messages.effort_command_codec`):
   invalid ones (wrong names or length, non-finite efforts) are counted as ``rejected

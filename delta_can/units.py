@@ -23,9 +23,11 @@ Torque has two directions that differ by the gearbox efficiency eta (``gear.effi
   ``eta_c = eta`` when ``compensate_efficiency`` is set, else 1 (default). The default is
   the simulator's nominal drive conversion (``delta_sim.actuator``: motor torque demand =
   tau_cmd / ratio), so one command gives the same joint torque on both plants;
-* applied torque (0x6077 -> joint_states effort): the gear output,
-  ``tau_out = direction * ratio * eta * rated_torque * permille / 1000`` (the simulator's
-  ``tau_applied``, friction not included).
+* reported torque (0x6077 -> joint_states effort): the drive torque at the joint before
+  the gear's losses, ``tau_drive = direction * ratio * rated_torque * permille / 1000``
+  (what the simulator publishes as effort and the controller's TDE takes as the torque
+  applied, issue 13); the gear output ``eta * tau_drive`` is
+  :meth:`DriveUnits.permille_to_output_torque`.
 
 The constant-efficiency gear (the same in both directions) is the simulator's model too.
 
@@ -235,12 +237,14 @@ class DriveUnits:
         p = _joint_vector("permille", permille)
         return self.direction * p * self.output_torque_per_permille
 
-    def motor_to_plant_command(self, permille: ArrayLike) -> FloatArray:
-        """Motor torque (per mille) -> the joint torque command of ``delta_sim``'s actuator.
+    def permille_to_drive_torque(self, permille: ArrayLike) -> FloatArray:
+        """Torque actual 0x6077 (per mille of motor torque) -> the drive torque at the joint
+        before the gear's losses, ``ratio * motor torque`` N*m: the effort on /joint_states.
 
-        ``DeltaPlant.step(tau_cmd)`` runs its own drive model (demand tau_cmd / ratio on the
-        motor, efficiency, current and voltage limits), so a simulated drive backed by it
-        hands over ``ratio * motor torque``.
+        It is also the joint torque command of ``delta_sim``'s actuator: ``DeltaPlant.step
+        (tau_cmd)`` runs its own drive model (demand tau_cmd / ratio on the motor,
+        efficiency, current and voltage limits), so a simulated drive backed by it hands
+        over this value.
         """
         p = _joint_vector("permille", permille)
         return self.direction * p * self.gear_ratio * self.rated_torque / 1000.0

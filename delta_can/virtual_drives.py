@@ -764,7 +764,7 @@ class VirtualDriveSet:
             start, end = i * period, (elapsed_s if i == steps - 1 else (i + 1) * period)
             torque_permille = np.array([d.interval_torque(start, end) for d in self.drives])
             if getattr(self.plant, "takes_command_torque", False):
-                tau_joint = self.units.motor_to_plant_command(torque_permille)
+                tau_joint = self.units.permille_to_drive_torque(torque_permille)
             else:
                 tau_joint = self.units.permille_to_output_torque(torque_permille)
             sample = self.plant.step(tau_joint, period)

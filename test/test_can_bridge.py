@@ -154,9 +154,9 @@ def test_torque_command_reaches_the_drives_and_clamps(running: CanLoop) -> None:
     expected = running.units.joint_torque_to_permille(tau)[0]
     applied = [d.applied_torque for d in running.drives.drives]
     np.testing.assert_array_equal(applied, expected)
-    eta = ROBOT["gear"]["efficiency"]
-    np.testing.assert_allclose(feedback.effort, eta * tau,
-                               atol=running.units.output_torque_per_permille)
+    # effort = the drive torque before the gear's losses, the simulator's convention
+    np.testing.assert_allclose(feedback.effort, tau,
+                               atol=running.units.command_torque_per_permille)
     huge = np.array([50.0, -50.0, 0.0])
     running.step(huge)
     running.step(huge)

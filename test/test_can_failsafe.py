@@ -500,5 +500,5 @@ def test_effort_is_the_torque_actual_scaled_by_the_drive_rated_torque(running: C
     feedback = running.step([0.2, 0.2, 0.2])
     raw = [link.torque_actual for link in running.bridge.links]
     assert raw == [d.applied_torque for d in running.drives.drives]
-    np.testing.assert_allclose(feedback.effort, running.units.permille_to_output_torque(raw))
+    np.testing.assert_allclose(feedback.effort, running.units.permille_to_drive_torque(raw))
     assert cia402_state(running.bridge.links[0].statusword) == OPERATION_ENABLED
