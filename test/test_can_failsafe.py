@@ -104,19 +104,23 @@ def test_drives_stop_when_the_bridge_heartbeat_stops() -> None:
             recorder.close()
 
 
-@pytest.mark.parametrize(("option", "reaction"), [
-    (0, OPERATION_ENABLED), (1, "FAULT"), (2, "SWITCH ON DISABLED"), (3, QUICK_STOP_ACTIVE)])
-def test_heartbeat_event_reaction_follows_0x6007(running: CanLoop, option: int,
-                                                 reaction: str) -> None:
-    """The drive side of a heartbeat event, per abort connection option code (CiA 402)."""
+def test_heartbeat_event_reaction_follows_0x6007(running: CanLoop) -> None:
+    """The drive side of a heartbeat event, per abort connection option code (CiA 402):
+    always EMCY 0x8130; 0 nothing more, 1 fault, 2 disable voltage, 3 quick stop."""
     running.step([0.1, 0.1, 0.1])
-    drive = running.drives.drive(2)
-    drive.node.sdo[0x6007].raw = option
-    drive.heartbeat_lost(127, 1.0)
-    assert wait_for(lambda: running.bridge.status().drives[1].emcy_count == 1)
-    assert running.bridge.status().drives[1].last_emcy.startswith("0x8130")
-    assert drive.machine.state == reaction
-    assert (drive.applied_torque == 0) == (option != 0)
+    drives = running.drives
+    drives.drive(1).node.sdo[0x6007].raw = 0
+    drives.drive(1).heartbeat_lost(127, 1.0)
+    assert wait_for(lambda: running.bridge.status().drives[0].emcy_count == 1)
+    assert running.bridge.status().drives[0].last_emcy.startswith("0x8130")
+    assert drives.drive(1).machine.state == OPERATION_ENABLED  # 0: no action
+    assert drives.drive(1).applied_torque != 0
+    for node_id, option in ((1, 1), (2, 2), (3, 3)):
+        drives.drive(node_id).node.sdo[0x6007].raw = option
+        drives.drive(node_id).heartbeat_lost(127, 1.0)
+    assert wait_for(lambda: [d.emcy_count for d in running.bridge.status().drives] == [2, 1, 1])
+    assert states(running) == ["FAULT", "SWITCH ON DISABLED", QUICK_STOP_ACTIVE]
+    assert [d.applied_torque for d in drives.drives] == [0, 0, 0]
 
 
 # -- SYNC sources -------------------------------------------------------------------------
@@ -345,7 +349,14 @@ def test_identity_mismatch_refuses_to_start(field: str, value: int) -> None:
         drives.close()
 
 
-def test_a_rebooted_drive_trips_and_is_reconfigured_by_reset(running: CanLoop) -> None:
+def test_a_rebooted_drive_trips_and_is_reconfigured_by_reset() -> None:
+    # A consumer heartbeat too (60 s: a stepped test sends heartbeats only while stepping).
+    with CanLoop(ROBOT, consumer_heartbeat_time=60.0) as running:
+        running.run_until_running()
+        _reboot_and_reset(running)
+
+
+def _reboot_and_reset(running: CanLoop) -> None:
     running.step([0.1, 0.1, 0.1])
     running.drives.reboot(2)
     assert wait_for(lambda: not running.bridge.status().drives[1].configured)
@@ -355,14 +366,18 @@ def test_a_rebooted_drive_trips_and_is_reconfigured_by_reset(running: CanLoop) -
     master = independent_master(running.channel)
     try:
         node = master.nodes[2]
-        node.tpdo.read()
-        assert node.tpdo[1].cob_id != 0x182 or not node.tpdo[2].enabled  # factory mapping
+
+        def tpdo1_mapping() -> list[int]:
+            return [node.sdo[0x1A00][i].raw >> 16 for i in range(1, node.sdo[0x1A00][0].raw + 1)]
+
+        # Factory state after the reboot: the EDS mapping, no consumer heartbeat, no mode.
+        assert tpdo1_mapping() == [OD_STATUSWORD]
         assert node.sdo[0x1016][1].raw == 0 and node.sdo[0x6060].raw == 0
         accepted, message = running.bridge.reset()
         assert accepted and "reconfigured node(s) 2" in message, message
-        node.tpdo.read()
-        assert node.tpdo[1].cob_id == 0x182 and node.tpdo[1].trans_type == 1
-        assert [v.index for v in node.tpdo[1]] == [OD_STATUSWORD, OD_POSITION_ACTUAL, 0x6061]
+        assert tpdo1_mapping() == [OD_STATUSWORD, OD_POSITION_ACTUAL, 0x6061]
+        assert node.sdo[0x1800][1].raw == 0x182 and node.sdo[0x1800][2].raw == 1
+        assert node.sdo[0x1016][1].raw == (127 << 16) | 60_000  # the heartbeat consumer
         assert node.sdo[0x6060].raw == 10
         assert node.sdo[0x6072].raw == running.units.max_torque_permille
     finally:
@@ -479,10 +494,9 @@ def test_bringup_finds_direction_scale_and_offset() -> None:
     The independent-joint arms stop hard at robot.yaml's joint_limits, as it assumes."""
     drive_units = DriveUnits.from_robot_config(ROBOT, direction=[1, -1, 1],
                                                position_offset=[0.0, 0.3, -0.2])
-    with CanLoop(ROBOT, q0=[1.5, 1.6, 1.4], drive_units=drive_units, bringup=True,
-                 bringup_speed=1.5, bringup_torque=0.6) as chain:
+    with CanLoop(ROBOT, q0=[1.5, 1.6, 1.4], drive_units=drive_units, bringup=True) as chain:
         chain.run_until_running()
-        results = run_bringup(chain.bridge, lambda: chain.step(), torque=0.6, speed=1.5,
+        results = run_bringup(chain.bridge, lambda: chain.step(), torque=0.6, speed=2.5,
                               timeout_s=3.0)
         assert chain.bridge.state is BridgeState.RUNNING, chain.bridge.trip
     assert [r.direction for r in results] == [1.0, -1.0, 1.0]
