@@ -55,7 +55,7 @@ delta_can_bridge:
     joint_limit_margin: 0.05           # rad beyond robot.yaml joint_limits -> trip [assumption]
     velocity_limit: -1.0               # rad/s -> trip; -1 = robot.yaml joint_limits.max_velocity
     # -- start
-    soft_start: true                   # move to soft_start_target with the PD before publishing states
+    soft_start: true                   # hardware: move to the path start with the PD before publishing states
     soft_start_speed: 0.3              # rad/s, hardware: slow first moves [assumption]
     soft_start_to_path_start: true     # the goal is the trajectory's first point (IK of the path start)
     soft_start_target: [1.2, 1.2, 1.2] # rad, the goal when soft_start_to_path_start is false

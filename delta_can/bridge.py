@@ -240,7 +240,10 @@ class JointFeedback:
     effort: FloatArray  # N*m, drive torque at the joint before the gear's losses (torque
     #                     actual 0x6077 x ratio: the simulator's effort, the TDE's tau)
     statuswords: tuple[int, ...]
-    running: bool = True  # the bridge was RUNNING (tracking) at that SYNC
+    #: The node publishes it: not during a soft start (nor before the first one ended), not
+    #: during the bring-up. Tripped and stopping samples are published (the simulator, too,
+    #: goes on publishing its states in its safe state).
+    publish: bool = True
 
 
 @dataclass(frozen=True)
@@ -416,6 +419,7 @@ class DriveBridge:
         self._hold_pose: FloatArray | None = None  # pose the PD holds (trip hold / idle)
         self._holding = False  # tripped and holding (stop_reaction hold)
         self._soft_start_goal: FloatArray | None = None
+        self._ran = False  # RUNNING was reached once (samples are published from then on)
         limits = self.robot.joint_limits
         self.joint_lower = limits.lower
         self.joint_upper = limits.upper
@@ -871,8 +875,17 @@ class DriveBridge:
             velocity=qd,
             effort=self.units.permille_to_drive_torque(torque),
             statuswords=tuple(link.statusword for link in self.links),
-            running=self.state is BridgeState.RUNNING and self._manual_torque is None,
+            publish=self._publishable(),
         )
+
+    def _publishable(self) -> bool:
+        state = self.state
+        if state is BridgeState.RUNNING:
+            self._ran = True
+        if self._manual_torque is not None or self.config.bringup or \
+                state is BridgeState.SOFT_START:
+            return False
+        return self._ran or not self.config.soft_start
 
     def _on_emcy(self, link: _DriveLink, error: canopen.emcy.EmcyError) -> None:
         with self._lock:
@@ -1297,10 +1310,12 @@ class DriveBridge:
         return (self._cycle + 1 - cycle) * int(self.config.sync_period_ns)
 
     def _pd_permille(self, q_ref: FloatArray, qd_ref: ArrayLike = 0.0) -> NDArray[np.int64]:
-        feedback = self._latest_feedback
-        if feedback is None:
+        """The bridge's PID on the freshest value of each drive (a complete sample may be
+        several cycles old on a lossy link, and the loop must not run on it)."""
+        if self._latest_feedback is None:
             return np.zeros(3, dtype=np.int64)
-        tau = self._pd.torque(feedback.position, feedback.velocity, q_ref, qd_ref)
+        q, qd = self._measured()
+        tau = self._pd.torque(q, qd, q_ref, qd_ref)
         return self.units.joint_torque_to_permille(tau)[0]
 
     def _plan_outputs(self) -> list[tuple[_DriveLink, int, int]]:

@@ -199,7 +199,7 @@ class BridgeNode:
     # ------------------------------------------------------------------ data path
     def _on_feedback(self, feedback: JointFeedback) -> None:
         """One SYNC sample: publish it while running (CAN receive thread)."""
-        if not feedback.running or STOP.requested or not self.node.context.ok():
+        if not feedback.publish or STOP.requested or not self.node.context.ok():
             return  # soft start, bring-up, or stopping (the context may be shut down)
         values = [*feedback.position.tolist(), *feedback.velocity.tolist(),
                   *feedback.effort.tolist()]

@@ -110,6 +110,7 @@ def test_bridge_node_publishes_takes_commands_trips_and_resets(
             PY, "-m", "delta_can.bridge_node", "--ros-args",
             "-p", f"bus_options:=[port={port}]",
             "-p", "command_watchdog:=1.5", "-p", "tpdo_timeout:=2.0", "-p", "stall_timeout:=0.9",
+            "-p", "consumer_heartbeat_time:=5.0",  # udp_multicast here stalls for > 1 s
             "-p", "diagnostics_period:=0.2", "-p", "soft_start:=false",
         ])
         try:

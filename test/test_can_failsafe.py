@@ -135,8 +135,7 @@ def test_kernel_sync_source_hands_sync_to_send_periodic() -> None:
                     command_watchdog=1.0, tpdo_timeout=1.0)
     try:
         bridge = chain.bridge
-        bridge.add_feedback_callback(
-            lambda fb: bridge.set_command(np.zeros(3)) if fb.running else None)
+        bridge.add_feedback_callback(lambda fb: bridge.set_command(np.zeros(3)))
         bridge.start_realtime()
         assert bridge.wait_for_state(BridgeState.RUNNING, 5.0), bridge.status()
         assert bridge._thread is None  # no bridge SYNC thread
@@ -210,8 +209,7 @@ def test_supervisor_trips_a_hung_cycle_thread() -> None:
             return real_step(*args, **kwargs)
 
         bridge.step = step  # type: ignore[method-assign]
-        bridge.add_feedback_callback(
-            lambda fb: bridge.set_command([0.05, 0.05, 0.05]) if fb.running else None)
+        bridge.add_feedback_callback(lambda fb: bridge.set_command([0.05, 0.05, 0.05]))
         bridge.start_realtime()
         assert bridge.wait_for_state(BridgeState.RUNNING, 5.0), bridge.status()
         time.sleep(0.1)
@@ -447,10 +445,10 @@ def test_soft_start_moves_to_the_trajectory_start_before_running() -> None:
             feedback = chain.step()
             if bridge.state is BridgeState.SOFT_START:
                 seen_soft += 1
-                assert not feedback.running  # not published during the soft start
+                assert not feedback.publish  # not published during the soft start
             if bridge.state is BridgeState.RUNNING:
                 break
-        assert bridge.state is BridgeState.RUNNING and feedback.running
+        assert bridge.state is BridgeState.RUNNING and feedback.publish
         assert seen_soft >= ramp_s * 1000
         np.testing.assert_allclose(feedback.position, goal, atol=bridge.config.soft_start_tolerance)
         assert bridge.status().commands_clamped == 0
