@@ -12,7 +12,6 @@ import uuid
 from collections.abc import Iterator
 
 import can
-import canopen
 import numpy as np
 import pytest
 from can_helpers import FrameRecorder, RecordingVirtualBus
@@ -33,7 +32,7 @@ from delta_can.config import BridgeConfig
 from delta_can.drive_model import OPERATION_ENABLED, QUICK_STOP_ACTIVE, IndependentJointPlant
 from delta_can.loop import CanLoop
 from delta_can.units import DriveUnits
-from delta_can.virtual_drives import VirtualDriveSet, default_eds_path
+from delta_can.virtual_drives import VirtualDriveSet
 from delta_common.config import load_robot
 
 ROBOT = load_robot()
@@ -62,15 +61,6 @@ def running() -> Iterator[CanLoop]:
         yield chain
     finally:
         chain.close()
-
-
-def independent_master(channel: str) -> canopen.Network:
-    network = canopen.Network(can.Bus(interface="virtual", channel=channel))
-    network.NOTIFIER_CYCLE = 0.05
-    network.connect()
-    for node_id in (1, 2, 3):
-        network.add_node(canopen.RemoteNode(node_id, str(default_eds_path())))
-    return network
 
 
 # -- drive-side fail-safes ----------------------------------------------------------------
@@ -145,12 +135,10 @@ def test_kernel_sync_source_hands_sync_to_send_periodic() -> None:
         assert call["period"] == pytest.approx(0.001) and call["duration"] is None
         assert call["modifier_callback"] is None  # socketcan would fall back to a thread
         before, cycles0 = chain.drives.sync_count, bridge.status().cycles
-        time.sleep(0.5)
-        syncs = chain.drives.sync_count - before
-        cycles = bridge.status().cycles - cycles0
-        # SYNCs reach the drives, and every one the bridge receives runs a cycle (the two
-        # receive threads may lag each other on a loaded machine: no ratio asserted).
-        assert syncs > 20 and cycles > 20, (syncs, cycles)
+        # SYNCs reach the drives, and every one the bridge receives runs a cycle (each
+        # receive thread at its own pace on a loaded machine: no ratio asserted).
+        assert wait_for(lambda: chain.drives.sync_count - before > 50
+                        and bridge.status().cycles - cycles0 > 50, 10.0)
         assert bridge.status().feedback_count > 20
         bridge.stop_realtime()  # the periodic task stops: so do the cycles
         time.sleep(0.3)
@@ -194,7 +182,8 @@ def test_a_stall_trips_whatever_the_cycle_count_says(running: CanLoop) -> None:
 
 
 def test_supervisor_trips_a_hung_cycle_thread() -> None:
-    with CanLoop(ROBOT, stall_timeout=0.05) as chain:
+    # A long command watchdog: a loaded machine must not trip it before the stall.
+    with CanLoop(ROBOT, stall_timeout=0.05, command_watchdog=1.0, tpdo_timeout=1.0) as chain:
         bridge = chain.bridge
         real_step = bridge.step
         seen: dict[str, object] = {}
@@ -361,25 +350,23 @@ def _reboot_and_reset(running: CanLoop) -> None:
     running.step()
     trip = running.bridge.trip
     assert trip is not None and trip.kind == "drive_reboot" and trip.node_id == 2, trip
-    master = independent_master(running.channel)
-    try:
-        node = master.nodes[2]
+    # The drive's own object dictionary (read locally: a second SDO client on the bus would
+    # also receive the bridge's SDO responses).
+    od = running.drives.drive(2).node.sdo
 
-        def tpdo1_mapping() -> list[int]:
-            return [node.sdo[0x1A00][i].raw >> 16 for i in range(1, node.sdo[0x1A00][0].raw + 1)]
+    def tpdo1_mapping() -> list[int]:
+        return [od[0x1A00][i].raw >> 16 for i in range(1, od[0x1A00][0].raw + 1)]
 
-        # Factory state after the reboot: the EDS mapping, no consumer heartbeat, no mode.
-        assert tpdo1_mapping() == [OD_STATUSWORD]
-        assert node.sdo[0x1016][1].raw == 0 and node.sdo[0x6060].raw == 0
-        accepted, message = running.bridge.reset()
-        assert accepted and "reconfigured node(s) 2" in message, message
-        assert tpdo1_mapping() == [OD_STATUSWORD, OD_POSITION_ACTUAL, 0x6061]
-        assert node.sdo[0x1800][1].raw == 0x182 and node.sdo[0x1800][2].raw == 1
-        assert node.sdo[0x1016][1].raw == (127 << 16) | 60_000  # the heartbeat consumer
-        assert node.sdo[0x6060].raw == 10
-        assert node.sdo[0x6072].raw == running.units.max_torque_permille
-    finally:
-        master.disconnect()
+    # Factory state after the reboot: the EDS mapping, no consumer heartbeat, no mode.
+    assert tpdo1_mapping() == [OD_STATUSWORD]
+    assert od[0x1016][1].raw == 0 and od[0x6060].raw == 0
+    accepted, message = running.bridge.reset()
+    assert accepted and "reconfigured node(s) 2" in message, message
+    assert tpdo1_mapping() == [OD_STATUSWORD, OD_POSITION_ACTUAL, 0x6061]
+    assert od[0x1800][1].raw == 0x182 and od[0x1800][2].raw == 1
+    assert od[0x1016][1].raw == (127 << 16) | 60_000  # the heartbeat consumer
+    assert od[0x6060].raw == 10
+    assert od[0x6072].raw == running.units.max_torque_permille
     running.run_until_running()
     running.step([0.1, 0.1, 0.1])
     running.step([0.1, 0.1, 0.1])
