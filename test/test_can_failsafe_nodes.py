@@ -40,8 +40,8 @@ CONSUMER_S = BridgeConfig.load().consumer_heartbeat_time
 #: udp_multicast between processes stalls for up to ~1.5 s on this VM under load
 #: (docs/can_bridge.md): the TPDO and stall watchdogs are opened up, so that only the kill
 #: or the stop ends a run.
-LOOSE = ("tpdo_timeout:=1.5", "stall_timeout:=0.9", "soft_start:=false",
-         "diagnostics_period:=0.5")
+LOOSE = ("tpdo_timeout:=1.5", "stall_timeout:=0.9", "command_watchdog:=5.0",
+         "soft_start:=false", "diagnostics_period:=0.5")
 #: How much later than the consumer time a drive process may react on a loaded machine.
 LATE_S = 0.5
 
