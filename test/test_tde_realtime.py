@@ -55,9 +55,8 @@ from realtime_helpers import (
     thread_priority,
 )
 
-from delta_bag.fastdds import ENV_VAR, write_profile
 from delta_common import qos
-from delta_common.config import load_scenarios
+from delta_common.config import fastdds_profile_env, load_scenarios
 from delta_common.processes import ProcessSet, lease_domain_id, ros_environment
 from delta_common.robot_config import load_robot_config
 from delta_experiment.headless import run_episode
@@ -137,7 +136,7 @@ def _require_realtime_machine(floor: dict) -> None:
 def starvation_run(tmp_path_factory, floor):
     logs = tmp_path_factory.mktemp("tde_starvation")
     scenarios = scenarios_with_cycles(logs, CYCLES)
-    env = {ENV_VAR: str(write_profile(logs / "fastdds_profile.xml"))} if PROFILE else {}
+    env = fastdds_profile_env() if PROFILE else {}
     steps = WARMUP_STEPS + round(STOPPING_S * 1000) + 1500
     with lease_domain_id(DOMAINS) as domain:
         listener = RealtimeListener(domain, max_stamp_ns=steps * MS)
@@ -292,7 +291,7 @@ def _flood(topic: str, domain: int) -> dict:
 def flood_run(tmp_path_factory, floor):
     logs = tmp_path_factory.mktemp("tde_flood")
     scenarios = scenarios_with_cycles(logs, 2 * CYCLES)  # moving throughout both floods
-    env = {ENV_VAR: str(write_profile(logs / "fastdds_profile.xml"))}
+    env = fastdds_profile_env()
     # Each flood process takes a second or two to start and find its readers: room for both.
     steps = WARMUP_STEPS + 15000
     floods = []
