@@ -19,6 +19,7 @@ import math
 
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 
 from delta_common.config import load_robot
 from delta_common.robot_config import as_robot_config
@@ -347,3 +348,72 @@ def test_observed_samples_advance_the_memory_like_answered_ones() -> None:
                 observed.step(q, q_d, qd_d, qdd_d, tau_applied=effort, stamp_ns=k * MS), tau)
         else:
             observed.observe(q, q_d, qd_d, qdd_d, tau_applied=effort, stamp_ns=k * MS)
+
+
+def _starved_episode(law_name: str, stops: list[tuple[int, int]], steps: int, *,
+                     observe_backlog: bool = True) -> NDArray[np.float64]:
+    """Headless, the realtime graph's starvation made exact: no command is sent for the
+    steps strictly inside each ``(first, last)`` stop; the plant holds the last command
+    for its watchdog (the simulator's 5 ms), then applies zero; on resume the controller
+    takes the stop's states (their reported drive torque) with :meth:`observe`, then
+    answers the newest. Returns the largest joint error |q_d - q| per step."""
+    from delta_common.config import load_scenarios
+    from delta_common.robot_config import load_robot_config
+    from delta_common.timebase import step_time
+    from delta_sim.plant import DeltaPlant
+    from delta_traj.trajectory import JointReference, PickAndPlaceTrajectory, path_start_joints
+
+    robot = load_robot_config()
+    scenarios = load_scenarios()
+    scenarios["path"]["cycles"] = 3
+    law = make_law(law_name, ControllerParams.from_ros_params_file().replace(
+        torque_limit=robot.drive_torque_limit))
+    plant = DeltaPlant(robot)
+    reference = JointReference(plant.geometry,
+                               PickAndPlaceTrajectory.from_config(scenarios, "scenario1"))
+    state = plant.reset(path_start_joints(plant.geometry, scenarios))
+    law.reset(state.q)
+    watchdog_steps = 5
+    errors, backlog = np.empty(steps), []
+    held, age = np.zeros(3), 0
+    try:
+        for k in range(steps):
+            sample = reference.sample(step_time(k))
+            errors[k] = np.max(np.abs(sample[0] - state.q))
+            if any(first < k < last for first, last in stops):
+                backlog.append((state.q, *sample, state.tau_drive, k * MS))
+                age += 1
+                torque = held if age <= watchdog_steps else np.zeros(3)
+            else:
+                for q, q_d, qd_d, qdd_d, effort, stamp in backlog if observe_backlog else ():
+                    law.observe(q, q_d, qd_d, qdd_d, tau_applied=effort, stamp_ns=stamp)
+                backlog, age = [], 0
+                torque = held = law.step(state.q, *sample, tau_applied=state.tau_drive,
+                                         stamp_ns=k * MS)
+            state = plant.step(torque)
+    finally:
+        plant.close()
+    return errors
+
+
+@pytest.mark.parametrize("observe_backlog", [True, False], ids=["backlog", "backlog_dropped"])
+def test_the_law_recovers_from_20_ms_stops_within_100_ms(observe_backlog: bool) -> None:
+    """What test_tde_realtime's starvation asks of the law, without the machine's jitter:
+    20 ms without commands every 200 ms (the plant's watchdog then zero torque), from
+    1.2 s on the path in motion. From 100 ms after each stop to the next, the error is
+    within twice the nominal (the same law, same path, no stop). The backlog of states
+    the stop left is what keeps the running sum of eq. 27 right: dropped (the stamps
+    still say how long the gap was), the error grows stop after stop."""
+    steps, first = 3000, 1197
+    stops = [(first + 200 * i, first + 200 * i + 21) for i in range(8)]
+    nominal = _starved_episode("tdcfos", [], steps)[500:].max()
+    errors = _starved_episode("tdcfos", stops, steps, observe_backlog=observe_backlog)
+    ratios = [errors[last + 100:next_first].max() / nominal
+              for (_, last), (next_first, _) in zip(stops, [*stops[1:], (steps, 0)],
+                                                    strict=True)]
+    peaks = [errors[last:last + 30].max() / nominal for _, last in stops]
+    if observe_backlog:
+        assert min(peaks) > 5.0  # the stops did throw the arms off the path
+        assert max(ratios) <= 2.0, np.round(ratios, 2)
+    else:
+        assert max(ratios) > 2.0

@@ -68,6 +68,7 @@ CYCLES = 3  # scenario 1 three times: about 7.9 s of motion
 WARMUP_STEPS = 1000
 STOP_S, STOP_EVERY_S, STOPPING_S = 0.020, 0.200, 5.0
 RECOVERY_NS = 100 * MS
+MACHINE_STALL_CYCLES = 3  # a run this long without commands in a recovery: the machine's
 FLOOD_RATE, FLOOD_S = 5000.0, 2.0
 ROGUE_PRIORITY = 70  # SCHED_FIFO below the graph: at nice -20 it reached only 2.7k msg/s
 LIMIT = load_robot_config().drive_torque_limit
@@ -233,12 +234,31 @@ def test_starved_controller_commands_stay_within_the_limit(starvation_run, floor
     assert "plant fault" not in starvation_run["sim_log"]
 
 
+def _longest_miss_run(rec, start_ns: int, end_ns: int) -> int:
+    """The longest run of consecutive cycles in stamps ``[start_ns, end_ns)`` whose command
+    did not make its cycle (by the states' efforts, as :func:`_window_figures`)."""
+    longest = current = 0
+    for k in range(start_ns, end_ns, MS):
+        command, after = rec.commands.get(k), rec.states.get(k + MS)
+        if after is None:
+            continue
+        if command is None or tuple(after.values[3:6]) != tuple(command.values):
+            current += 1
+            longest = max(longest, current)
+        else:
+            current = 0
+    return longest
+
+
 def test_starved_controller_recovers_within_100_ms(starvation_run, floor) -> None:
     """From 100 ms after each stop until the next stall, the error is within twice the
     nominal (the same law on the same path headless: what it does when nothing goes
-    wrong). A stop the machine made longer, or one followed within 150 ms by a stall of
-    the machine's own, is not the 20 ms stop of the issue: reported and left out; at
-    least 80 % of the stops must be clean."""
+    wrong). A stop the machine made longer, one followed within 150 ms by a stall of the
+    machine's own, or one whose recovery the machine disturbed (3 or more cycles in a row
+    without their command: the plant held the last command, then zero, while the machine
+    held the controller or the delivery up) is not the 20 ms stop of the issue: reported
+    and left out; at least 80 % of the stops must be clean. What the law itself does
+    after exactly these stops is tested deterministically in test_tde_lockstep.py."""
     _require_realtime_machine(floor)
     _platform_check(starvation_run)
     rec = starvation_run["recording"]
@@ -252,21 +272,25 @@ def test_starved_controller_recovers_within_100_ms(starvation_run, floor) -> Non
     stops, unplanned = _stalls(starvation_run)
     starts = sorted([s["gap"][0] for s in stops if s["gap"]] + [a for a, _ in unplanned]
                     + [max(rec.states)])
-    ratios, left_out = [], 0
+    ratios, left_out, disturbed = [], 0, []
     for stop in stops:
         if stop["gap"] is None:
             continue
         end = stop["gap"][1]
         following = next(a for a in starts if a > end)
-        if stop["longer"] or following < end + RECOVERY_NS + 50 * MS:
+        run = _longest_miss_run(rec, end + MS, following)
+        if (stop["longer"] or following < end + RECOVERY_NS + 50 * MS
+                or run >= MACHINE_STALL_CYCLES):
             left_out += 1
+            disturbed.append(run)
             continue
         window = [e for s, e in errors.items() if end + RECOVERY_NS <= s <= following]
         ratios.append(max(window) / nominal)
     print(f"nominal {nominal:.2e} rad (headless, same path); error from 100 ms after each "
           f"clean stop to the next stall, worst / nominal: {np.round(ratios, 2).tolist()}; "
-          f"{left_out} stops left out (made longer by the machine, or a stall of its own "
-          "within 150 ms)")
+          f"{left_out} stops left out (made longer by the machine, a stall of its own "
+          f"within 150 ms, or {MACHINE_STALL_CYCLES}+ cycles in a row without their command "
+          f"before the next stop: runs {disturbed})")
     if len(ratios) < 0.8 * len(stops):
         pytest.skip(f"not a realtime machine now (load {starvation_run['load']}): "
                     f"{len(ratios)} of {len(stops)} stops clean, {len(unplanned)} stalls of "
