@@ -140,12 +140,12 @@ def _effects() -> dict[str, Effect]:
                "hardware-like gear)", "gear.stiffness (N·m/rad; rigid = none)",
                (Level("rigid", None, baseline=True),
                 *(Level(f"{k:g}", k, robot=_gear(k))
-                  for k in (3.0e5, 1.0e5, 3.0e4, 1.0e4, 3.0e3, 1.0e3))),
+                  for k in (3.0e5, 1.0e5, 3.0e4, 1.0e4, 5.0e3, 3.0e3, 1.0e3))),
                log_axis=True),
         Effect("backlash", f"Gear backlash (on a {backlash_base:g} N·m/rad gear)",
                "gear.backlash_deg (deg)",
                tuple(Level(f"{b:g}", b, robot=_gear(backlash_base, b))
-                     for b in (0.0, 0.1, 0.25, 0.5, 1.0))),
+                     for b in (0.0, 0.01, 0.03, 0.1, 0.25, 0.5, 1.0))),
         Effect("stribeck", "Stribeck friction (v_st = 0.02 rad/s)",
                "friction.static (N·m; none = Coulomb only, F_c = 0.05)",
                (Level("none", None, baseline=True),
