@@ -111,38 +111,101 @@ def run_headless(args: argparse.Namespace) -> int:
     return 0
 
 
+class SeedStatistics:
+    """The seeded repeats (headless, a process pool), run in the background or at once.
+
+    In the background (:meth:`start` once the graph is done, :meth:`finish` after its
+    tables): the pool runs while the bags are analysed and the figures drawn. Started
+    before the graph instead, its normal-scheduled workers were meant to take only the CPU
+    the SCHED_FIFO loop leaves idle, but the graph ran about 1.5x slower (each of the
+    loop's wake-ups then preempts a busy CPU; measured at load 4-10). Results are the same
+    either way (seeded, headless).
+    """
+
+    def __init__(self, args: argparse.Namespace, settings: object) -> None:
+        self.args, self.settings = args, settings
+        self.study: object = None
+        self.error: BaseException | None = None
+        self.quiet = False
+        self.latest = ""
+        self._thread: object = None
+
+    @classmethod
+    def prepare(cls, args: argparse.Namespace) -> SeedStatistics | int:
+        """The settings checked before anything runs; 2 (and one line) if they are bad."""
+        from delta_experiment.statistics import StatisticsConfigError, StatisticsSettings
+
+        try:
+            changes = {} if args.seeds is None else {"seeds": args.seeds}
+            settings = StatisticsSettings.from_config(**changes)
+        except StatisticsConfigError as exc:
+            print(f"delta_experiment: {exc}", file=sys.stderr, flush=True)
+            return 2
+        return cls(args, settings)
+
+    def _progress(self, line: str) -> None:
+        self.latest = line
+        if not self.quiet:
+            print(f"delta_experiment: {line}", flush=True)
+
+    def describe(self) -> str:
+        s, args = self.settings, self.args
+        return (f"statistics, {s.seeds} seeds x {len(args.laws)} laws x "
+                f"{len(args.scenarios)} scenarios, headless on {s.worker_count()} processes")
+
+    def _run(self) -> None:
+        from delta_experiment.statistics import seed_study
+
+        try:
+            self.study = seed_study(self.args.laws, self.args.scenarios, self.settings,
+                                    progress=self._progress, robot=self.args.robot)
+        except BaseException as exc:  # reported by finish()
+            self.error = exc
+
+    def start(self) -> None:
+        """Run in a thread from now on (progress kept quiet until :meth:`finish`)."""
+        import threading
+
+        self.quiet = True
+        print(f"delta_experiment: {self.describe()}, in the background", flush=True)
+        self._thread = threading.Thread(target=self._run, name="statistics", daemon=True)
+        self._thread.start()
+
+    def join(self) -> None:
+        """Wait for the background run to end, printing nothing."""
+        if self._thread is not None:
+            self._thread.join()
+
+    def finish(self) -> int:
+        """Wait (or run now, if not started), then print and write the results."""
+        from delta_experiment.statistics import format_statistics, write_study
+
+        if self._thread is None:
+            print(f"delta_experiment: {self.describe()}", flush=True)
+            self._run()
+        else:
+            self.quiet = False
+            if self._thread.is_alive() and self.latest:
+                print(f"delta_experiment: {self.latest}", flush=True)
+            self._thread.join()
+        if self.error is not None:
+            raise self.error
+        text = format_statistics(self.study)
+        run_dir = getattr(self.args, "run_dir", None)
+        if run_dir is not None:
+            (run_dir / "statistics.md").write_text(text + "\n")
+            write_study(self.study, run_dir / "statistics.json")
+        print()
+        print("## Statistics over seeds (headless)")
+        print()
+        print(text)
+        return 0
+
+
 def run_statistics(args: argparse.Namespace) -> int:
     """The seeded repeats, printed and written as ``statistics.md`` / ``statistics.json``."""
-    from delta_experiment.statistics import (
-        StatisticsConfigError,
-        StatisticsSettings,
-        format_statistics,
-        seed_study,
-        write_study,
-    )
-
-    try:
-        changes = {} if args.seeds is None else {"seeds": args.seeds}
-        settings = StatisticsSettings.from_config(**changes)
-    except StatisticsConfigError as exc:
-        print(f"delta_experiment: {exc}", file=sys.stderr, flush=True)
-        return 2
-    print(f"delta_experiment: statistics, {settings.seeds} seeds x {len(args.laws)} laws x "
-          f"{len(args.scenarios)} scenarios, headless on {settings.worker_count()} "
-          "processes", flush=True)
-    study = seed_study(args.laws, args.scenarios, settings,
-                       progress=lambda line: print(f"delta_experiment: {line}", flush=True),
-                       robot=args.robot)
-    text = format_statistics(study)
-    run_dir = getattr(args, "run_dir", None)
-    if run_dir is not None:
-        (run_dir / "statistics.md").write_text(text + "\n")
-        write_study(study, run_dir / "statistics.json")
-    print()
-    print("## Statistics over seeds (headless)")
-    print()
-    print(text)
-    return 0
+    stats = SeedStatistics.prepare(args)
+    return stats if isinstance(stats, int) else stats.finish()
 
 
 def run_effort(args: argparse.Namespace) -> int:
@@ -181,6 +244,7 @@ def run_effort(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     started = time.monotonic()
     args = build_parser().parse_args(argv)
+    args.started = started
     if args.effort:
         code = run_effort(args)
         print(f"delta_experiment: done in {time.monotonic() - started:.1f} s wall", flush=True)
@@ -196,18 +260,33 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"delta_experiment: --robot-config: {exc}", file=sys.stderr)
         return 2
+    stats: SeedStatistics | None = None
+    if args.seeds != 0 and args.max_steps is None:
+        prepared = SeedStatistics.prepare(args)
+        if isinstance(prepared, int):
+            return prepared
+        stats = prepared
     if args.headless:
         code = run_headless(args)
     else:
         from delta_experiment.graph import run_graph
 
+        if stats is not None:
+            # Once the graph is done, beside the analysis (tables, figures): run beside
+            # the lockstep graph instead, the pool slowed the SCHED_FIFO loop ~1.5x.
+            args.on_graph_done = stats.start
         code = run_graph(args)
-    if code == 0 and args.seeds != 0:
-        if args.max_steps is None:
-            code = run_statistics(args)
-        else:
-            print("delta_experiment: statistics skipped (--max-steps cuts the episodes short)",
-                  flush=True)
+    if code == 0 and stats is not None:
+        code = stats.finish()
+    elif stats is not None:
+        stats.join()  # the graph failed: let the pool end, say nothing more
+    elif args.seeds != 0 and args.max_steps is not None:
+        print("delta_experiment: statistics skipped (--max-steps cuts the episodes short)",
+              flush=True)
+    job = getattr(args, "figure_job", None)
+    if job is not None:
+        figures = job.finish()
+        code = code or figures
     print(f"delta_experiment: done in {time.monotonic() - started:.1f} s wall", flush=True)
     return code
 

@@ -60,19 +60,36 @@ def _parameter_value(value: Any) -> Any:
     return Parameter("x", value=value).get_parameter_value()
 
 
+def _thread_ids() -> set[int]:
+    try:
+        return {int(t) for t in os.listdir("/proc/self/task")}
+    except OSError:
+        return set()
+
+
 class GraphClient:
     """An rclpy node (``delta_experiment``) in the graph's domain: parameter sets, service
-    calls, and the simulator's episode reports. Its executor spins in a thread."""
+    calls, and the simulator's episode reports. Its executor spins in a thread.
 
-    def __init__(self, domain_id: int, env: Mapping[str, str] | None = None) -> None:
+    ``priority`` (> 0): SCHED_FIFO for this node's threads only (the Fast DDS threads and
+    its executor thread), not for the runner's own work. On a busy machine a starved
+    receive thread lets a writer's shared-memory port to it fill up; Fast DDS then takes
+    the reader for dead (the profile's ``healthy_check_timeout_ms``) and stops delivering
+    to it: a diagnostics report or a service answer lost, and the runner waited in vain
+    (seen twice at load 10 before this).
+    """
+
+    def __init__(self, domain_id: int, env: Mapping[str, str] | None = None,
+                 priority: int = 0) -> None:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.signals import SignalHandlerOptions
 
-        from delta_common.qos import DIAGNOSTICS, diagnostics_qos
+        from delta_common.qos import DIAGNOSTICS, data_qos
 
         self._rclpy = rclpy
+        threads_before = _thread_ids()
         self.context = rclpy.Context()
         # The same discovery range and Fast DDS profile as the nodes (read at init).
         with _environment({"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", **(env or {})}):
@@ -83,12 +100,17 @@ class GraphClient:
         self._episodes: dict[str, tuple[int, str]] = {}
         self._clients: dict[tuple[str, str], Any] = {}
         self._diagnostics = self.node.create_subscription(
-            DiagnosticArray, DIAGNOSTICS, self._on_diagnostics, diagnostics_qos())
+            DiagnosticArray, DIAGNOSTICS, self._on_diagnostics, data_qos(100))
         self._executor = SingleThreadedExecutor(context=self.context)
         self._executor.add_node(self.node)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._spin, name="graph_client", daemon=True)
         self._thread.start()
+        if priority > 0:
+            param = os.sched_param(priority)
+            for tid in _thread_ids() - threads_before:
+                with contextlib.suppress(OSError):  # ended meanwhile, or not permitted
+                    os.sched_setscheduler(tid, os.SCHED_FIFO, param)
 
     def _spin(self) -> None:
         while not self._stop.is_set() and self.context.ok():

@@ -103,10 +103,13 @@ def node_priorities(setting: str | int, mode: str = "lockstep") -> dict[str, int
     if not 11 <= top <= MAX_PRIORITY - 1:
         raise ValueError(f"--realtime-priority {top}: must be in 11..{MAX_PRIORITY - 1}")
     recorder = top + 1 if mode == "lockstep" else top - 10
-    # The visualiser always runs under normal scheduling: it must never take a core from
-    # the loop (it falls behind instead; its queues hold 10 s).
+    # The visualiser at the lowest SCHED_FIFO priority: it never takes a core from the
+    # loop (it falls behind instead; its queues hold 10 s), yet the machine's other
+    # processes cannot starve it either: the graph that stays up waits at each episode's
+    # end for its last frames (at normal scheduling on a busy machine it once needed more
+    # than 30 s for them).
     return {"simulator": top, "controller": top, "trajectory": top - 1,
-            "recorder": recorder, "visualizer": 0}
+            "recorder": recorder, "visualizer": 1}
 
 
 def describe_priorities(priorities: dict[str, int]) -> str:
@@ -219,7 +222,8 @@ def graph_parameters(first: Episode, priorities: dict[str, int],
         # the trajectory node (docs/visualization.md).
         params["visualizer"] = {"scenario": first.scenario, "law": first.law,
                                 "reference_source": "scenario", "recorders": 1,
-                                "after_readers": 3, **robot}
+                                "after_readers": 3, "realtime_priority": prio["visualizer"],
+                                **robot}
     return params
 
 
@@ -272,31 +276,47 @@ class GraphProcesses:
                                 f"{self.procs[name].log_path}")
 
 
-def switch_episode(client: GraphClient, episode: Episode | None, visualizer: bool) -> None:
-    """End the episode that ran and set up ``episode`` (None: the last one ended).
+def switch_episode(client: GraphClient, episode: Episode | None,
+                   visualizer: bool) -> dict[str, float]:
+    """End the episode that ran and set up ``episode`` (None: the last one ended); the
+    wall seconds of each part.
 
     The trajectory and the visualiser take their parameters at their reset (after their
     last outputs of the episode, with the episode's path), the controller at once (so its
     reset, which answers the episode's last state, comes first); the recorder's next bag
     and the simulator's reset come last (docs/executor.md, "A graph that stays up").
     """
+    times: dict[str, float] = {}
+    mark = time.monotonic()
+
+    def lap(name: str) -> None:
+        nonlocal mark
+        now = time.monotonic()
+        times[name] = now - mark
+        mark = now
+
     if episode is not None:
         client.set_parameters("delta_trajectory", {"scenario": episode.scenario})
     client.call_all([("delta_controller", "reset"), ("delta_trajectory", "reset")])
+    lap("controller+trajectory")
     if visualizer:  # after the trajectory's reset: it draws the trajectory's last points
         if episode is not None:
             client.set_parameters("delta_visualizer", {"scenario": episode.scenario,
                                                        "law": episode.law})
         client.trigger("delta_visualizer")
+        lap("visualizer")
     if episode is None:
-        return
+        return times
     client.set_parameters("delta_controller", variant(episode.law).switch_parameters())
     client.set_parameters("delta_recorder", {"bag_path": str(episode.bag),
                                              "scenario": episode.scenario,
                                              "law": episode.law})
     client.trigger("delta_recorder", "next_bag")
+    lap("law+bag")
     client.set_parameters("delta_simulator", {"steps": episode.steps})
     client.trigger("delta_simulator")
+    lap("simulator")
+    return times
 
 
 def run_episodes(domain: int, episodes: list[Episode], run_dir: Path, env: dict[str, str],
@@ -310,7 +330,8 @@ def run_episodes(domain: int, episodes: list[Episode], run_dir: Path, env: dict[
     params = graph_parameters(episodes[0], priorities, visualizer, robot_config)
     with ProcessSet(domain, run_dir / "logs", extra_env=env) as procs:
         graph = GraphProcesses(procs, params, composed, run_dir)
-        client = GraphClient(domain, env)
+        # Its communication threads just above the visualiser (see GraphClient).
+        client = GraphClient(domain, env, priority=2 if priorities.get("visualizer") else 0)
         try:
             tail = ProgressTail(graph.log, "")
             for i, episode in enumerate(episodes, 1):
@@ -319,8 +340,11 @@ def run_episodes(domain: int, episodes: list[Episode], run_dir: Path, env: dict[
                 print(f"{prefix} starting {episode.steps} steps", flush=True)
                 begun = time.monotonic()
                 if i > 1:
-                    switch_episode(client, episode, visualizer)
+                    parts = switch_episode(client, episode, visualizer)
                     walls[f"switch_{i}"] = time.monotonic() - begun
+                    print(f"{prefix} switched in {walls[f'switch_{i}']:.2f} s ("
+                          + ", ".join(f"{k} {v:.2f}" for k, v in parts.items()) + ")",
+                          flush=True)
                 deadline = time.monotonic() + WALL_PER_SIM_S * episode.steps / 1000.0 + \
                     (STARTUP_BUDGET_S if i == 1 else 10.0)
                 while client.episode_state() != (i, "done"):
@@ -389,11 +413,48 @@ def run_graph(args: argparse.Namespace) -> int:
           f"simulated) in {walls['graph_total']:.1f} s wall from start-up to the last bag",
           flush=True)
     args.graph_walls = walls
-    return analyze_run(run_dir, [e.bag for e in episodes], args.laws)
+    if getattr(args, "on_graph_done", None) is not None:
+        args.on_graph_done()
+    return analyze_run(run_dir, [e.bag for e in episodes], args.laws, args)
 
 
-def analyze_run(run_dir: Path, bags: list[Path], laws: list[str]) -> int:
-    """``delta_analyze`` on the run's bags, then Tables 3/4 beside the paper's numbers."""
+class FigureJob:
+    """The figures and animations of the run's bags, drawn by ``delta_analyze`` in a process
+    of its own while the runner goes on (the statistics); :meth:`finish` waits for it."""
+
+    def __init__(self, argv: list[str], out: Path) -> None:
+        import subprocess
+
+        out.mkdir(parents=True, exist_ok=True)
+        self.log = out / "figures.log"
+        self.started = time.monotonic()
+        with self.log.open("wb") as stream:
+            self.proc = subprocess.Popen([sys.executable, "-m", "delta_bag.analyze", *argv],
+                                         stdout=stream, stderr=subprocess.STDOUT)
+
+    def finish(self) -> int:
+        code = self.proc.wait()
+        lines = self.log.read_text(errors="replace").splitlines()
+        wrote = [line for line in lines if line.startswith("wrote ")]
+        for line in wrote:
+            if not line.endswith((".csv", ".json")):
+                print(line, flush=True)
+        print(f"delta_experiment: figures and animations drawn beside the statistics, "
+              f"{time.monotonic() - self.started:.1f} s wall (log {self.log})", flush=True)
+        if code != 0:
+            print(f"delta_experiment: drawing the figures failed (status {code}): "
+                  + " ".join(lines[-3:]), file=sys.stderr, flush=True)
+        return code
+
+
+def analyze_run(run_dir: Path, bags: list[Path], laws: list[str],
+                args: argparse.Namespace | None = None) -> int:
+    """``delta_analyze`` on the run's bags, then Tables 3/4 beside the paper's numbers.
+
+    The tables come first (``--no-figures``: the bags' metrics only); the figures and one
+    animation per scenario are drawn afterwards by a :class:`FigureJob` (kept on ``args``
+    as ``figure_job`` for the caller to finish; without ``args``, finished here).
+    """
     import json
     from types import SimpleNamespace
 
@@ -402,13 +463,12 @@ def analyze_run(run_dir: Path, bags: list[Path], laws: list[str]) -> int:
 
     out = run_dir / "analysis"
     print("delta_experiment: analysing the bags (delta_analyze)", flush=True)
-    # One animation per scenario (its first law's bag) next to the figures.
-    argv = [*map(str, bags), "--out", str(out), "--animate-per-scenario", "--no-progress"]
+    argv = [*map(str, bags), "--out", str(out)]
     if "tdcios" in laws:
         argv += ["--baseline", "tdcios"]
     elif "tdcios_rv" in laws:
         argv += ["--baseline", "tdcios_rv"]
-    code = analyze_main(argv)
+    code = analyze_main([*argv, "--no-figures"])
     if code != 0:
         return code
     metrics = json.loads((out / "metrics.json").read_text())
@@ -420,10 +480,18 @@ def analyze_run(run_dir: Path, bags: list[Path], laws: list[str]) -> int:
                 mae_max=run["mae_max"])
     table = write_results(run_dir, results, {"mode": "lockstep graph", "bags": bags},
                           label="sim graph")
+    # One animation per scenario (its first law's bag) next to the figures.
+    job = FigureJob([*argv, "--animate-per-scenario", "--no-progress"], out)
     print()
     print("## Tables 3 and 4: simulation over the ROS 2 graph beside the paper")
     print()
     print(table)
     print(f"Run folder: {run_dir} (bags/, analysis/ with figures, logs/, results.json, "
-          "tables.md)")
-    return 0
+          "tables.md)", flush=True)
+    if args is not None:
+        if getattr(args, "started", None) is not None:
+            print(f"delta_experiment: tables {time.monotonic() - args.started:.1f} s wall after "
+                  "the command", flush=True)
+        args.figure_job = job
+        return 0
+    return job.finish()

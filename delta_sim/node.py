@@ -347,9 +347,13 @@ class SimulatorNode:
         self.diag.publish()
 
     def wait_for_reset(self) -> None:
+        """Idle until ``~/reset``; the report (episode done) again every second meanwhile,
+        so a reader that missed the one sent at the episode's end has it soon."""
         self.log.info(f"episode {self.episode} done; waiting for ~/reset")
         while not self.reset_requested:
-            self.loop.wait(1.0, [])  # wakes for service requests (and stop signals) only
+            # Wakes for service requests (and stop signals) only.
+            if not self.loop.wait(1.0, []) and not self.reset_requested:
+                self.diag.publish()
 
     def run_episodes(self, episode: Callable[[Any], int]) -> int:
         """Episode after episode: the first at once, the next ones on ``~/reset``."""

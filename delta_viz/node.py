@@ -56,6 +56,7 @@ from delta_common.discovery import (
 from delta_common.fast_loop import FastLoop, freeze_heap
 from delta_common.messages import joint_states_codec, reference_codec, set_stamp
 from delta_common.node_main import RosSession, run_node, setup_node
+from delta_common.realtime import REALTIME_PRIORITY_PARAM
 from delta_common.robot_config import load_robot_config
 from delta_common.ros_params import (
     ParameterValidationError,
@@ -86,6 +87,7 @@ FRAMES = "marker frames"
 EXIT_STARTUP_TIMEOUT = 3
 
 VISUALIZER_PARAMS = (
+    REALTIME_PRIORITY_PARAM,
     ParamSpec("marker_rate", 30.0, "marker arrays per second of plant time (sample stamps)",
               range=(1.0, 200.0), unit="Hz", read_only=True),
     ParamSpec("trail_duration", 1.0, "seconds of plate path in the fading trail (0: none)",

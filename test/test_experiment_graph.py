@@ -64,8 +64,6 @@ def test_graph_experiment_records_bags_and_prints_tables(tmp_path, capsys) -> No
     logs = run_dir / "logs"  # one log per node: the graph is started once for every run
     if fifo_permitted():
         for node, priority in node_priorities(50, "lockstep").items():
-            if priority == 0:  # the visualiser: normal scheduling on purpose
-                continue
             log = (logs / f"{node}.log").read_text()
             assert f"real-time scheduling: SCHED_FIFO {priority} on" in log, (node, log)
     else:

@@ -109,10 +109,10 @@ def test_fifo_permitted_agrees_with_the_kernel():
 def test_node_priorities_layout_per_mode():
     lockstep = node_priorities(50, "lockstep")
     assert lockstep == {"simulator": 50, "controller": 50, "trajectory": 49, "recorder": 51,
-                        "visualizer": 0}
+                        "visualizer": 1}
     realtime = node_priorities("60", "realtime")
     assert realtime == {"simulator": 60, "controller": 60, "trajectory": 59, "recorder": 50,
-                        "visualizer": 0}
+                        "visualizer": 1}
     assert node_priorities("off") == dict.fromkeys(NODES, 0)
     assert "normal scheduling" in describe_priorities(node_priorities("off"))
     assert "recorder 51" in describe_priorities(lockstep)
