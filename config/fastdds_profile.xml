@@ -18,6 +18,11 @@
     (test_faults_realtime).
   leaseDuration 5 s, announced every 1 s (default 20 s): a killed node's readers are
     dropped after this, so its writers stop sending to them.
+  heartbeatPeriod 50 ms (default 3 s): a reliable writer's periodic HEARTBEAT, which its
+    readers answer with the ACKNACK that acknowledges what they got. A node that waits
+    before exiting or ending an episode until its readers acknowledged the last samples
+    (wait_for_all_acked: the simulator at each episode's end) otherwise waited up to 3 s
+    for the next heartbeat (1.9-2.7 s per episode of the main job, measured).
 -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <transport_descriptors>
@@ -48,4 +53,9 @@
       <useBuiltinTransports>false</useBuiltinTransports>
     </rtps>
   </participant>
+  <data_writer profile_name="delta_writer" is_default_profile="true">
+    <times>
+      <heartbeatPeriod><sec>0</sec><nanosec>50000000</nanosec></heartbeatPeriod>
+    </times>
+  </data_writer>
 </profiles>

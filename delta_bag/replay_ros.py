@@ -22,6 +22,7 @@ from delta_bag import topics as graph
 from delta_bag.errors import EXIT_BAD_INPUT, one_line
 from delta_bag.replay import PROG, Schedule
 from delta_bag.ros_glue import qos_from_bag
+from delta_common.config import use_default_fastdds_profile
 from delta_common.qos import clock_qos
 from delta_common.stop import STOP
 from delta_common.timebase import split_stamp
@@ -83,6 +84,7 @@ def _play_once(schedule: Schedule, pubs: list[Any], clock_pub: Any, clock_period
 def play(schedule: Schedule, classes: list[Any], args: argparse.Namespace) -> int:
     """Publish ``schedule``; the exit status (0 when done or stopped)."""
     STOP.install()
+    use_default_fastdds_profile()
     try:
         rclpy.init(args=[PROG], signal_handler_options=SignalHandlerOptions.NO)
     except Exception as exc:

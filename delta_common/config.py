@@ -58,10 +58,23 @@ FASTDDS_PROFILE_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
 
 def fastdds_profile_env() -> dict[str, str]:
     """The environment that gives a node the graph's Fast DDS profile,
-    ``config/fastdds_profile.xml`` (larger shared memory, dead readers dropped fast;
-    docs/rosbags.md). The runner, the benchmarks and the node tests start every node with
-    it; nodes started by hand use Fast DDS's defaults unless it is set."""
+    ``config/fastdds_profile.xml`` (larger shared memory, dead readers dropped fast, 50 ms
+    heartbeats; docs/rosbags.md). The runner, the benchmarks and the node tests start every
+    node with it; a node started by hand loads it by default too
+    (:func:`use_default_fastdds_profile`)."""
     return {FASTDDS_PROFILE_ENV: str(config_path("fastdds_profile.xml"))}
+
+
+def use_default_fastdds_profile() -> str:
+    """Before ``rclpy.init``: the project's Fast DDS profile for this process unless
+    ``FASTRTPS_DEFAULT_PROFILES_FILE`` is set (the standard override; set but empty: Fast
+    DDS's own defaults). Returns the file Fast DDS will read ("" for none)."""
+    if FASTDDS_PROFILE_ENV not in os.environ:
+        try:
+            os.environ[FASTDDS_PROFILE_ENV] = str(config_path("fastdds_profile.xml"))
+        except ConfigError:  # no config folder: Fast DDS's defaults
+            return ""
+    return os.environ[FASTDDS_PROFILE_ENV]
 
 
 def load_yaml(path: str | os.PathLike[str]) -> dict[str, Any]:

@@ -84,6 +84,9 @@ def _one_line_rcl_error(exc: Exception) -> str:
 def init_ros(args: Sequence[str] | None = None, *, context: Any = None) -> Any:
     """``rclpy.init`` with the stop state and one-line errors; returns the context.
 
+    The process gets the project's Fast DDS profile unless ``FASTRTPS_DEFAULT_PROFILES_FILE``
+    says otherwise (:func:`~delta_common.config.use_default_fastdds_profile`).
+
     Raises :class:`ParameterValidationError` (bad params file) or :class:`RosStartupError`
     (other bad ROS arguments), each with a one-line message. rcl's own error log lines are
     swallowed on failure and passed through on success.
@@ -91,6 +94,9 @@ def init_ros(args: Sequence[str] | None = None, *, context: Any = None) -> Any:
     args = list(sys.argv if args is None else args)
     check_params_files(args)
     STOP.install()
+    from delta_common.config import use_default_fastdds_profile
+
+    use_default_fastdds_profile()  # read by Fast DDS at the first participant
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 

@@ -672,3 +672,80 @@ def test_lockstep_pair_stops_cleanly_mid_run(tmp_path, domain_id):
         logs = sim.read_log() + ctl.read_log()
     assert codes == (0, 0), logs
     assert "Traceback" not in logs
+
+
+# ======================================================================================
+# the Fast DDS profile nodes load by default
+# ======================================================================================
+def test_default_fastdds_profile_unless_the_variable_says_otherwise(monkeypatch, tmp_path):
+    from delta_common.config import (
+        FASTDDS_PROFILE_ENV,
+        config_path,
+        use_default_fastdds_profile,
+    )
+
+    monkeypatch.delenv(FASTDDS_PROFILE_ENV, raising=False)
+    project = str(config_path("fastdds_profile.xml"))
+    assert use_default_fastdds_profile() == project == os.environ[FASTDDS_PROFILE_ENV]
+    own = tmp_path / "own.xml"
+    monkeypatch.setenv(FASTDDS_PROFILE_ENV, str(own))
+    assert use_default_fastdds_profile() == str(own) == os.environ[FASTDDS_PROFILE_ENV]
+    monkeypatch.setenv(FASTDDS_PROFILE_ENV, "")  # set but empty: Fast DDS's own defaults
+    assert use_default_fastdds_profile() == "" == os.environ[FASTDDS_PROFILE_ENV]
+
+
+# A node process (init_ros) with a reliable writer, a plain rclpy reader in another
+# process: the time until the reader acknowledged each sample. The profile's 50 ms
+# heartbeat bounds it; with Fast DDS's default of 3 s the simulator waited 1.9-2.7 s at
+# every episode's end.
+ACK_READER = """
+    import rclpy
+    from std_msgs.msg import Int32
+    from delta_common.qos import data_qos
+    rclpy.init()
+    node = rclpy.create_node("ack_reader")
+    sub = node.create_subscription(Int32, "/ack_probe", lambda m: None, data_qos(10))
+    print("reader up", flush=True)
+    rclpy.spin(node)
+"""
+ACK_WRITER = """
+    import os, statistics, time
+    import rclpy
+    from rclpy.duration import Duration
+    from std_msgs.msg import Int32
+    from delta_common.node_main import init_ros
+    from delta_common.qos import data_qos
+    context = init_ros(["probe"])
+    print("profile", os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE"), flush=True)
+    writer = rclpy.create_node("ack_writer", context=context)
+    pub = writer.create_publisher(Int32, "/ack_probe", data_qos(10))
+    deadline = time.monotonic() + 30
+    while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    time.sleep(0.5)
+    waits = []
+    for i in range(7):
+        pub.publish(Int32(data=i))
+        begun = time.monotonic()
+        acked = pub.wait_for_all_acked(Duration(seconds=5))
+        waits.append(time.monotonic() - begun if acked else 5.0)
+        time.sleep(0.13)  # another phase of the heartbeat each time
+    print(f"median ack wait {statistics.median(waits):.3f} s", flush=True)
+"""
+
+
+@pytest.mark.nodes
+def test_a_node_started_by_hand_loads_the_profile_and_gets_acknowledged_at_once(
+        tmp_path, domain_id, monkeypatch):
+    from delta_common.config import FASTDDS_PROFILE_ENV, config_path
+
+    monkeypatch.delenv(FASTDDS_PROFILE_ENV, raising=False)  # as in a user's shell
+    with ProcessSet(domain_id, tmp_path, extra_env=_child_env()) as procs:
+        reader = procs.start("ack_reader", _python_child(ACK_READER))
+        _wait_for_output(reader, "reader up", timeout_s=30.0)
+        writer = procs.start("ack_writer", _python_child(ACK_WRITER))
+        log = _wait_for_output(writer, "median ack wait", timeout_s=90.0)
+    assert f"profile {config_path('fastdds_profile.xml')}" in log, log
+    assert "XMLPARSER" not in log and "Error" not in log, log
+    median = float(log.split("median ack wait ")[1].split()[0])
+    assert median < 0.5, f"readers acknowledged after {median} s (heartbeat period?)\n{log}"

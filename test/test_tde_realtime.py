@@ -56,7 +56,7 @@ from realtime_helpers import (
 )
 
 from delta_common import qos
-from delta_common.config import fastdds_profile_env, load_scenarios
+from delta_common.config import FASTDDS_PROFILE_ENV, fastdds_profile_env, load_scenarios
 from delta_common.processes import ProcessSet, lease_domain_id, ros_environment
 from delta_common.robot_config import load_robot_config
 from delta_experiment.headless import run_episode
@@ -137,7 +137,7 @@ def _require_realtime_machine(floor: dict) -> None:
 def starvation_run(tmp_path_factory, floor):
     logs = tmp_path_factory.mktemp("tde_starvation")
     scenarios = scenarios_with_cycles(logs, CYCLES)
-    env = fastdds_profile_env() if PROFILE else {}
+    env = fastdds_profile_env() if PROFILE else {FASTDDS_PROFILE_ENV: ""}  # "": none
     steps = WARMUP_STEPS + round(STOPPING_S * 1000) + 1500
     with lease_domain_id(DOMAINS) as domain:
         listener = RealtimeListener(domain, max_stamp_ns=steps * MS)
