@@ -56,7 +56,6 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -67,6 +66,7 @@ import numpy as np
 
 from delta_bag.topics import GRAPH_TOPICS, VISUAL_TOPICS
 from delta_bench.fixtures import fixture
+from delta_bench.listener import LoopListener
 from delta_common.cdr import stamp_ns
 from delta_common.config import fastdds_profile_env
 
@@ -632,7 +632,7 @@ def bench_graph(args: argparse.Namespace, figures: dict[str, Any]) -> dict[str, 
 
 
 # -- the realtime graph ---------------------------------------------------------------------
-class SampleListener:
+class SampleListener(LoopListener):
     """Takes ``/joint_states``, ``/effort_command`` (raw, with DDS sample info) and
     ``/diagnostics`` in a thread of this process, in domain ``domain``.
 
@@ -642,77 +642,53 @@ class SampleListener:
     The reception timestamp is taken by Fast DDS's receive thread of this process. So that
     this instrument is not the one starved on a loaded machine, its DDS threads are created
     under SCHED_FIFO ``fifo_priority`` (threads inherit the creating thread's policy; the
-    calling thread goes back to normal scheduling right after; needs root, else normal).
-    ``state_transit_to_listener_us`` in the figures checks it: state publish -> reception.
+    calling thread goes back to normal scheduling right after; needs root, else normal;
+    :class:`~delta_bench.listener.LoopListener`). ``state_transit_to_listener_us`` in the
+    figures checks it: state publish -> reception.
     """
 
     def __init__(self, domain: int, fifo_priority: int = 60,
                  env: dict[str, str] | None = None) -> None:
         os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
         os.environ.pop("ROS_LOCALHOST_ONLY", None)
+        self.states: list[tuple[int, int, int]] = []  # (stamp, source ns, received ns)
+        self.commands: list[tuple[int, int, int]] = []
+        self.diagnostics: dict[str, list[dict[str, str]]] = {}
         saved = {k: os.environ.get(k) for k in (env or {})}
         os.environ.update(env or {})  # read by Fast DDS when the participant is created
-        import rclpy
-        from diagnostic_msgs.msg import DiagnosticArray
-        from sensor_msgs.msg import JointState
-
-        from delta_common import qos
-        from delta_common.fast_loop import FastLoop
-
-        self._rclpy = rclpy
-        self.fifo = False
-        if fifo_priority:
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))
-                self.fifo = True
-            except (PermissionError, OSError):
-                pass
         try:
-            self.context = rclpy.Context()
-            rclpy.init(args=["delta_bench"], context=self.context, domain_id=domain)
-            self.node = rclpy.create_node("delta_bench_listener", context=self.context)
-            self.loop = FastLoop(self.node, housekeeping_period_s=None)
-            self.state_sub = self.loop.create_subscription(JointState, qos.JOINT_STATES,
-                                                           qos.data_qos(1000), raw=True)
-            self.cmd_sub = self.loop.create_subscription(JointState, qos.EFFORT_COMMAND,
-                                                         qos.data_qos(1000), raw=True)
-            self.diag_sub = self.loop.create_subscription(DiagnosticArray, qos.DIAGNOSTICS,
-                                                          qos.diagnostics_qos())
+            super().__init__(domain, "delta_bench_listener", priority=fifo_priority,
+                             args=["delta_bench"])
         finally:
-            if self.fifo:
-                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
             for key, value in saved.items():  # later sections' processes: not inherited
                 if value is None:
                     os.environ.pop(key, None)
                 else:
                     os.environ[key] = value
-        self.states: list[tuple[int, int, int]] = []  # (stamp, source ns, received ns)
-        self.commands: list[tuple[int, int, int]] = []
-        self.diagnostics: dict[str, list[dict[str, str]]] = {}
-        self._stop = threading.Event()
-        self.error: BaseException | None = None
-        self.thread = threading.Thread(target=self._run, name="bench_listener", daemon=True)
-        self.thread.start()
 
-    def _run(self) -> None:
-        loop = self.loop
-        targets = ((self.state_sub, self.states), (self.cmd_sub, self.commands))
-        try:
-            while not self._stop.is_set():
-                if not loop.wait(0.1):
-                    continue
-                for sub, store in targets:
-                    while (got := loop.take_with_info(sub)) is not None:
-                        raw, info = got
-                        store.append((stamp_ns(raw), info["source_timestamp"],
-                                      info["received_timestamp"]))
-                while (got := loop.take_with_info(self.diag_sub)) is not None:
-                    for status in got[0].status:
-                        self.diagnostics.setdefault(status.name, []).append(
-                            {kv.key: kv.value for kv in status.values})
-        except BaseException as exc:  # reported by close()
-            if not self._stop.is_set():
-                self.error = exc
+    def _subscribe(self, loop: Any) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+        from sensor_msgs.msg import JointState
+
+        from delta_common import qos
+
+        self.state_sub = loop.create_subscription(JointState, qos.JOINT_STATES,
+                                                  qos.data_qos(1000), raw=True)
+        self.cmd_sub = loop.create_subscription(JointState, qos.EFFORT_COMMAND,
+                                                qos.data_qos(1000), raw=True)
+        self.diag_sub = loop.create_subscription(DiagnosticArray, qos.DIAGNOSTICS,
+                                                 qos.diagnostics_qos())
+
+    def _take(self, loop: Any) -> None:
+        for sub, store in ((self.state_sub, self.states), (self.cmd_sub, self.commands)):
+            while (got := loop.take_with_info(sub)) is not None:
+                raw, info = got
+                store.append((stamp_ns(raw), info["source_timestamp"],
+                              info["received_timestamp"]))
+        while (got := loop.take_with_info(self.diag_sub)) is not None:
+            for status in got[0].status:
+                self.diagnostics.setdefault(status.name, []).append(
+                    {kv.key: kv.value for kv in status.values})
 
     def wait_for_publishers(self, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
@@ -723,11 +699,7 @@ class SampleListener:
         return False
 
     def close(self) -> None:
-        self._stop.set()
-        self.thread.join(timeout=5)
-        self.loop.close()
-        self.node.destroy_node()
-        self._rclpy.try_shutdown(context=self.context)
+        self.stop()
         if self.error is not None:
             raise BenchError(f"listener failed: {type(self.error).__name__}: {self.error}")
 

@@ -22,7 +22,7 @@ import copy
 import dataclasses
 import math
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
@@ -440,15 +440,19 @@ def _parse(cls: type[_T], raw: Any, where: str) -> _T:
     return cls(**values)
 
 
-def _number(value: Any, key: str) -> float:
+def finite_number(value: Any, key: str,
+                  error: Callable[[str, str], Exception] = RobotConfigError) -> float:
+    """``value`` as a finite float (a bool is no number), else ``error(key, problem)``
+    ("must be a number, got …" or "must be finite, got …"); the controller's parameters
+    are checked the same way, with their own error type."""
     if isinstance(value, bool):
-        raise RobotConfigError(key, f"must be a number, got {value!r}")
+        raise error(key, f"must be a number, got {value!r}")
     try:
         number = float(value)
     except (TypeError, ValueError):
-        raise RobotConfigError(key, f"must be a number, got {value!r}") from None
+        raise error(key, f"must be a number, got {value!r}") from None
     if not math.isfinite(number):
-        raise RobotConfigError(key, f"must be finite, got {value!r}")
+        raise error(key, f"must be finite, got {value!r}")
     return number
 
 
@@ -470,7 +474,7 @@ def _value(value: Any, key: str, meta: Mapping[str, Any]) -> Any:
             return None
         raise RobotConfigError(key, "must not be null")
     if kind == "float":
-        number = _number(value, key)
+        number = finite_number(value, key)
         _check_range(number, key, meta)
         return number
     if kind == "int":
@@ -490,7 +494,7 @@ def _value(value: Any, key: str, meta: Mapping[str, Any]) -> Any:
                                    f"got {value!r}")
         if meta["length"] and len(value) != meta["length"]:
             raise RobotConfigError(key, f"must hold {meta['length']} numbers, got {value!r}")
-        numbers = tuple(_number(v, f"{key}[{i}]") for i, v in enumerate(value))
+        numbers = tuple(finite_number(v, f"{key}[{i}]") for i, v in enumerate(value))
         for i, number in enumerate(numbers):
             _check_range(number, f"{key}[{i}]", meta)
         return numbers

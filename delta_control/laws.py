@@ -153,15 +153,7 @@ def _positive_vector(name: str, value: Any) -> NDArray[np.float64]:
 
 
 def _real(name: str, value: Any) -> float:
-    if isinstance(value, bool):
-        raise ControllerParameterError(name, f"must be a number, got {value!r}")
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        raise ControllerParameterError(name, f"must be a number, got {value!r}") from None
-    if not math.isfinite(number):
-        raise ControllerParameterError(name, f"must be finite, got {value!r}")
-    return number
+    return robot_config.finite_number(value, name, ControllerParameterError)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -576,7 +568,35 @@ class ControlLaw(ABC):
         return LawDiagnostics(self._s.copy(), self._n_hat.copy(), self._u.copy())
 
 
-class TDCFOSLaw(ControlLaw):
+class _SlidingModeLaw(ControlLaw):
+    """The sliding-mode form TDCFOS and TDCIOS share, with the sliding gains ``k_d``,
+    ``k_p``: ``s = k_d e + a`` and ``u = q̈_d + k_d b + k_p sign(s)``, where TDCFOS takes
+    ``a = D^{1-λ} e``, ``b = D^{1+λ} e`` (eqs. 26, 28) and TDCIOS ``a = b = ė`` (eq. 29)."""
+
+    def __init__(self, params: ControllerParams) -> None:
+        super().__init__(params)
+        self._k_d = np.array(params.k_d)
+        self._k_p = np.array(params.k_p)
+
+    @abstractmethod
+    def _surface_terms(self) -> tuple[Vector, Vector, Vector]:
+        """``(e, a, b)`` of this step (see the class doc)."""
+
+    def _desired_acceleration(
+        self, q_meas: Vector, q_d: Vector, qd_d: Vector, qdd_d: Vector
+    ) -> None:
+        e, surface_term, law_term = self._surface_terms()
+        s, u, switch = self._s, self._u, self._switch
+        np.multiply(self._k_d, e, out=s)
+        np.add(s, surface_term, out=s)  # s (eq. 26 / eq. 29)
+        np.sign(s, out=switch)
+        np.multiply(switch, self._k_p, out=switch)
+        np.multiply(self._k_d, law_term, out=u)
+        np.add(u, qdd_d, out=u)
+        np.add(u, switch, out=u)  # u (eq. 28 / eq. 29)
+
+
+class TDCFOSLaw(_SlidingModeLaw):
     """Proposed TDCFOS (eqs. 26-28): fractional surface and fractional derivative term."""
 
     name = "tdcfos"
@@ -584,8 +604,6 @@ class TDCFOSLaw(ControlLaw):
     def __init__(self, params: ControllerParams) -> None:
         super().__init__(params)
         lam = params.lambda_order
-        self._k_d = np.array(params.k_d)
-        self._k_p = np.array(params.k_p)
         self._gl = StreamingGL((1.0 - lam, 1.0 + lam), params.gl_memory, self.period, JOINTS)
         derivatives = self._gl.latest()
         self._d_surface = derivatives[0]  # D^{1-λ} e
@@ -606,41 +624,19 @@ class TDCFOSLaw(ControlLaw):
         # e = q_d - q (eq. 6), in the history; a gap is filled on the straight line.
         self._e_newest = self._gl.push_difference(q_d, q_meas, missing=periods - 1)
 
-    def _desired_acceleration(
-        self, q_meas: Vector, q_d: Vector, qd_d: Vector, qdd_d: Vector
-    ) -> None:
-        e = self._e_newest
-        s, u, switch = self._s, self._u, self._switch
-        np.multiply(self._k_d, e, out=s)
-        np.add(s, self._d_surface, out=s)  # eq. 26
-        np.sign(s, out=switch)
-        np.multiply(switch, self._k_p, out=switch)
-        np.multiply(self._k_d, self._d_law, out=u)
-        np.add(u, qdd_d, out=u)
-        np.add(u, switch, out=u)  # eq. 28
+    def _surface_terms(self) -> tuple[Vector, Vector, Vector]:
+        # s = k_d e + D^{1-λ} e (eq. 26), u = q̈_d + k_d D^{1+λ} e + k_p sign(s) (eq. 28)
+        return self._e_newest, self._d_surface, self._d_law
 
 
-class TDCIOSLaw(ControlLaw):
+class TDCIOSLaw(_SlidingModeLaw):
     """Integer-order TDCIOS (eq. 29 corrected): ``u = q̈_d + k_d ė + k_p sign(ė + k_d e)``."""
 
     name = "tdcios"
 
-    def __init__(self, params: ControllerParams) -> None:
-        super().__init__(params)
-        self._k_d = np.array(params.k_d)
-        self._k_p = np.array(params.k_p)
-
-    def _desired_acceleration(
-        self, q_meas: Vector, q_d: Vector, qd_d: Vector, qdd_d: Vector
-    ) -> None:
-        s, u, switch, edot = self._s, self._u, self._switch, self._edot
-        np.multiply(self._k_d, self._e, out=s)
-        np.add(s, edot, out=s)  # s = ė + k_d e
-        np.sign(s, out=switch)
-        np.multiply(switch, self._k_p, out=switch)
-        np.multiply(self._k_d, edot, out=u)
-        np.add(u, qdd_d, out=u)
-        np.add(u, switch, out=u)  # eq. 29 (k_d ė, not k_d e)
+    def _surface_terms(self) -> tuple[Vector, Vector, Vector]:
+        # s = ė + k_d e, u = q̈_d + k_d ė + k_p sign(s) (eq. 29: k_d ė, not k_d e)
+        return self._e, self._edot, self._edot
 
 
 class TDCLaw(ControlLaw):

@@ -12,11 +12,28 @@ from __future__ import annotations
 
 import threading
 import time
+import uuid
 from collections.abc import Callable
 from typing import Any
 
 import can
+import pytest
 from can.interfaces.virtual import VirtualBus
+
+from delta_can.bridge import DriveBridge, DriveSetupError
+from delta_can.config import BridgeConfig
+from delta_can.virtual_drives import VirtualDriveSet
+
+
+def wait_for(predicate: Callable[[], bool], timeout_s: float = 5.0) -> bool:
+    """Poll ``predicate`` every millisecond until true or ``timeout_s`` passed; its last
+    value (frames travel in the receive threads, outside the cycle)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.001)
+    return predicate()
 
 
 class RecordingVirtualBus(VirtualBus):
@@ -74,3 +91,23 @@ class FrameRecorder:
     def close(self) -> None:
         self.notifier.stop()
         self.bus.shutdown()
+
+
+def assert_configure_refused(drives_robot: Any, bridge_robot: Any, match: str,
+                             **bridge_options: Any) -> None:
+    """Simulated drives of ``drives_robot`` and a bridge of ``bridge_robot`` (with
+    ``bridge_options``) on a fresh virtual channel: the bridge's ``configure`` must raise
+    :class:`~delta_can.bridge.DriveSetupError` matching ``match`` (it refuses to start)."""
+    channel = f"delta_can_{uuid.uuid4().hex[:10]}"
+    drives = VirtualDriveSet(drives_robot)
+    bridge = DriveBridge(BridgeConfig.load(interface="virtual", channel=channel,
+                                           bus_options=[""], **bridge_options), bridge_robot)
+    try:
+        drives.connect("virtual", channel)
+        drives.boot()
+        bridge.connect()
+        with pytest.raises(DriveSetupError, match=match):
+            bridge.configure()
+    finally:
+        bridge.close()
+        drives.close()

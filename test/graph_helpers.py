@@ -6,8 +6,11 @@ import sys
 import threading
 import time
 from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
+import numpy as np
 import rclpy
 from geometry_msgs.msg import PointStamped
 from rclpy.executors import SingleThreadedExecutor
@@ -16,9 +19,11 @@ from sensor_msgs.msg import JointState
 
 from delta_common import qos
 from delta_common.messages import header_stamp_ns
+from delta_common.processes import ProcessSet, lease_domain_id
 from delta_experiment.graph import node_argv
 
-__all__ = ["PY", "STATE_TOPICS", "SpinningNode", "TopicListener", "node_argv"]
+__all__ = ["PY", "STATE_TOPICS", "GraphArrays", "SpinningNode", "TopicListener",
+           "graph_arrays", "node_argv", "run_lockstep_graph"]
 
 PY = sys.executable
 
@@ -96,3 +101,67 @@ class TopicListener(SpinningNode):
 
 STATE_TOPICS = ((qos.JOINT_STATES, JointState), (qos.EFFORT_COMMAND, JointState),
                 (qos.PLATFORM_POSE, PointStamped))
+
+
+def run_lockstep_graph(logs: Path, domains: range, steps: int, scenario: str,
+                       *robot_params: str, law: str = "tdcfos") -> TopicListener:
+    """The lockstep graph (controller, trajectory, simulator) as real processes for
+    ``steps`` steps, every state topic taken by a listener in this process; the listener
+    once every node has stopped cleanly (the controller and the trajectory still ran when
+    the simulator ended). ``robot_params`` go to the trajectory and the simulator (e.g.
+    ``robot_config:=<path>``)."""
+    with lease_domain_id(domains) as domain:
+        listener = TopicListener(domain, STATE_TOPICS)
+        try:
+            with ProcessSet(domain, logs) as procs:
+                procs.start("controller", node_argv("delta_control.node", f"law:={law}"))
+                procs.start("trajectory", node_argv("delta_traj.node", f"scenario:={scenario}",
+                                                    *robot_params))
+                listener.wait_for_publishers([qos.EFFORT_COMMAND])
+                procs.start("simulator", node_argv("delta_sim.node", f"steps:={steps}",
+                                                   "expected_subscribers:=3",
+                                                   "lockstep_timeout:=30.0", *robot_params))
+                code = procs["simulator"].wait(timeout=240)
+                assert code == 0, procs["simulator"].read_log()[-3000:]
+                for name in ("controller", "trajectory"):
+                    assert procs[name].running(), procs[name].read_log()[-3000:]
+                results = procs.stop_all()
+            assert all(r.clean for r in results.values()), results
+        finally:
+            listener.close()
+    return listener
+
+
+@dataclass(frozen=True)
+class GraphArrays:
+    """What the lockstep graph published for steps ``0..steps-1``, as the headless
+    :class:`~delta_experiment.headless.EpisodeRecord` holds it (one row per step)."""
+
+    q: np.ndarray          # /joint_states position
+    tau_drive: np.ndarray  # /joint_states effort: the drive torque (0x6077)
+    tau: np.ndarray        # /effort_command effort
+    plate: np.ndarray      # /platform_pose point
+
+
+def graph_arrays(listener: TopicListener, steps: int, period_ns: int = 1_000_000
+                 ) -> GraphArrays:
+    """The listener's messages of steps ``0..steps-1`` by stamp (a missing step: KeyError)."""
+    stamps = [k * period_ns for k in range(steps)]
+    messages = listener.messages
+    states, commands = messages[qos.JOINT_STATES], messages[qos.EFFORT_COMMAND]
+    poses = messages[qos.PLATFORM_POSE]
+    return GraphArrays(
+        q=np.array([states[s].position for s in stamps]),
+        tau_drive=np.array([states[s].effort for s in stamps]),
+        tau=np.array([commands[s].effort for s in stamps]),
+        plate=np.array([[poses[s].point.x, poses[s].point.y, poses[s].point.z]
+                        for s in stamps]))
+
+
+def assert_graph_equals_headless(graph: GraphArrays, record: Any) -> None:
+    """The graph's run is the headless ``record`` bit for bit: positions, commands, drive
+    torques and platform poses."""
+    np.testing.assert_array_equal(graph.q, record.q)
+    np.testing.assert_array_equal(graph.tau, record.tau)
+    np.testing.assert_array_equal(graph.tau_drive, record.tau_drive)
+    np.testing.assert_array_equal(graph.plate, record.plate)

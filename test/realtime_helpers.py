@@ -13,17 +13,15 @@ core between equal priorities; a 1 kHz robot loop is the top priority of its mac
 
 from __future__ import annotations
 
-import contextlib
 import os
-import threading
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import yaml
 
+from delta_bench.listener import LoopListener
 from delta_common.cdr import stamp_ns
 from delta_common.config import load_scenarios
 from delta_common.realtime import fifo_permitted
@@ -39,24 +37,6 @@ MS = 1_000_000
 def graph_priority() -> int:
     """SCHED_FIFO priority for the graph's nodes here (0: not permitted)."""
     return GRAPH_PRIORITY if fifo_permitted(GRAPH_PRIORITY) else 0
-
-
-@contextlib.contextmanager
-def thread_priority(priority: int) -> Iterator[bool]:
-    """The calling thread under SCHED_FIFO ``priority`` for the block (threads it creates
-    meanwhile inherit it); yields whether it is. ``priority`` 0: nothing changes."""
-    moved = False
-    if priority > 0:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-            moved = True
-        except (PermissionError, OSError):
-            pass
-    try:
-        yield moved
-    finally:
-        if moved:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
 @dataclass
@@ -75,7 +55,7 @@ class Recording:
     reports: dict[str, list[dict[str, str]]] = field(default_factory=dict)
 
 
-class RealtimeListener:
+class RealtimeListener(LoopListener):
     """Takes ``/joint_states``, ``/effort_command``, ``/reference`` and ``/diagnostics`` in
     its own thread (a FastLoop, messages with their sample info), SCHED_FIFO
     :data:`LISTENER_PRIORITY` where permitted (its DDS threads too: they are created under
@@ -85,75 +65,54 @@ class RealtimeListener:
 
     def __init__(self, domain_id: int, priority: int = LISTENER_PRIORITY,
                  max_stamp_ns: int = 10**12) -> None:
-        import rclpy
+        self.recording = Recording()
+        self.max_stamp = max_stamp_ns  # stamps beyond the run are not the graph's
+        self.foreign = 0  # messages not kept (see _take)
+        super().__init__(domain_id, "realtime_listener", priority=priority,
+                         run_priority=priority)
+
+    def _subscribe(self, loop: Any) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import JointState
         from trajectory_msgs.msg import JointTrajectory
 
         from delta_common import qos
-        from delta_common.fast_loop import FastLoop
         from delta_common.messages import (
             effort_command_codec,
             joint_states_codec,
             reference_codec,
         )
 
-        self._rclpy = rclpy
-        with thread_priority(priority) as self.fifo:
-            self.context = rclpy.Context()
-            rclpy.init(context=self.context, domain_id=domain_id)
-            self.node = rclpy.create_node("realtime_listener", context=self.context)
-            self.loop = FastLoop(self.node, housekeeping_period_s=None)
-            # Best effort: a reliable reader that falls behind makes the graph's reliable
-            # writers block (Fast DDS's max_blocking_time, 100 ms: seen as 101 ms state
-            # periods); a best-effort one only loses samples, which the tests count.
-            depth = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5000,
-                               reliability=ReliabilityPolicy.BEST_EFFORT,
-                               durability=DurabilityPolicy.VOLATILE)
-            self.subs = {
-                "states": (self.loop.create_subscription(JointState, qos.JOINT_STATES, depth,
-                                                         raw=True), joint_states_codec()),
-                "commands": (self.loop.create_subscription(JointState, qos.EFFORT_COMMAND,
-                                                           depth, raw=True),
-                             effort_command_codec()),
-                "references": (self.loop.create_subscription(JointTrajectory, qos.REFERENCE,
-                                                             depth, raw=True),
-                               reference_codec()),
-            }
-            self.diag_sub = self.loop.create_subscription(DiagnosticArray, qos.DIAGNOSTICS,
-                                                          qos.diagnostics_qos())
-        self.recording = Recording()
-        self.max_stamp = max_stamp_ns  # stamps beyond the run are not the graph's
-        self.foreign = 0  # messages not kept (see _run)
-        self._stop = threading.Event()
-        self.error: BaseException | None = None
-        self.priority = priority if self.fifo else 0
-        self.thread = threading.Thread(target=self._run, name="realtime_listener", daemon=True)
-        self.thread.start()
+        # Best effort: a reliable reader that falls behind makes the graph's reliable
+        # writers block (Fast DDS's max_blocking_time, 100 ms: seen as 101 ms state
+        # periods); a best-effort one only loses samples, which the tests count.
+        depth = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5000,
+                           reliability=ReliabilityPolicy.BEST_EFFORT,
+                           durability=DurabilityPolicy.VOLATILE)
+        self.subs = {
+            "states": (loop.create_subscription(JointState, qos.JOINT_STATES, depth,
+                                                raw=True), joint_states_codec()),
+            "commands": (loop.create_subscription(JointState, qos.EFFORT_COMMAND, depth,
+                                                  raw=True), effort_command_codec()),
+            "references": (loop.create_subscription(JointTrajectory, qos.REFERENCE, depth,
+                                                    raw=True), reference_codec()),
+        }
+        self.diag_sub = loop.create_subscription(DiagnosticArray, qos.DIAGNOSTICS,
+                                                 qos.diagnostics_qos())
+        self._raws: dict[str, list[tuple[bytes, int]]] = {name: [] for name in self.subs}
 
-    def _run(self) -> None:
+    def _take(self, loop: Any) -> None:
         """Takes and keeps raw bytes with their source timestamps (cheap: the listener adds
         little to the machine's realtime load); :meth:`close` decodes them."""
-        raws: dict[str, list[tuple[bytes, int]]] = {name: [] for name in self.subs}
-        self._raws = raws
-        try:
-            with thread_priority(self.priority):
-                while not self._stop.is_set():
-                    if not self.loop.wait(0.1):
-                        continue
-                    for name, (sub, _codec) in self.subs.items():
-                        store = raws[name]
-                        while (got := self.loop.take_with_info(sub)) is not None:
-                            store.append((got[0], got[1]["source_timestamp"]))
-                    while (got := self.loop.take_with_info(self.diag_sub)) is not None:
-                        for status in got[0].status:
-                            self.recording.reports.setdefault(
-                                status.name.split(":")[0], []).append(
-                                {kv.key: kv.value for kv in status.values})
-        except BaseException as exc:  # reported by close()
-            if not self._stop.is_set():
-                self.error = exc
+        for name, (sub, _codec) in self.subs.items():
+            store = self._raws[name]
+            while (got := loop.take_with_info(sub)) is not None:
+                store.append((got[0], got[1]["source_timestamp"]))
+        while (got := loop.take_with_info(self.diag_sub)) is not None:
+            for status in got[0].status:
+                self.recording.reports.setdefault(status.name.split(":")[0], []).append(
+                    {kv.key: kv.value for kv in status.values})
 
     def _decode(self) -> None:
         rec = self.recording
@@ -171,7 +130,7 @@ class RealtimeListener:
 
     def count(self, name: str) -> int:
         """Messages of ``name`` taken so far (any publisher)."""
-        return len(self._raws[name]) if hasattr(self, "_raws") else 0
+        return len(self._raws[name])
 
     def publisher_count(self, name: str) -> int:
         return self.subs[name][0].get_publisher_count()
@@ -186,13 +145,8 @@ class RealtimeListener:
             time.sleep(0.02)
 
     def close(self) -> None:
-        if self._stop.is_set():
+        if not self.stop():
             return
-        self._stop.set()
-        self.thread.join(timeout=5)
-        self.loop.close()
-        self.node.destroy_node()
-        self._rclpy.try_shutdown(context=self.context)
         if self.error is not None:
             raise AssertionError(f"listener failed: {self.error!r}")
         self._decode()

@@ -8,19 +8,17 @@ from __future__ import annotations
 
 import math
 import time
-import uuid
 from collections.abc import Iterator
 
 import can
 import canopen
 import numpy as np
 import pytest
+from can_helpers import assert_configure_refused, wait_for
 
 from delta_can.bridge import (
     BridgeState,
     CommandError,
-    DriveBridge,
-    DriveSetupError,
     default_eds_path,
 )
 from delta_can.cia import (
@@ -35,22 +33,10 @@ from delta_can.cia import (
     TPDO_LAYOUTS,
     bus_load,
 )
-from delta_can.config import BridgeConfig
 from delta_can.loop import CanLoop
-from delta_can.virtual_drives import VirtualDriveSet
 from delta_common.config import load_robot
 
 ROBOT = load_robot()
-
-
-def wait_for(predicate, timeout_s: float = 5.0) -> bool:
-    """Poll ``predicate`` (messages travel in the receive threads, outside the cycle)."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.001)
-    return predicate()
 
 
 @pytest.fixture
@@ -287,20 +273,8 @@ def test_command_watchdog_trips_and_needs_reset(running: CanLoop) -> None:
 
 
 def test_wrong_drive_settings_refuse_to_start() -> None:
-    channel = f"delta_can_{uuid.uuid4().hex[:10]}"
     wrong = {**ROBOT, "encoder": {**ROBOT["encoder"], "counts_per_rev": 2048}}
-    drives = VirtualDriveSet(wrong)
-    bridge = DriveBridge(BridgeConfig.load(interface="virtual", channel=channel,
-                                           bus_options=[""]), ROBOT)
-    try:
-        drives.connect("virtual", channel)
-        drives.boot()
-        bridge.connect()
-        with pytest.raises(DriveSetupError, match="encoder"):
-            bridge.configure()
-    finally:
-        bridge.close()
-        drives.close()
+    assert_configure_refused(wrong, ROBOT, "encoder")
 
 
 def test_sync_rate_in_realtime_mode(loop: CanLoop) -> None:

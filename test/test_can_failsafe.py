@@ -14,9 +14,14 @@ from collections.abc import Iterator
 import can
 import numpy as np
 import pytest
-from can_helpers import FrameRecorder, RecordingVirtualBus
+from can_helpers import (
+    FrameRecorder,
+    RecordingVirtualBus,
+    assert_configure_refused,
+    wait_for,
+)
 
-from delta_can.bridge import BridgeState, DriveBridge, DriveSetupError
+from delta_can.bridge import BridgeState
 from delta_can.bringup import run_bringup
 from delta_can.cia import (
     CAN_ERR_BUSOFF,
@@ -28,25 +33,14 @@ from delta_can.cia import (
     SYNC_COB_ID,
     cia402_state,
 )
-from delta_can.config import BridgeConfig
 from delta_can.drive_model import OPERATION_ENABLED, QUICK_STOP_ACTIVE, IndependentJointPlant
 from delta_can.loop import CanLoop
 from delta_can.units import DriveUnits
-from delta_can.virtual_drives import VirtualDriveSet
 from delta_common.config import load_robot
 
 ROBOT = load_robot()
 #: How late a Python thread of the simulated drives may run on a loaded 2-core machine (s).
 LATE_S = 0.5
-
-
-def wait_for(predicate, timeout_s: float = 5.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.002)
-    return predicate()
 
 
 def states(loop: CanLoop) -> list[str]:
@@ -321,19 +315,7 @@ def test_fault_reads_the_error_code_0x603f(running: CanLoop) -> None:
 
 @pytest.mark.parametrize(("field", "value"), [("vendor_id", 0x1234), ("product_code", 0x999)])
 def test_identity_mismatch_refuses_to_start(field: str, value: int) -> None:
-    channel = f"delta_can_{uuid.uuid4().hex[:10]}"
-    drives = VirtualDriveSet(ROBOT)
-    bridge = DriveBridge(BridgeConfig.load(interface="virtual", channel=channel,
-                                           bus_options=[""], **{field: value}), ROBOT)
-    try:
-        drives.connect("virtual", channel)
-        drives.boot()
-        bridge.connect()
-        with pytest.raises(DriveSetupError, match="0x1018"):
-            bridge.configure()
-    finally:
-        bridge.close()
-        drives.close()
+    assert_configure_refused(ROBOT, ROBOT, "0x1018", **{field: value})
 
 
 def test_a_rebooted_drive_trips_and_is_reconfigured_by_reset() -> None:

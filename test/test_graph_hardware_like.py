@@ -17,7 +17,12 @@ import numpy as np
 import pytest
 import yaml
 from faults_helpers import MS, GraphProbe, joint_state, wait_until
-from graph_helpers import STATE_TOPICS, TopicListener, node_argv
+from graph_helpers import (
+    assert_graph_equals_headless,
+    graph_arrays,
+    node_argv,
+    run_lockstep_graph,
+)
 from sensor_msgs.msg import JointState
 
 from delta_common import qos
@@ -41,39 +46,15 @@ REALTIME_STEPS = 600
 
 @pytest.fixture(scope="module")
 def lockstep_run(tmp_path_factory):
-    logs = tmp_path_factory.mktemp("hardware_like_lockstep")
-    robot = f"robot_config:={HARDWARE_LIKE}"
-    with lease_domain_id(DOMAINS) as domain:
-        listener = TopicListener(domain, STATE_TOPICS)
-        try:
-            with ProcessSet(domain, logs) as procs:
-                procs.start("controller", node_argv("delta_control.node", "law:=tdcfos"))
-                procs.start("trajectory", node_argv("delta_traj.node", "scenario:=scenario1",
-                                                    robot))
-                listener.wait_for_publishers(["/effort_command"])
-                procs.start("simulator", node_argv("delta_sim.node", f"steps:={STEPS}",
-                                                   "expected_subscribers:=3",
-                                                   "lockstep_timeout:=30.0", robot))
-                code = procs["simulator"].wait(timeout=240)
-                assert code == 0, procs["simulator"].read_log()[-3000:]
-                results = procs.stop_all()
-            assert all(r.clean for r in results.values()), results
-        finally:
-            listener.close()
-    return listener
+    return run_lockstep_graph(tmp_path_factory.mktemp("hardware_like_lockstep"), DOMAINS, STEPS,
+                              "scenario1", f"robot_config:={HARDWARE_LIKE}")
 
 
 def test_hardware_like_lockstep_equals_headless(lockstep_run) -> None:
     hardware = load_robot_config(HARDWARE_LIKE)
     assert hardware.actuation.command_delay_steps == 1 and hardware.gear.stiffness
     record = run_episode("tdcfos", "scenario1", robot_cfg=hardware, max_steps=STEPS)
-    stamps = [k * MS for k in range(STEPS)]
-    messages = lockstep_run.messages
-    states, commands = messages["/joint_states"], messages["/effort_command"]
-    np.testing.assert_array_equal(np.array([states[s].position for s in stamps]), record.q)
-    np.testing.assert_array_equal(np.array([commands[s].effort for s in stamps]), record.tau)
-    np.testing.assert_array_equal(np.array([states[s].effort for s in stamps]),
-                                  record.tau_drive)  # effort = drive torque (0x6077)
+    assert_graph_equals_headless(graph_arrays(lockstep_run, STEPS), record)
     # The delay line is in effect: the applied torque lags the command.
     assert np.all(record.tau_applied[1] == 0.0) and np.any(record.tau[0] != 0.0)
 

@@ -52,9 +52,9 @@ from realtime_helpers import (
     graph_priority,
     platform_floor,
     scenarios_with_cycles,
-    thread_priority,
 )
 
+from delta_bench.listener import thread_priority
 from delta_common import qos
 from delta_common.config import FASTDDS_PROFILE_ENV, fastdds_profile_env, load_scenarios
 from delta_common.processes import ProcessSet, lease_domain_id, ros_environment
