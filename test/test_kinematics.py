@@ -136,12 +136,18 @@ def test_jacobian_derivative_matches_central_differences(geometry, path_box):
     np.testing.assert_allclose(jdot, fd, rtol=0, atol=1e-6 * np.abs(jdot).max())
 
 
-def test_velocity_and_acceleration_ik_equal_the_jacobian_formulas(geometry, path_box):
-    rng = np.random.default_rng(4)
-    p = random_path_points(path_box, 100)
+def random_motion(geometry, path_box, n: int, seed: int) -> tuple[np.ndarray, ...]:
+    """``n`` random path points with random velocities and accelerations (``seed`` for
+    the latter), and their joint positions, velocities and accelerations."""
+    rng = np.random.default_rng(seed)
+    p = random_path_points(path_box, n)
     v = rng.normal(size=p.shape)
     a = rng.normal(scale=10.0, size=p.shape)
-    q, qd, qdd = kin.inverse_with_derivatives(geometry, p, v, a)
+    return (p, v, a, *kin.inverse_with_derivatives(geometry, p, v, a))
+
+
+def test_velocity_and_acceleration_ik_equal_the_jacobian_formulas(geometry, path_box):
+    p, v, a, q, qd, qdd = random_motion(geometry, path_box, 100, seed=4)
     np.testing.assert_array_equal(q, kin.inverse(geometry, p))
     jac = kin.jacobian(geometry, q)
     np.testing.assert_allclose(np.einsum("nij,nj->ni", jac, qd), v, atol=1e-12)
@@ -165,11 +171,7 @@ def test_velocity_and_acceleration_ik_match_finite_differences_along_a_curve(geo
 
 
 def test_point_kernel_agrees_with_vectorised_and_is_deterministic(geometry, path_box):
-    rng = np.random.default_rng(5)
-    p = random_path_points(path_box, 200)
-    v = rng.normal(size=p.shape)
-    a = rng.normal(scale=10.0, size=p.shape)
-    q, qd, qdd = kin.inverse_with_derivatives(geometry, p, v, a)
+    p, v, a, q, qd, qdd = random_motion(geometry, path_box, 200, seed=5)
     point = kin.PointInverseKinematics(geometry)
     for n in range(len(p)):
         args = (tuple(p[n]), tuple(v[n]), tuple(a[n]))
