@@ -33,6 +33,7 @@ from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
     "FractionalOperatorError",
+    "SampleWindow",
     "StreamingGL",
     "gl_batch",
     "gl_coefficients",
@@ -126,6 +127,73 @@ def gl_batch(
     return result.reshape(data.shape)
 
 
+class SampleWindow:
+    """The newest ``size`` samples of ``channels`` values as one contiguous
+    ``(size, channels)`` array, oldest first, with no copy per sample.
+
+    Each sample is written at rows ``p`` and ``p + size`` of a ``2 size``-row buffer, so
+    rows ``p + 1 .. p + size`` are the window that ends with it (the views are made once:
+    no slicing cost per sample). The GL sums (eq. 24, :class:`StreamingGL`) and the TDE's
+    difference stencils (eq. 5, :class:`~delta_control.tde.TimeDelayEstimator`) take their
+    dot products on :attr:`window`.
+    """
+
+    def __init__(self, size: int, channels: int) -> None:
+        self.size = size
+        self._buffer = np.zeros((2 * size, channels), dtype=np.float64)
+        self._low = [self._buffer[i] for i in range(size)]
+        self._high = [self._buffer[i + size] for i in range(size)]
+        self._windows = [self._buffer[i + 1 : i + 1 + size] for i in range(size)]
+        self._position = size - 1
+
+    def reset(self, fill: float | NDArray[np.float64]) -> None:
+        """Every sample becomes ``fill`` (a scalar or one ``(channels,)`` row)."""
+        self._buffer[:] = fill
+        self._position = self.size - 1
+
+    @property
+    def newest(self) -> NDArray[np.float64]:
+        """The newest sample (a view of its row)."""
+        return self._low[self._position]
+
+    @property
+    def window(self) -> NDArray[np.float64]:
+        """The ``(size, channels)`` window ending with the newest sample (a view)."""
+        return self._windows[self._position]
+
+    def _advance(self) -> int:
+        position = self._position + 1
+        if position == self.size:
+            position = 0
+        self._position = position
+        return position
+
+    def push(self, sample: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Append ``sample``; the window that ends with it (a view)."""
+        position = self._advance()
+        np.copyto(self._low[position], sample)
+        np.copyto(self._high[position], sample)
+        return self._windows[position]
+
+    def push_difference(self, minuend: NDArray[np.float64],
+                        subtrahend: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Append ``minuend - subtrahend``, computed in place in its row; that row."""
+        position = self._advance()
+        newest = self._low[position]
+        np.subtract(minuend, subtrahend, out=newest)
+        np.copyto(self._high[position], newest)
+        return newest
+
+    def fill_line(self, target: NDArray[np.float64], missing: int, keep: int) -> None:
+        """A gap of ``missing`` samples before ``target``: append the last
+        ``min(missing, keep)`` of them on the straight line from the newest sample to
+        ``target`` (older ones would fall out of what the caller looks at anyway)."""
+        last = self.newest.copy()
+        step = (target - last) / (missing + 1)
+        for j in range(max(1, missing - keep + 1), missing + 1):
+            self.push(last + j * step)
+
+
 class StreamingGL:
     """Streaming GL operator: several orders of one multichannel signal, fixed memory.
 
@@ -170,15 +238,10 @@ class StreamingGL:
         for row, a in enumerate(self.orders):
             weights[row] = gl_coefficients(a, window)[::-1] * self.period**-a
         self._weights = weights
-        self._history = np.zeros((2 * window, self.channels), dtype=np.float64)
-        # Precomputed views: no slicing cost per sample.
-        self._rows_low = [self._history[i] for i in range(window)]
-        self._rows_high = [self._history[i + window] for i in range(window)]
-        self._windows = [self._history[i + 1 : i + 1 + window] for i in range(window)]
+        self._samples = SampleWindow(window, self.channels)
         self._result = np.zeros((len(self.orders), self.channels), dtype=np.float64)
         self._result_view = self._result.view()
         self._result_view.flags.writeable = False
-        self._position = window - 1
 
     @property
     def window(self) -> int:
@@ -201,9 +264,8 @@ class StreamingGL:
             raise FractionalOperatorError(
                 f"fill must be a finite scalar or shape ({self.channels},), got {fill!r}"
             )
-        self._history[:] = value
+        self._samples.reset(value)
         self._result[:] = 0.0
-        self._position = self._window - 1
 
     def push(self, sample: NDArray[np.float64]) -> NDArray[np.float64]:
         """Append one sample and return all orders' derivatives at it (read-only view).
@@ -214,13 +276,7 @@ class StreamingGL:
         """
         if type(sample) is not np.ndarray or sample.shape != (self.channels,):
             sample = self._coerce(sample)
-        position = self._position + 1
-        if position == self._window:
-            position = 0
-        self._position = position
-        np.copyto(self._rows_low[position], sample)
-        np.copyto(self._rows_high[position], sample)
-        np.dot(self._weights, self._windows[position], out=self._result)
+        np.dot(self._weights, self._samples.push(sample), out=self._result)
         return self._result_view
 
     def push_difference(
@@ -242,28 +298,12 @@ class StreamingGL:
         Returns the stored sample (a view of the history row, valid until the next push);
         the derivatives are in :meth:`latest`. Shapes are the caller's responsibility.
         """
+        samples = self._samples
         if missing > 0:
-            self._fill_gap(np.subtract(minuend, subtrahend), missing)
-        position = self._position + 1
-        if position == self._window:
-            position = 0
-        self._position = position
-        newest = self._rows_low[position]
-        np.subtract(minuend, subtrahend, out=newest)
-        np.copyto(self._rows_high[position], newest)
-        np.dot(self._weights, self._windows[position], out=self._result)
+            samples.fill_line(np.subtract(minuend, subtrahend), missing, self._window)
+        newest = samples.push_difference(minuend, subtrahend)
+        np.dot(self._weights, samples.window, out=self._result)
         return newest
-
-    def _fill_gap(self, target: NDArray[np.float64], missing: int) -> None:
-        last = self._rows_low[self._position].copy()
-        step = (target - last) / (missing + 1)
-        for j in range(max(1, missing - self._window + 1), missing + 1):
-            position = self._position + 1
-            if position == self._window:
-                position = 0
-            self._position = position
-            np.add(last, j * step, out=self._rows_low[position])
-            np.copyto(self._rows_high[position], self._rows_low[position])
 
     def _coerce(self, sample: ArrayLike) -> NDArray[np.float64]:
         value = np.asarray(sample, dtype=np.float64)

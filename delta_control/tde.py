@@ -57,6 +57,8 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from delta_control.fractional import SampleWindow
+
 __all__ = ["TORQUE_SOURCES", "TimeDelayEstimator"]
 
 TORQUE_SOURCES: tuple[str, ...] = ("applied", "commanded")
@@ -122,14 +124,8 @@ class TimeDelayEstimator:
         # Rows: backward-difference velocity at t, central second difference at t - h;
         # columns: q_{t-2h}, q_{t-h}, q_t (oldest first).
         self._stencil = np.array([[0.0, -1.0, 1.0], [1.0, -2.0, 1.0]]) / np.array([[h], [h * h]])
-        window = self._HISTORY
-        self._history = np.zeros((2 * window, channels), dtype=np.float64)
-        self._rows_low = [self._history[i] for i in range(window)]
-        self._rows_high = [self._history[i + window] for i in range(window)]
-        self._windows = [self._history[i + 1 : i + 1 + window] for i in range(window)]
-        self._position = window - 1
+        self._positions = SampleWindow(self._HISTORY, channels)
         self._derivatives = np.zeros((2, channels), dtype=np.float64)
-        self._last = np.zeros(channels, dtype=np.float64)
         self.velocity: NDArray[np.float64] = self._derivatives[0]
         """Backward-difference joint velocity at t, rad/s."""
         self.acceleration_delayed: NDArray[np.float64] = self._derivatives[1]
@@ -149,8 +145,7 @@ class TimeDelayEstimator:
 
     def reset(self, q0: ArrayLike) -> None:
         """Robot at rest at ``q0`` before the start: position history ``q0``, zero torque."""
-        self._history[:] = np.asarray(q0, dtype=np.float64).reshape(self.channels)
-        self._position = self._HISTORY - 1
+        self._positions.reset(np.asarray(q0, dtype=np.float64).reshape(self.channels))
         self._derivatives[:] = 0.0
         self.n_hat[:] = 0.0
         self.torque_delayed[:] = 0.0
@@ -160,23 +155,6 @@ class TimeDelayEstimator:
         self._command_age = 0
         self._hold = 0
 
-    def _advance(self, sample: NDArray[np.float64]) -> int:
-        position = self._position + 1
-        if position == self._HISTORY:
-            position = 0
-        self._position = position
-        np.copyto(self._rows_low[position], sample)
-        np.copyto(self._rows_high[position], sample)
-        return position
-
-    def _fill_gap(self, q_measured: NDArray[np.float64], missing: int) -> None:
-        """Write the last ``min(missing, 2)`` of the ``missing`` samples before
-        ``q_measured`` on the line from the newest sample to it."""
-        np.copyto(self._last, self._rows_low[self._position])
-        step = np.subtract(q_measured, self._last) / (missing + 1)
-        for j in range(max(1, missing - self._HOLD_AFTER_GAP + 1), missing + 1):
-            self._advance(self._last + j * step)
-        self._hold = self._HOLD_AFTER_GAP
 
     def _delayed_torque(self, periods: int, applied: NDArray[np.float64] | None) -> None:
         """``τ_{t-L}``: the torque of the period that ended at this sample, plus the
@@ -214,9 +192,10 @@ class TimeDelayEstimator:
         """
         self._delayed_torque(periods, applied)
         if periods > 1:
-            self._fill_gap(q_measured, periods - 1)
-        position = self._advance(q_measured)
-        np.dot(self._stencil, self._windows[position], out=self._derivatives)
+            # The last min(missing, 2) samples of the gap on the line to q_measured.
+            self._positions.fill_line(q_measured, periods - 1, self._HOLD_AFTER_GAP)
+            self._hold = self._HOLD_AFTER_GAP
+        np.dot(self._stencil, self._positions.push(q_measured), out=self._derivatives)
         if self._hold:
             self._hold -= 1  # N̂ keeps its value from real samples
             return self.n_hat
