@@ -303,6 +303,8 @@ def test_node_lockstep_sim_time_sqlite_best_effort(tmp_path, bag_domain, dds_env
 
 #: Issue 8 item 4 asks for at least 20 stops (SIGINT and SIGTERM alternating).
 STOPS_AT_RANDOM_MOMENTS = 20
+#: The stop sent right after the start (during the start-up, before any bag).
+FIRST_STARTUP_STOP = 3
 
 
 @pytest.mark.slow
@@ -317,7 +319,11 @@ def test_node_sigint_sigterm_at_random_moments_leave_gap_free_bags(tmp_path, bag
             bag = tmp_path / f"stop{i}"
             rec = procs.start(f"recorder{i}", recorder_argv(bag))
             if i % 4 == 3:  # a quarter of the stops at any moment, start-up included
-                time.sleep(rng.uniform(0.0, 3.0))
+                delay = rng.uniform(0.0, 3.0)
+                # The first of them at once: it surely comes during the start-up (the
+                # child holds it pending until its stop state is installed, before the
+                # bag is opened), so a recorder that crashes there always fails the test.
+                time.sleep(0.0 if i == FIRST_STARTUP_STOP else delay)
             else:  # the others at a random moment of the recording itself
                 wait_for(lambda rec=rec: "recording into" in rec.read_log(), 60)
                 time.sleep(rng.uniform(0.3, 1.5))
@@ -326,6 +332,8 @@ def test_node_sigint_sigterm_at_random_moments_leave_gap_free_bags(tmp_path, bag
             log = rec.read_log()
             # A clean stop whenever it came, start-up included (a crash is never one).
             assert code == 0 and "Traceback" not in log, (i, code, log)
+            if i == FIRST_STARTUP_STOP:
+                assert not bag.exists(), "the start-up stop came after the bag was opened"
             if not bag.exists():
                 continue  # stopped before the bag was opened: no bag, nothing lost
             assert (bag / "metadata.yaml").exists()
