@@ -303,6 +303,7 @@ class BridgeStatus:
     tx_flushes: int = 0
     i2t_limited: int = 0
     longest_cycle_gap_ms: float = 0.0
+    pacing_timeouts: int = 0
 
 
 def _no_response(exc: BaseException) -> bool:
@@ -387,6 +388,8 @@ class DriveBridge:
         self._sdo_lock = threading.Lock()  # one SDO transfer at a time after start
         self._state_changed = threading.Condition(self._lock)
         self._feedback_ready = threading.Condition(self._lock)
+        self._answered = threading.Condition(self._lock)  # sync_pacing: command
+        self._answered_stamp = -1
         self._feedback_callbacks: list[Callable[[JointFeedback], None]] = []
         self._trip_callbacks: list[Callable[[TripReason], None]] = []
         self._stop_callbacks: list[Callable[[StopOutcome], None]] = []
@@ -879,13 +882,15 @@ class DriveBridge:
         )
 
     def _publishable(self) -> bool:
+        """From the first RUNNING sample on (the first state the controller's commands act
+        on), except during a soft start and the bring-up."""
         state = self.state
         if state is BridgeState.RUNNING:
             self._ran = True
         if self._manual_torque is not None or self.config.bringup or \
                 state is BridgeState.SOFT_START:
             return False
-        return self._ran or not self.config.soft_start
+        return self._ran
 
     def _on_emcy(self, link: _DriveLink, error: canopen.emcy.EmcyError) -> None:
         with self._lock:
@@ -1013,6 +1018,9 @@ class DriveBridge:
                     return False
                 permille, limited = self.i2t.clamp(permille)
                 self.last_command_latency_ns = self._latency_of(stamp_ns)
+                if stamp_ns is not None and stamp_ns > self._answered_stamp:
+                    self._answered_stamp = stamp_ns
+                    self._answered.notify_all()
                 self._command = permille
                 self._armed = True
                 self._last_command_cycle = self._cycle
@@ -1444,14 +1452,8 @@ class DriveBridge:
                 logger.warning("SYNC failed: %s", exc)
         else:
             self._sync_sent_ns.append(round(sync_wall * 1e9))
-        if heartbeat:
-            try:
-                network.send_message(HEARTBEAT_COB_BASE + self.config.master_node_id,
-                                     bytes([NMT_STATE_OPERATIONAL]))
-            except (can.CanError, OSError) as exc:
-                failed = True
-                self.counters["send_errors"] += 1
-                logger.warning("heartbeat failed: %s", exc)
+        if heartbeat and not self._send_heartbeat():
+            failed = True
         self._send_error_streak = self._send_error_streak + 1 if failed else 0
         if self._send_error_streak >= MAX_CONSECUTIVE_SEND_ERRORS:
             with self._lock:
@@ -1463,6 +1465,20 @@ class DriveBridge:
             if reason is not None:
                 for callback in self._trip_callbacks:
                     callback(reason)
+
+    def _send_heartbeat(self) -> bool:
+        """The bridge's heartbeat (NMT state operational); False on a CAN error."""
+        network = self.network
+        if network is None:
+            return False
+        try:
+            network.send_message(HEARTBEAT_COB_BASE + self.config.master_node_id,
+                                 bytes([NMT_STATE_OPERATIONAL]))
+            return True
+        except (can.CanError, OSError) as exc:
+            self.counters["send_errors"] += 1
+            logger.warning("heartbeat failed: %s", exc)
+            return False
 
     def _send_rpdos(self, outputs: list[tuple[_DriveLink, int, int]],
                     skip_repeats: bool = False) -> bool:
@@ -1652,13 +1668,42 @@ class DriveBridge:
             # once per SYNC, as the realtime simulator's does per step).
             slot = count if self.config.virtual_drives else (next_ns - start_ns) // period
             count += 1
+            stamp = self._stamp_origin_ns + step_stamp_ns(slot, period)
             try:
-                self.step(now_ns=now, stamp_ns=self._stamp_origin_ns + step_stamp_ns(slot, period))
+                self.step(now_ns=now, stamp_ns=stamp)
             except BridgeStateError:
                 return
             except Exception:  # keep cycling; the safety checks will trip
                 logger.exception("bridge cycle failed")
+            if self.config.sync_pacing == "command" and self._wait_for_answer(stamp):
+                # The next SYNC once this sample is answered, a period after this SYNC at
+                # the earliest (plant time = SYNC count: nothing is late).
+                next_ns = max(now + period, time.monotonic_ns())
+                continue
             next_ns += period
+
+    def _wait_for_answer(self, stamp: int) -> bool:
+        """``sync_pacing: command``: wait (up to ``pacing_timeout``) for the command answering
+        the sample stamped ``stamp``, sending the heartbeat meanwhile (the bridge is alive,
+        the drives must not react); False when not waiting (not running: the pace is then
+        the wall clock's)."""
+        deadline = time.monotonic() + self.config.pacing_timeout
+        slice_s = self.config.heartbeat_period / 2 if self.config.heartbeat_period > 0 \
+            else self.config.pacing_timeout
+        while True:
+            with self._lock:
+                if self.state is not BridgeState.RUNNING:
+                    return False
+                answered = self._answered.wait_for(
+                    lambda: self._answered_stamp >= stamp or self._stop.is_set()
+                    or self.state is not BridgeState.RUNNING,
+                    max(0.0, min(slice_s, deadline - time.monotonic())))
+            if answered:
+                return True
+            if time.monotonic() >= deadline:
+                self.counters["pacing_timeouts"] += 1
+                return True
+            self._send_heartbeat()
 
     def _supervise(self) -> None:
         """Trip when no cycle comes (a hung SYNC thread, a SYNC source that died)."""
@@ -1770,6 +1815,7 @@ class DriveBridge:
                 error_passive=c["error_passive"], bus_off_events=c["bus_off_events"],
                 tx_flushes=c["tx_flushes"], i2t_limited=c["i2t_limited"],
                 longest_cycle_gap_ms=self._longest_gap_ns / 1e6,
+                pacing_timeouts=c["pacing_timeouts"],
             )
 
     # ------------------------------------------------------------------ shutdown

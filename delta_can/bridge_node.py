@@ -165,8 +165,9 @@ class BridgeNode:
         self.log.info(f"virtual_drives: three simulated drives ({config.virtual_plant} plant)"
                       f" on the virtual bus '{config.channel}' in this process")
 
-    def start(self, startup_timeout_s: float) -> None:
-        """Open the bus, configure the drives (retrying up to startup_timeout), start SYNC."""
+    def start(self, startup_timeout_s: float, commands: Any = None, loop: Any = None) -> None:
+        """Open the bus, configure the drives (retrying up to startup_timeout), wait for the
+        peers (``expected_subscribers``), start SYNC."""
         if self.config.virtual_drives:
             self.start_virtual_drives()
         self.bridge.connect()
@@ -185,7 +186,29 @@ class BridgeNode:
             f"drives {list(self.config.node_ids)} configured on {self.config.interface}:"
             f"{self.config.channel}; units {self.bridge.units.describe()}"
         )
+        if self.config.expected_subscribers and commands is not None and loop is not None:
+            self.wait_for_peers(commands, loop, startup_timeout_s)
         self.bridge.start_realtime()
+
+    def wait_for_peers(self, commands: Any, loop: Any, timeout_s: float) -> None:
+        """``expected_subscribers`` /joint_states readers and an /effort_command publisher
+        (the controller creates it once references flow), then a settle second: no state
+        is published before its readers exist (volatile QoS), and the drives do not move
+        before the controller is there."""
+        deadline = time.monotonic() + timeout_s
+        need = self.config.expected_subscribers
+        while (self.joint_pub.get_subscription_count() < need
+               or commands.get_publisher_count() < 1):
+            if time.monotonic() > deadline:
+                raise BridgeError(f"peers missing after {timeout_s:g} s: "
+                                  f"{self.joint_pub.get_subscription_count()} of {need} "
+                                  f"/joint_states readers, {commands.get_publisher_count()} "
+                                  "/effort_command publishers")
+            loop.wait(0.05)
+        end = time.monotonic() + 1.0
+        while time.monotonic() < end:
+            loop.wait(0.05)
+        self.log.info(f"{need} /joint_states readers and a controller: starting SYNC")
 
     def close(self) -> None:
         outcome = self.bridge.close()
@@ -314,6 +337,7 @@ def _loop_values(diag: LoopDiagnostics, status: BridgeStatus) -> None:
         "SYNC period std [us]": f"{status.sync_period_std_us:.1f}",
         "SYNC max deviation [us]": f"{status.sync_max_deviation_us:.1f}",
         "longest cycle gap [ms]": f"{status.longest_cycle_gap_ms:.1f}",
+        "SYNC pacing timeouts": status.pacing_timeouts,
         "SYNC to sample p50 [us]": f"{status.feedback_latency_p50_us:.0f}",
         "SYNC to sample p99 [us]": f"{status.feedback_latency_p99_us:.0f}",
         "estimated bus load [%]": f"{100 * status.bus_load:.0f}",
@@ -408,17 +432,17 @@ def _run(session: RosSession) -> int | None:
     apply_realtime_priority(node, int(params.realtime_priority))
     bridge_node = BridgeNode(node, params)
     session.on_close(bridge_node.close)
+    loop = FastLoop(node)
+    commands = loop.create_subscription(JointState, qos.EFFORT_COMMAND,
+                                        qos.data_qos(int(params.qos_depth)), raw=True)
+    session.on_close(loop.close)
     try:
-        bridge_node.start(bridge_node.config.startup_timeout)
+        bridge_node.start(bridge_node.config.startup_timeout, commands, loop)
     except (BridgeError, ConfigError) as exc:
         node.get_logger().error(f"bridge did not start: {exc}")
         return EXIT_BRIDGE_FAILED
     if bridge_node.config.bringup:
         return _run_bringup(bridge_node)
-    loop = FastLoop(node)
-    commands = loop.create_subscription(JointState, qos.EFFORT_COMMAND,
-                                        qos.data_qos(int(params.qos_depth)), raw=True)
-    session.on_close(loop.close)
     while True:
         if loop.wait(0.1):
             while (msg := loop.take(commands)) is not None:

@@ -89,6 +89,13 @@ class BridgeConfig:
                                      "(0 = the first of node_ids)", _I, range=(0, 127))
     sync_period: float = _param("SYNC period = control period", _F, range=(1e-4, 0.1),
                                 unit="s")
+    sync_pacing: str = _param("wall_clock = SYNC every sync_period; command = with "
+                              "virtual_drives only: the next SYNC waits for the command "
+                              "answering the last sample (at most pacing_timeout), the "
+                              "lockstep simulator's timing over CAN", _S,
+                              choices=("wall_clock", "command"))
+    pacing_timeout: float = _param("sync_pacing command: the longest wait for an answer", _F,
+                                   range=(1e-3, 10.0), unit="s")
     tpdo_timeout: float = _param("trip when a drive's TPDOs are missing this long (counted "
                                  "in SYNC cycles)", _F, range=(1e-4, 10.0), unit="s")
     command_watchdog: float = _param("trip when no /effort_command came this long (armed by "
@@ -214,6 +221,10 @@ class BridgeConfig:
                                            "drives when virtual_q0_path_start is false",
                                            ParamKind.FLOAT_ARRAY, range=(-10.0, 10.0),
                                            length=3, unit="rad")
+    expected_subscribers: int = _param("before the first SYNC, wait for this many "
+                                       "/joint_states readers and an /effort_command "
+                                       "publisher, then 1 s (0 = start at once), as the "
+                                       "simulator does", _I, range=(0, 100))
     diagnostics_period: float = _param("period of the /diagnostics report", _F,
                                        range=(0.05, 60.0), unit="s")
 
@@ -269,6 +280,13 @@ class BridgeConfig:
                 self.i2t_limit_permille > self.max_torque_permille:
             problems.append(f"i2t_limit_permille ({self.i2t_limit_permille}) above "
                             f"max_torque_permille ({self.max_torque_permille})")
+        if self.sync_pacing == "command" and not (self.virtual_drives
+                                                   and self.sync_source == "bridge_thread"):
+            problems.append("sync_pacing command needs virtual_drives and sync_source "
+                            "bridge_thread (a real drive's plant does not wait)")
+        if self.sync_pacing == "command" and self.stall_timeout <= self.pacing_timeout:
+            problems.append(f"stall_timeout ({self.stall_timeout} s) must exceed pacing_timeout "
+                            f"({self.pacing_timeout} s)")
         if self.virtual_drives and self.interface != "virtual":
             problems.append(f"virtual_drives needs interface virtual, got {self.interface}")
         if self.bringup and self.stop_reaction == "hold":

@@ -91,6 +91,9 @@ def test_a_changed_yaml_default_reaches_the_parameter_table(tmp_path: Path) -> N
     ({"soft_start_target": [1.0, 1.0]}, "soft_start_target"),
     ({"velocity_limit": float("nan")}, "velocity_limit"),
     ({"lamda": 1}, "unknown bridge parameter 'lamda'"),
+    ({"sync_pacing": "command"}, "sync_pacing command needs virtual_drives"),
+    ({"sync_pacing": "command", "virtual_drives": True, "interface": "virtual",
+      "pacing_timeout": 0.6}, "must exceed pacing_timeout"),
 ])
 def test_bad_values_are_refused_with_the_parameter_named(changes: dict, match: str) -> None:
     with pytest.raises(ConfigError, match=match):
