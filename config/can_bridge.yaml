@@ -22,8 +22,8 @@ delta_can_bridge:
     sync_source: bridge_thread         # bridge_thread | kernel (python-can send_periodic) | drive (a drive produces SYNC, 0x1005)
     sync_producer_node: 0              # sync_source drive: the producing node, 0 = the first of node_ids
     sync_period: 0.001                 # s, SYNC = control period [paper section 4, 1 kHz]
-    sync_pacing: wall_clock            # wall_clock | command (virtual_drives only: SYNC waits for the answer, lockstep over CAN)
-    pacing_timeout: 0.1                # s, sync_pacing command: longest wait for the answer [assumption]
+    sync_pacing: wall_clock            # wall_clock | command (virtual_drives only: SYNC waits for the answer or the TPDOs, lockstep over CAN)
+    pacing_timeout: 0.1                # s, sync_pacing command: longest wait for the answer or the TPDOs [assumption]
     tpdo_timeout: 0.010                # s, trip when a drive's TPDOs are missing this long (10 SYNCs) [assumption]
     command_watchdog: 0.005            # s, trip when /effort_command is missing this long [assumption]
     stall_timeout: 0.5                 # s, trip when no cycle ran this long on the wall clock (this shared VM stalls for 0.1-1.5 s under load) [assumption]

@@ -20,8 +20,8 @@ delta_can_bridge:
     sync_source: kernel                # hardware: SYNC from the kernel's broadcast manager (send_periodic), the bridge reacts
     sync_producer_node: 0              # sync_source drive: the producing node, 0 = the first of node_ids
     sync_period: 0.001                 # s, SYNC = control period [paper section 4, 1 kHz]
-    sync_pacing: wall_clock            # wall_clock | command (virtual_drives only: SYNC waits for the answer, lockstep over CAN)
-    pacing_timeout: 0.1                # s, sync_pacing command: longest wait for the answer [assumption]
+    sync_pacing: wall_clock            # wall_clock | command (virtual_drives only: SYNC waits for the answer or the TPDOs, lockstep over CAN)
+    pacing_timeout: 0.1                # s, sync_pacing command: longest wait for the answer or the TPDOs [assumption]
     tpdo_timeout: 0.005                # s, hardware: 5 SYNCs without a drive's TPDO trip
     command_watchdog: 0.005            # s, trip when /effort_command is missing this long [assumption]
     stall_timeout: 0.01                # s, hardware: 10 ms without a cycle trip (a PREEMPT_RT host stays far below)

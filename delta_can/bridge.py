@@ -1675,33 +1675,58 @@ class DriveBridge:
                 return
             except Exception:  # keep cycling; the safety checks will trip
                 logger.exception("bridge cycle failed")
-            if self.config.sync_pacing == "command" and self._wait_for_answer(stamp):
-                # The next SYNC once this sample is answered, a period after this SYNC at
+            if self.config.sync_pacing == "command" and self._wait_for_pace(stamp):
+                # The next SYNC once this one is answered, a period after this SYNC at
                 # the earliest (plant time = SYNC count: nothing is late).
                 next_ns = max(now + period, time.monotonic_ns())
                 continue
             next_ns += period
 
-    def _wait_for_answer(self, stamp: int) -> bool:
-        """``sync_pacing: command``: wait (up to ``pacing_timeout``) for the command answering
-        the sample stamped ``stamp``, sending the heartbeat meanwhile (the bridge is alive,
-        the drives must not react); False when not waiting (not running: the pace is then
-        the wall clock's)."""
+    def _paced(self, stamp: int, cycle: int) -> bool | None:
+        """What the SYNC of ``cycle`` (stamped ``stamp``) waits for under ``sync_pacing:
+        command``, under the lock: True once it is there, None when nothing is awaited."""
+        if self._stop.is_set():
+            return True
+        if self.state is BridgeState.RUNNING:
+            return self._answered_stamp >= stamp
+        if self.state in (BridgeState.ENABLING, BridgeState.SOFT_START):
+            return self._feedback_cycle >= cycle
+        return None
+
+    def _wait_for_pace(self, stamp: int) -> bool:
+        """``sync_pacing: command``: the lockstep simulator's timing over CAN. Running, wait
+        for the command answering the sample stamped ``stamp``; enabling and in the soft
+        start, for every drive's TPDOs of this SYNC (the state machine and the soft start's
+        PID then see each SYNC's feedback, as in a stepped run: the same start every run).
+        At most ``pacing_timeout`` (counted, logged), the heartbeat sent meanwhile (the
+        bridge is alive, the drives must not react). False when nothing is awaited
+        (tripped, stopping: the pace is then the wall clock's)."""
         deadline = time.monotonic() + self.config.pacing_timeout
         slice_s = self.config.heartbeat_period / 2 if self.config.heartbeat_period > 0 \
             else self.config.pacing_timeout
+        with self._lock:
+            cycle = self._cycle
         while True:
             with self._lock:
-                if self.state is not BridgeState.RUNNING:
+                paced = self._paced(stamp, cycle)
+                if paced is None:
                     return False
-                answered = self._answered.wait_for(
-                    lambda: self._answered_stamp >= stamp or self._stop.is_set()
-                    or self.state is not BridgeState.RUNNING,
-                    max(0.0, min(slice_s, deadline - time.monotonic())))
-            if answered:
+                if not paced:
+                    condition = self._answered if self.state is BridgeState.RUNNING \
+                        else self._feedback_ready
+                    paced = condition.wait_for(
+                        lambda: self._paced(stamp, cycle) is not False,
+                        max(0.0, min(slice_s, deadline - time.monotonic())))
+                    if self._paced(stamp, cycle) is None:
+                        return False
+            if paced:
                 return True
             if time.monotonic() >= deadline:
                 self.counters["pacing_timeouts"] += 1
+                logger.warning("sync_pacing: nothing came for the SYNC of cycle %d (stamp "
+                               "%.3f s, %s) within %.1f s; next SYNC", cycle,
+                               (stamp - self._stamp_origin_ns) / 1e9, self.state.value,
+                               self.config.pacing_timeout)
                 return True
             self._send_heartbeat()
 

@@ -91,10 +91,12 @@ class BridgeConfig:
                                 unit="s")
     sync_pacing: str = _param("wall_clock = SYNC every sync_period; command = with "
                               "virtual_drives only: the next SYNC waits for the command "
-                              "answering the last sample (at most pacing_timeout), the "
-                              "lockstep simulator's timing over CAN", _S,
+                              "answering the last sample (enabling and soft start: for "
+                              "the drives' TPDOs of the last SYNC), at most pacing_timeout;"
+                              " the lockstep simulator's timing over CAN", _S,
                               choices=("wall_clock", "command"))
-    pacing_timeout: float = _param("sync_pacing command: the longest wait for an answer", _F,
+    pacing_timeout: float = _param("sync_pacing command: the longest wait for an answer "
+                                   "(or the TPDOs)", _F,
                                    range=(1e-3, 10.0), unit="s")
     tpdo_timeout: float = _param("trip when a drive's TPDOs are missing this long (counted "
                                  "in SYNC cycles)", _F, range=(1e-4, 10.0), unit="s")
