@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from delta_common.cdr import peek_stamp_ns
 from delta_common.processes import ProcessSet, lease_domain_id
 from delta_common.realtime import fifo_permitted
 from delta_control.metrics import TrackingMetrics, tracking_metrics
@@ -78,6 +79,9 @@ class _Listener:
                                                    qos.diagnostics_qos()),
         }
         self.raw: dict[str, list[Any]] = {name: [] for name in self.subs}
+        #: Stamps of the raw states and references as they come (O(1) each, no decoding:
+        #: the test's thread polls them while this thread keeps up with the stream).
+        self.stamps: dict[str, list[int]] = {"states": [], "refs": []}
         self._stop = threading.Event()
         self.thread = threading.Thread(target=self._run, name="can_e2e_listener", daemon=True)
         self.thread.start()
@@ -93,6 +97,8 @@ class _Listener:
             for name, sub in self.subs.items():
                 while (msg := self.loop.take(sub)) is not None:
                     self.raw[name].append(msg)
+                    if name in self.stamps and (stamp := peek_stamp_ns(msg)) is not None:
+                        self.stamps[name].append(stamp)
 
     def publishers(self, name: str) -> int:
         return self.subs[name].get_publisher_count()
@@ -143,10 +149,13 @@ class GraphRun:
 
 
 def _pair(listener: _Listener, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """States and references of the same stamps over the scenario's ``steps`` from the
+    path's start (the trajectory's first point is stamped with the first sample, so the
+    window does not move when this listener missed the first samples)."""
     states, refs = listener.states(), listener.references()
-    if not states:
-        raise AssertionError("no /joint_states received")
-    first = min(states)
+    if not states or not refs:
+        raise AssertionError(f"{len(states)} /joint_states and {len(refs)} /reference received")
+    first = min(min(refs), min(states))
     window = [s for s in sorted(states) if s - first <= (steps - 1) * 1_000_000 and s in refs]
     if not window:
         raise AssertionError("no state paired with its reference")
@@ -155,10 +164,9 @@ def _pair(listener: _Listener, steps: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _covered(listener: _Listener, steps: int) -> bool:
-    if len(listener.raw["states"]) < steps // 2:
-        return False
-    stamps = listener.states()
-    return max(stamps) - min(stamps) > (steps - 1) * 1_000_000 + 50_000_000
+    stamps = listener.stamps["states"]
+    return len(stamps) >= steps // 2 and \
+        stamps[-1] - stamps[0] > (steps - 1) * 1_000_000 + 50_000_000
 
 
 def _controller_and_trajectory(procs: ProcessSet, priority: int) -> None:
@@ -245,22 +253,25 @@ def main(argv: Sequence[str] | None = None) -> int:
             ("bridge graph, wall clock", lambda d, p: run_bridge_graph(d, p, steps)),
             ("bridge graph, sync_pacing command",
              lambda d, p: run_bridge_graph(d, p, steps, PACED)))
-    with lease_domain_id(range(60, 70)) as domain:
-        for name, run in runs:
-            load = os.getloadavg()[0]
+    for name, run in runs:
+        load = os.getloadavg()[0]
+        # A domain of its own per run: the endpoints of the last run's processes, not yet
+        # gone from discovery, would count as this run's readers (expected_subscribers).
+        with lease_domain_id(range(60, 70)) as domain:
             try:
                 result = run(domain, Path(args.logs) / name.replace(" ", "_"))
             except AssertionError as exc:
                 last = [line for line in str(exc).splitlines() if "TRIP" in line][-1:]
-                print(f"{name}: FAILED at load {load:.1f}: {(last or [str(exc)[-300:]])[0]}")
+                print(f"{name}: FAILED at load {load:.1f}: {(last or [str(exc)[-300:]])[0]}",
+                      flush=True)
                 continue
-            values = result.diagnostics
-            extra = ", ".join(f"{k} {values[k]}" for k in (
-                "SYNC rate [Hz]", "latency p50 [us]", "latency p99 [us]",
-                "SYNC pacing timeouts", "commands clamped") if k in values)
-            print(f"{name}: RMSE norm {result.metrics.rmse_norm:.3e} rad, MAE "
-                  f"{result.metrics.mae_max:.3e}, {result.paired} of {steps} slots paired, "
-                  f"load {load:.1f}" + (f"; {extra}" if extra else ""))
+        values = result.diagnostics
+        extra = ", ".join(f"{k} {values[k]}" for k in (
+            "SYNC rate [Hz]", "latency p50 [us]", "latency p99 [us]",
+            "SYNC pacing timeouts", "commands clamped") if k in values)
+        print(f"{name}: RMSE norm {result.metrics.rmse_norm:.3e} rad, MAE "
+              f"{result.metrics.mae_max:.3e}, {result.paired} of {steps} slots paired, "
+              f"load {load:.1f}" + (f"; {extra}" if extra else ""), flush=True)
     return 0
 
 
