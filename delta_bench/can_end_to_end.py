@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -29,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from delta_bench.listener import LoopListener
 from delta_common.cdr import peek_stamp_ns
 from delta_common.processes import ProcessSet, lease_domain_id
 from delta_common.realtime import fifo_permitted
@@ -43,65 +43,51 @@ LOOKAHEAD = 100
 #: fewer for the process to carry), and TPDO / command watchdogs that a few late cycles of a
 #: loaded machine do not trip (the shipped 10 ms / 5 ms are for a real-time host).
 SHARED_VM = ("pdo_layout:=compact", "command_watchdog:=0.2", "tpdo_timeout:=0.2")
-#: ``sync_pacing: command`` and what goes with it: each SYNC waits (up to 2 s) for the answer
-#: to the previous sample; the bridge starts its SYNC once the controller, the trajectory
-#: and this listener are there (``expected_subscribers``), and soft-starts the arms onto
-#: the path start (they sag while the drives enable) before the first sample is published.
+#: ``sync_pacing: command`` and what goes with it: each SYNC waits (up to 2 s) for the
+#: answer to the previous sample (enabling and soft start: for the drives' TPDOs); the
+#: bridge starts its SYNC once the controller, the trajectory and this listener are there
+#: (``expected_subscribers``), and soft-starts the arms onto the path start (they sag while
+#: the drives enable) before the first sample is published.
 PACED = ("sync_pacing:=command", "pacing_timeout:=2.0", "stall_timeout:=3.0",
          "expected_subscribers:=3", "soft_start:=true", "soft_start_tolerance:=0.0003")
 BRIDGE_STATUS = "delta_can_bridge: loop"
 
 
-class _Listener:
-    """``/joint_states``, ``/reference`` (raw, by stamp) and ``/diagnostics`` in a thread."""
+class _Listener(LoopListener):
+    """``/joint_states``, ``/reference`` (raw, by stamp) and ``/diagnostics`` in a thread
+    of this process (its DDS threads under SCHED_FIFO where permitted, as the graph's)."""
 
     def __init__(self, domain: int) -> None:
         os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-        import rclpy
+        self.raw: dict[str, list[Any]] = {"states": [], "refs": [], "diags": []}
+        #: Stamps of the raw states and references as they come (O(1) each, no decoding:
+        #: the test's thread polls them while this thread keeps up with the stream).
+        self.stamps: dict[str, list[int]] = {"states": [], "refs": []}
+        super().__init__(domain, "can_e2e_listener", priority=_priority(),
+                         args=["delta_bench"])
+
+    def _subscribe(self, loop: Any) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
         from sensor_msgs.msg import JointState
         from trajectory_msgs.msg import JointTrajectory
 
         from delta_common import qos
-        from delta_common.fast_loop import FastLoop
 
-        self._rclpy = rclpy
-        self.context = rclpy.Context()
-        rclpy.init(args=["delta_bench"], context=self.context, domain_id=domain)
-        self.node = rclpy.create_node("can_e2e_listener", context=self.context)
-        self.loop = FastLoop(self.node, housekeeping_period_s=None)
         self.subs = {
-            "states": self.loop.create_subscription(JointState, qos.JOINT_STATES,
-                                                    qos.data_qos(1000), raw=True),
-            "refs": self.loop.create_subscription(JointTrajectory, qos.REFERENCE,
-                                                  qos.data_qos(1000), raw=True),
-            "diags": self.loop.create_subscription(DiagnosticArray, qos.DIAGNOSTICS,
-                                                   qos.diagnostics_qos()),
+            "states": loop.create_subscription(JointState, qos.JOINT_STATES,
+                                               qos.data_qos(1000), raw=True),
+            "refs": loop.create_subscription(JointTrajectory, qos.REFERENCE,
+                                             qos.data_qos(1000), raw=True),
+            "diags": loop.create_subscription(DiagnosticArray, qos.DIAGNOSTICS,
+                                              qos.diagnostics_qos()),
         }
-        self.raw: dict[str, list[Any]] = {name: [] for name in self.subs}
-        #: Stamps of the raw states and references as they come (O(1) each, no decoding:
-        #: the test's thread polls them while this thread keeps up with the stream).
-        self.stamps: dict[str, list[int]] = {"states": [], "refs": []}
-        self._stop = threading.Event()
-        self.thread = threading.Thread(target=self._run, name="can_e2e_listener", daemon=True)
-        self.thread.start()
 
-    def _run(self) -> None:
-        from delta_common.stop import StopRequested
-
-        while not self._stop.is_set():
-            try:
-                self.loop.wait(0.05)
-            except StopRequested:
-                return
-            for name, sub in self.subs.items():
-                while (msg := self.loop.take(sub)) is not None:
-                    self.raw[name].append(msg)
-                    if name in self.stamps and (stamp := peek_stamp_ns(msg)) is not None:
-                        self.stamps[name].append(stamp)
-
-    def publishers(self, name: str) -> int:
-        return self.subs[name].get_publisher_count()
+    def _take(self, loop: Any) -> None:
+        for name, sub in self.subs.items():
+            while (msg := loop.take(sub)) is not None:
+                self.raw[name].append(msg)
+                if name in self.stamps and (stamp := peek_stamp_ns(msg)) is not None:
+                    self.stamps[name].append(stamp)
 
     def states(self) -> dict[int, Any]:
         from rclpy.serialization import deserialize_message
@@ -129,11 +115,9 @@ class _Listener:
         return {}
 
     def close(self) -> None:
-        self._stop.set()
-        self.thread.join(timeout=5)
-        self.loop.close()
-        self.node.destroy_node()
-        self._rclpy.try_shutdown(context=self.context)
+        self.stop()
+        if self.error is not None:
+            raise AssertionError(f"the listener's thread failed: {self.error!r}")
 
 
 @dataclass
