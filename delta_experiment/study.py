@@ -103,6 +103,7 @@ class Effect:
     quick: tuple[int, ...] = ()
     laws: tuple[str, ...] = LAWS
     log_axis: bool = False
+    ideal_last: bool = False        # the ideal end is the last level (stability limits)
 
 
 def _gear(stiffness: float, backlash_deg: float = 0.0) -> dict[str, Any]:
@@ -165,10 +166,12 @@ def _effects() -> dict[str, Effect]:
                _levels("encoder.delay_steps", (0, 1, 2, 3), 0)),
         Effect("encoder_resolution", "Encoder resolution", "encoder.counts_per_rev",
                _levels("encoder.counts_per_rev", (1024, 4096, 16384, 65536), 4096),
-               log_axis=True),
+               log_axis=True,
+               ideal_last=True),
         Effect("gl_memory", "GL memory N of TDCFOS (eq. 24)", "gl_memory N",
                _levels("gl_memory", (10, 100, 1000, 3000, 10000), 1000,
-                       where="controller"), laws=("tdcfos",), log_axis=True),
+                       where="controller"), laws=("tdcfos",), log_axis=True,
+               ideal_last=True),
         Effect("m_bar", "Inertia estimate M̄ (Table 2: 0.001)", "m_bar (kg·m²)",
                _levels("m_bar", (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02), 0.001,
                        where="controller"), quick=(1, 4), log_axis=True),
@@ -737,17 +740,19 @@ def _fmt(x: float) -> str:
 
 
 def stability_limits(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, str]]:
-    """Per effect and law: the last level (from the ideal end) where the majority of every
-    scenario's seeds is stable, and the first where it is not."""
+    """Per effect and law, walking the levels from the ideal end (the first level, or the
+    last where ``Effect.ideal_last``; M̄ from its low end): the last level where the majority
+    of every scenario's seeds is stable, and the first where it is not."""
     summary = summarise(rows)
     out = []
     for effect in EFFECTS.values():
         levels, laws = _present(effect, rows)
         if len(levels) < 2:
             continue
+        walk = levels[::-1] if effect.ideal_last else levels
         for law in laws:
             last_ok, first_bad, kind = "", "", ""
-            for lv in levels:
+            for lv in walk:
                 verdicts = [summary[(effect.name, lv.label, law, s)].verdict
                             for s in SCENARIOS if (effect.name, lv.label, law, s) in summary]
                 if all(v == "stable" for v in verdicts):
@@ -766,7 +771,9 @@ def markdown(rows: Sequence[Mapping[str, Any]], figures: Mapping[str, str],
     """``study.md``: the header, the stability limits, one table per effect."""
     summary = summarise(rows)
     out = [*header, "", "## Where the laws leave their linear regime", "",
-           "Levels in the order of the sweep (from the ideal end). *Last stable*: the last "
+           "Levels walked from the ideal end (the top of each table below; from the "
+           "bottom for encoder resolution and GL memory N; M̄ from its low end). "
+           "*Last stable*: the last "
            "level before the first one at which the majority of the seeds of some scenario "
            "was not stable; *first unstable*: that level and what happened there (limit "
            "cycle = the command at the drive's limit on more than "

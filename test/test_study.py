@@ -34,6 +34,7 @@ from delta_experiment.study import (
     classify,
     read_table,
     run_cell,
+    stability_limits,
     t_interval,
 )
 
@@ -108,6 +109,27 @@ def test_classify_and_t_interval() -> None:
     mean, _, high = t_interval([1.0, 2.0, 3.0])
     assert mean == 2.0 and high - mean == pytest.approx(4.302653 / math.sqrt(3), rel=1e-6)
     assert t_interval([math.nan, 5.0]) == (5.0, 5.0, 5.0)
+
+
+def _verdict_rows(effect: str, verdicts: dict[str, str]) -> list[dict]:
+    return [{"effect": effect, "level": level, "law": "tdcfos", "scenario": scenario,
+             "seed": seed, "verdict": verdict, "rmse_norm": 1e-4, "torque_tv": 300.0}
+            for level, verdict in verdicts.items() for scenario in ("scenario1", "scenario2")
+            for seed in range(3)]
+
+
+def test_stability_limits_walk_from_the_ideal_end() -> None:
+    rows = (_verdict_rows("command_delay", {"0": "stable", "1": "saturated",
+                                            "2": "diverged", "3": "diverged"})
+            # encoder resolution: the ideal end is the finest (last) level
+            + _verdict_rows("encoder_resolution", {"1024": "saturated", "4096": "stable",
+                                                   "16384": "stable", "65536": "stable"}))
+    limits = {lim["effect"]: lim for lim in stability_limits(rows)}
+    assert limits["command_delay"] == {"effect": "command_delay", "law": "tdcfos",
+                                       "last_stable": "0", "first_unstable": "1",
+                                       "kind": "limit cycle"}
+    assert limits["encoder_resolution"]["last_stable"] == "4096"
+    assert limits["encoder_resolution"]["first_unstable"] == "1024"
 
 
 # ------------------------------------------------------------------------ on clusters
