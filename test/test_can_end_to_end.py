@@ -15,11 +15,12 @@ CAN), and while the drives enable and soft-start, for their TPDOs of the previou
 first SYNC waits for the controller, the trajectory and this listener, and the soft start
 puts the arms back on the path start after the drives enabled. Plant time is the SYNC
 count, so the run is the same whatever the load: RMSE norm 1.667e-4 rad in every run seen
-(load average 0.8-9). On the wall clock (``sync_pacing:=wall_clock``) it is not: the
-state-to-command round trip through this one Python process (PyBullet, the drives, canopen,
-DDS) takes 1.2-2.4 ms (p50) on this 2-core VM, more than the 1 ms period, and the
-paper-gain law does not tolerate it (docs/can_bridge.md, "End to end";
-``python -m delta_bench.can_end_to_end`` runs both, and the realtime simulator graph).
+(load average 1.8-6.7, six busy loops beside included). On the wall clock
+(``sync_pacing:=wall_clock``) it is not: the state-to-command round trip through this one
+Python process (PyBullet, the drives, canopen, DDS) takes about 2.4 ms (p50) on this 2-core
+VM, more than the 1 ms period, and the paper-gain law does not tolerate it
+(docs/can_bridge.md, "End to end"; ``python -m delta_bench.can_end_to_end`` runs both, and
+the realtime simulator graph).
 
 The test pairs ``/joint_states`` and ``/reference`` by stamp over the scenario and asks
 for an RMSE norm within 5x the simulator graph's (the lockstep graph, which equals the
@@ -38,7 +39,7 @@ from delta_bench.can_end_to_end import PACED, SCENARIO, run_bridge_graph
 from delta_common.processes import lease_domain_id
 from delta_experiment.headless import run_episode
 
-#: 12-25 s on this 2-core VM (the lockstep reference episode included): slow.
+#: 11-20 s on this 2-core VM (the lockstep reference episode included), more under load: slow.
 pytestmark = [pytest.mark.nodes, pytest.mark.slow]
 
 #: The acceptance bound: RMSE norm within this factor of the simulator graph's.
