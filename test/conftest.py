@@ -35,9 +35,10 @@ def _processes_only_in_tests_marked_nodes(request: pytest.FixtureRequest,
     monkeypatch.setattr(multiprocessing.process.BaseProcess, "start", refuse)
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def broken(tmp_path_factory: pytest.TempPathFactory) -> list[BrokenInput]:
-    """Every broken bag input (support/broken.py), written once per module."""
+    """Every broken bag input (support/broken.py), written once per session (the tests
+    only read them: the analysis and the replay must reject each)."""
     return make_broken_inputs(Path(tmp_path_factory.mktemp("broken")))
 
 
