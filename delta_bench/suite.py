@@ -14,7 +14,8 @@ Sections (``--only`` picks some; all are measured in the same run, in this order
     figure, and per-process CPU µs per step (``/proc/<pid>/stat`` utime+stime deltas over
     the same window). Runs are interleaved and repeated (``--graph-repeats``); variants
     (``--graph-variants``) try Fast DDS settings and graph settings (see
-    :data:`GRAPH_VARIANTS`).
+    :data:`GRAPH_VARIANTS`), and the composed layouts (``composed``: every node in one
+    ``delta_compose`` process; ``composed_recorder_apart``; ``composed_loop_only``).
 ``realtime``
     The realtime graph (simulator and controller ``mode:=realtime``, trajectory with
     ``lookahead:=20`` as in the realtime fault test, recorder) at 1 kHz for
@@ -25,12 +26,21 @@ Sections (``--only`` picks some; all are measured in the same run, in this order
     is the command's *reception timestamp* (its arrival, stamped by the DDS receive thread)
     minus the source timestamp of the state with the same stamp (plant time k·h mapped to
     wall time by the instant the simulator published it). Missed cycles and watchdog trips
-    come from the simulator's ``/diagnostics`` totals.
+    come from the simulator's ``/diagnostics`` totals. Window: the whole run.
+    ``--realtime-repeats`` runs each variant several times (interleaved) and adds a table of
+    medians and ranges; ``composed`` / ``composed_recorder_apart`` run the loop's nodes in
+    one ``delta_compose`` process.
 ``recorder``
     A publisher process sends N JointState topics at 1 kHz for ``--recorder-seconds``; the
     bag is read back with ``rosbags`` and every topic's count compared with what was
     published. Levels ``--recorder-topics`` (messages/s = 1000 N); the recorder's CPU share
     is its CPU seconds per wall second over the publishing window.
+``main_job``
+    The main job start to done, as the README's quick start runs it (``./run.sh
+    experiment``, ``--main-job-repeats`` times, variants ``--main-job-variants``): command to
+    exit and command to the tables (when their line reaches this process), the runner's
+    graph time (start-up to the last bag), graph episodes per second, the seed statistics'
+    time and seeded episodes per second; median and range.
 ``analysis``
     ``delta_analyze`` on a 60 s bag of the full graph (``test/support/synthetic.py``, plus the
     realtime section's real bag when it ran): wall seconds of the command (start-up
@@ -46,6 +56,7 @@ import argparse
 import contextlib
 import datetime as dt
 import importlib.metadata
+import itertools
 import json
 import math
 import os
@@ -334,6 +345,37 @@ class GraphVariant:
     start_order: tuple[str, ...] | None = None
     #: Run delta_visualizer (/robot_markers), as delta_experiment does.
     visualizer: bool = True
+    #: Nodes run together in one ``delta_compose`` process (the rest one process each).
+    composed: tuple[str, ...] = ()
+
+
+#: Every node of the graph, in the order of ``delta_compose``'s scheduler (critical path first).
+ALL_COMPOSED = ("simulator", "controller", "trajectory", "recorder", "visualizer")
+#: The process name of the composed nodes.
+COMPOSED_PROCESS = "graph"
+
+
+def compose_argvs(argvs: dict[str, list[str]], kinds: Sequence[str],
+                  order: Sequence[str]) -> tuple[dict[str, list[str]], tuple[str, ...]]:
+    """The node command lines ``argvs`` (:func:`_node_argv`) with the nodes ``kinds`` merged
+    into one ``delta_compose`` process (:data:`COMPOSED_PROCESS`), each parameter given to
+    its node (``-p node_name:param:=value``); and the start order with it first."""
+    from delta_experiment.graph import NODE_NAMES
+
+    kinds = [k for k in kinds if k in argvs]
+    if not kinds:
+        return argvs, tuple(order)
+    out = {n: a for n, a in argvs.items() if n not in kinds}
+    merged = [sys.executable, "-m", "delta_common.compose", *kinds, "--ros-args"]
+    for kind in kinds:
+        argv = argvs[kind]
+        params = argv[argv.index("--ros-args") + 1:] if "--ros-args" in argv else []
+        for flag, value in zip(params[::2], params[1::2], strict=True):
+            if flag != "-p":
+                raise BenchError(f"{kind}: cannot compose the ROS argument {flag} {value}")
+            merged += ["-p", f"{NODE_NAMES[kind]}:{value}"]
+    out[COMPOSED_PROCESS] = merged
+    return out, (COMPOSED_PROCESS, *(n for n in order if n not in kinds))
 
 
 #: ``default`` is the graph as ``delta_experiment`` starts it (delta_experiment.graph: the
@@ -375,6 +417,18 @@ GRAPH_VARIANTS: dict[str, GraphVariant] = {
     "wake_recorder_normal": GraphVariant("wake_recorder under normal scheduling (the runner "
                                          "before issue 7's levers)", priorities="off",
                                          recorder=("poll_period:=0.0",), recorder_only=True),
+    "composed": GraphVariant("every node in one delta_compose process, recorder and "
+                             "visualiser too (delta_experiment --composed)",
+                             composed=ALL_COMPOSED, recorder_only=True),
+    "composed_recorder_apart": GraphVariant("simulator, controller, trajectory, visualiser "
+                                            "in one delta_compose process, the recorder in "
+                                            "its own",
+                                            composed=(*ALL_COMPOSED[:3], "visualizer"),
+                                            recorder_only=True),
+    "composed_loop_only": GraphVariant("simulator, controller, trajectory in one "
+                                       "delta_compose process, recorder and visualiser in "
+                                       "their own", composed=ALL_COMPOSED[:3],
+                                       recorder_only=True),
 }
 
 
@@ -401,9 +455,12 @@ class Watch:
 
 
 def watch_simulator(procs: Any, sim: Any, pids: dict[str, int], timeout_s: float,
-                    on_started: Callable[[dict[str, int]], None] | None = None) -> Watch:
-    """Follow the simulator's log until it exits; sample every process's CPU at each
-    ``progress:`` line (:class:`BenchError` if another node exits or on timeout)."""
+                    on_started: Callable[[dict[str, int]], None] | None = None,
+                    until_done: bool = False) -> Watch:
+    """Follow the simulator's log until it exits (``until_done``: until it logs its
+    episode done, for a composed process whose other nodes go on); sample every process's
+    CPU at each ``progress:`` line (:class:`BenchError` if another node exits or on
+    timeout)."""
     tail = LogTail(sim.log_path)
     watch = Watch([])
     deadline = time.monotonic() + timeout_s
@@ -411,15 +468,16 @@ def watch_simulator(procs: Any, sim: Any, pids: dict[str, int], timeout_s: float
         alive = sim.running()
         for line in tail.lines():
             match = _LOG_LINE.search(line)
-            if not match:
+            if not match or match["name"] != "delta_simulator":
                 continue
             msg, log_s = match["msg"], float(match["ts"])
             if ": starting" in msg and msg.startswith(("lockstep", "realtime")):
                 watch.started_s = log_s
                 if on_started is not None:
                     on_started(pids)
-            elif "lockstep: done" in msg:
+            elif msg.startswith(("lockstep: done", "realtime: done")):
                 watch.done_s = log_s
+                alive = alive and not until_done
             elif (progress := _PROGRESS.search(msg)) is not None:
                 cpu = {n: proc_cpu_s(pid) for n, pid in pids.items()}
                 watch.marks.append(Mark(int(progress.group(1)), log_s, cpu,
@@ -471,20 +529,25 @@ def run_lockstep_once(domain: int, out_dir: Path, steps: int, recorder: bool,
                 f"expected_subscribers:={2 + int(recorder) + int(variant.visualizer)}",
                 "lockstep_timeout:=30.0", *recorders, prio["simulator"], *variant.simulator),
         }
-        if variant.visualizer:  # normal scheduling, as in the runner
+        if variant.visualizer:  # as in the runner (SCHED_FIFO 1 where permitted)
             argvs["visualizer"] = _node_argv("delta_viz.node", "scenario:=scenario1",
                                              "law:=tdcfos", "reference_source:=scenario",
                                              f"after_readers:={2 + int(recorder)}",
-                                             *recorders)
+                                             *recorders, prio["visualizer"])
         if recorder:
             argvs["recorder"] = _node_argv(
                 "delta_bag.recorder_node", f"bag_path:={out_dir / 'bag'}",
                 "scenario:=scenario1", "law:=tdcfos", prio["recorder"], *variant.recorder)
-        sim = start_in_order(procs, argvs, variant.start_order or START_ORDER)["simulator"]
+        argvs, order = compose_argvs(argvs, variant.composed,
+                                     variant.start_order or START_ORDER)
+        composed = "simulator" in variant.composed
+        started = start_in_order(procs, argvs, order)
+        sim = started[COMPOSED_PROCESS if composed else "simulator"]
         pids = {p.name: p.pid for p in procs}
-        watch = watch_simulator(procs, sim, pids, 120.0 + 30.0 * steps / 1000.0, on_started)
+        watch = watch_simulator(procs, sim, pids, 120.0 + 30.0 * steps / 1000.0, on_started,
+                                until_done=composed)
         marks, started_s, done_s = watch.marks, watch.started_s, watch.done_s
-        if sim.returncode != 0:
+        if (composed and done_s != done_s) or (not composed and sim.returncode != 0):
             raise BenchError(f"simulator exited with status {sim.returncode}; log: "
                              f"{sim.log_path}")
         bag_counts: dict[str, int] = {}
@@ -492,11 +555,12 @@ def run_lockstep_once(domain: int, out_dir: Path, steps: int, recorder: bool,
             from delta_experiment.graph import RECORDER_CATCH_UP_S
 
             time.sleep(RECORDER_CATCH_UP_S)  # as the runner: the recorder takes what is left
-            result = procs["recorder"].stop()
+            rec = COMPOSED_PROCESS if "recorder" in variant.composed else "recorder"
+            result = procs[rec].stop()
             if not result.clean:
-                raise BenchError(f"recorder did not stop cleanly ({result}); log: "
-                                 f"{procs['recorder'].log_path}")
-            bag_counts = recorder_counts(procs["recorder"].read_log())
+                raise BenchError(f"{rec} did not stop cleanly ({result}); log: "
+                                 f"{procs[rec].log_path}")
+            bag_counts = recorder_counts(procs[rec].read_log())
     window = [m for m in marks if WARMUP_STEPS <= m.step < steps]
     if len(window) < 2:
         raise BenchError(f"lockstep run of {steps} steps too short for a steady window "
@@ -744,20 +808,23 @@ def _diag_number(values: dict[str, str], key: str) -> float:
         return math.nan
 
 
-#: Realtime variants: SCHED_FIFO priority of the simulator, controller and trajectory
-#: (0: normal scheduling); the recorder and this process keep normal scheduling.
-#: Realtime variants: the runner's ``--realtime-priority`` setting of each.
-#: Third item: whether delta_visualizer (/robot_markers, normal scheduling) runs too.
-REALTIME_VARIANTS: dict[str, tuple[str, str, bool]] = {
-    "plain": ("off", "off", False),    # normal scheduling, CPUs may halt when idle
-    "fifo": ("50", "off", False),      # the runner's SCHED_FIFO layout (recorder at 40)
-    "fifo_idle_poll": ("50", "auto", False),  # and idle CPUs poll (idle_polling)
-    "fifo_markers": ("50", "off", True),  # fifo with the visualiser's markers on
+#: Realtime variants: the runner's ``--realtime-priority`` setting, the idle-polling
+#: setting, whether delta_visualizer (/robot_markers) runs too, and the nodes composed in
+#: one ``delta_compose`` process (none: one process each, as started by hand).
+REALTIME_VARIANTS: dict[str, tuple[str, str, bool, tuple[str, ...]]] = {
+    "plain": ("off", "off", False, ()),    # normal scheduling, CPUs may halt when idle
+    "fifo": ("50", "off", False, ()),      # the runner's SCHED_FIFO layout (recorder at 40)
+    "fifo_idle_poll": ("50", "auto", False, ()),  # and idle CPUs poll (idle_polling)
+    "fifo_markers": ("50", "off", True, ()),  # fifo with the visualiser's markers on
+    # simulator, controller, trajectory and recorder in one process (SCHED_FIFO 50)
+    "composed": ("50", "off", False, ALL_COMPOSED[:4]),
+    # simulator, controller, trajectory in one process; the recorder in its own (40)
+    "composed_recorder_apart": ("50", "off", False, ALL_COMPOSED[:3]),
 }
 
 
 def run_realtime_once(domain: int, out_dir: Path, args: argparse.Namespace,
-                      variant: tuple[str, str, bool]) -> dict[str, Any]:
+                      variant: tuple[str, str, bool, tuple[str, ...]]) -> dict[str, Any]:
     """One realtime run of the graph with the listener; its figures (see the module doc)."""
     from delta_common.processes import ProcessSet
 
@@ -768,9 +835,9 @@ def run_realtime_once(domain: int, out_dir: Path, args: argparse.Namespace,
         env.update(fastdds_profile_env())
     load_before = load_average()
     steal_before = steal_ms()
-    from delta_experiment.graph import start_in_order
+    from delta_experiment.graph import START_ORDER, start_in_order
 
-    priority, idle_poll, visualizer = variant
+    priority, idle_poll, visualizer, composed_kinds = variant
     listener: SampleListener | None = None
     try:
         with idle_polling(idle_poll) as polling, \
@@ -795,20 +862,26 @@ def run_realtime_once(domain: int, out_dir: Path, args: argparse.Namespace,
             if visualizer:
                 argvs["visualizer"] = _node_argv("delta_viz.node", "scenario:=scenario1",
                                                  "law:=tdcfos", "reference_source:=scenario",
-                                                 f"after_readers:={2 + int(recorder)}")
+                                                 f"after_readers:={2 + int(recorder)}",
+                                                 prio["visualizer"])
+            argvs, order = compose_argvs(argvs, composed_kinds, START_ORDER)
+            composed = "simulator" in composed_kinds
             # The runner's order, and the listener last: DDS delivers to the readers in
             # the order they were matched, so the instrument does not delay the loop.
-            sim = start_in_order(procs, argvs)["simulator"]
+            sim = start_in_order(procs, argvs, order)[
+                COMPOSED_PROCESS if composed else "simulator"]
             listener = SampleListener(domain, env=env)
             pids = {p.name: p.pid for p in procs}
             pids["bench listener"] = os.getpid()
-            watch = watch_simulator(procs, sim, pids, 120.0 + 3.0 * steps / 1000.0)
-            if sim.returncode != 0:
+            watch = watch_simulator(procs, sim, pids, 120.0 + 3.0 * steps / 1000.0,
+                                    until_done=composed)
+            if (composed and watch.done_s != watch.done_s) or (
+                    not composed and sim.returncode != 0):
                 raise BenchError(f"simulator exited with status {sim.returncode}; log: "
                                  f"{sim.log_path}")
-            time.sleep(0.3)  # the last commands reach the listener
+            time.sleep(1.5)  # the last commands and diagnostics reach the listener
             if recorder:
-                procs["recorder"].stop()
+                procs[COMPOSED_PROCESS if "recorder" in composed_kinds else "recorder"].stop()
     finally:
         if listener is not None:
             listener.close()
@@ -829,7 +902,7 @@ def run_realtime_once(domain: int, out_dir: Path, args: argparse.Namespace,
     faulted = "safe state" in sim.read_log()
     fig.update({
         "seconds": args.realtime_seconds, "recorder": recorder, "fifo_priority": priority,
-        "visualizer": visualizer,
+        "visualizer": visualizer, "composed": list(composed_kinds),
         "idle_cpus_poll": polling,
         "large_shm_profile": bool(env),
         "listener_dds_threads_fifo": listener.fifo,
@@ -949,13 +1022,16 @@ def bench_realtime(args: argparse.Namespace, figures: dict[str, Any]) -> dict[st
     if not fifo_available() and any(REALTIME_VARIANTS[n][0] != "off" for n in names):
         print("realtime: skipping the SCHED_FIFO variants: not permitted here", flush=True)
         names = [n for n in names if REALTIME_VARIANTS[n][0] == "off"]
+    runs: dict[str, list[dict[str, Any]]] = {}
     with lease_domain_id(BENCH_DOMAINS) as domain:
-        for name in names:
-            fig = run_realtime_once(domain, Path(args.workdir) / f"realtime_{name}", args,
-                                    REALTIME_VARIANTS[name])
-            out["variants"][name] = fig
+        for repeat, name in itertools.product(range(args.realtime_repeats), names):
+            fig = run_realtime_once(domain, Path(args.workdir) / f"realtime_{name}_{repeat}",
+                                    args, REALTIME_VARIANTS[name])
+            runs.setdefault(name, []).append(fig)
+            out["variants"][name] = fig if args.realtime_repeats == 1 else {"runs": runs[name]}
             out.setdefault("bag", fig["bag"])
             j, lat = fig["jitter_us"], fig["latency_us"]
+            name = f"{name} run {repeat + 1}" if args.realtime_repeats > 1 else name
             print(f"realtime {name}: missed cycles {fig['missed_cycles']:.0f} of "
                   f"{fig['simulator_steps_reported']:.0f} ({fig['missed_cycles_per_10000']:.1f}"
                   f" per 10,000), watchdog trips {fig['watchdog_trips']:.0f}, plant fault "
@@ -978,6 +1054,24 @@ def bench_realtime(args: argparse.Namespace, figures: dict[str, Any]) -> dict[st
                  "check: state -> listener p50 / p99 [us]", "missed per 10,000",
                  "watchdog trips", "load avg", "other processes [cores]",
                  "hypervisor steal [ms]"], rows)
+    if args.realtime_repeats > 1:
+        summary = []
+        for name, group in runs.items():
+            p99 = [r["latency_us"]["p99"] for r in group]
+            missed = [r["missed_cycles_per_10000"] for r in group]
+            out["variants"][name].update({
+                "latency_p99_us_median": _median(p99),
+                "latency_p99_us_range": [min(p99), max(p99)],
+                "missed_cycles_per_10000_median": _median(missed),
+                "missed_cycles_per_10000_range": [min(missed), max(missed)]})
+            summary.append([name, len(group), _median(p99), f"{min(p99):.0f}-{max(p99):.0f}",
+                            _median(missed), f"{min(missed):.1f}-{max(missed):.1f}",
+                            " / ".join(f"{r['load_average'][0]:.1f}" for r in group)])
+        print_table(f"realtime graph, median and range over {args.realtime_repeats} runs of "
+                    f"{args.realtime_seconds:.0f} s (window: the whole run; missed cycles "
+                    "from the simulator's /diagnostics totals)",
+                    ["variant", "runs", "latency p99 [us] (median)", "range",
+                     "missed per 10,000 (median)", "range", "load avg at start"], summary)
     return out
 
 
@@ -1213,6 +1307,108 @@ def bench_analysis(args: argparse.Namespace, figures: dict[str, Any]) -> dict[st
     return out
 
 
+# -- the main job, start to done ------------------------------------------------------------
+#: Variants of the main job: the runner's extra arguments. ``default`` is the README's
+#: ``./run.sh experiment`` (every default law and scenario, then the seed statistics).
+MAIN_JOB_VARIANTS: dict[str, tuple[str, ...]] = {
+    "default": (),
+    "paper_4": ("--laws", "tdcfos", "tdcios"),  # the paper's 4 (scenario, law) episodes
+    "composed": ("--composed",),
+}
+_MAIN_JOB_FIGURES = {
+    "graph_s": re.compile(r"graph done, (?P<n>\d+) episodes \((?P<sim>[\d.]+) s simulated\) "
+                          r"in (?P<v>[\d.]+) s wall"),
+    "tables_s": re.compile(r"tables (?P<v>[\d.]+) s wall after the command"),
+    "statistics_s": re.compile(r"\(\d+ paired resamples\); (?P<v>[\d.]+) s wall\."),
+    "seeded_episodes": re.compile(r"seeded episodes: (?P<v>\d+)/\d+ done"),
+    "runner_done_s": re.compile(r"delta_experiment: done in (?P<v>[\d.]+) s wall"),
+}
+
+
+def main_job_command() -> list[str]:
+    """The main job as the README's quick start runs it: ``./run.sh experiment`` of the
+    checkout (its ``.venv`` present), else the installed ``delta_experiment``."""
+    run_sh = Path(__file__).resolve().parent.parent / "run.sh"
+    if run_sh.is_file():
+        return [str(run_sh), "experiment"]
+    return [sys.executable, "-m", "delta_experiment.cli"]
+
+
+def run_main_job_once(out_dir: Path, extra: Sequence[str]) -> dict[str, Any]:
+    """One main job, command to exit; the runner's own figures parsed from its output."""
+    argv = [*main_job_command(), *extra, "--out", str(out_dir)]
+    load = load_average()
+    begun = time.perf_counter()
+    tables_seen = math.nan  # when the tables' last line reached us: what the user sees
+    lines: list[str] = []
+    with subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                          text=True) as proc:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            lines.append(line)
+            if _MAIN_JOB_FIGURES["tables_s"].search(line):
+                tables_seen = time.perf_counter() - begun
+        code = proc.wait(timeout=60)
+    wall = time.perf_counter() - begun
+    stdout = "".join(lines)
+    if code != 0:
+        raise BenchError(f"{' '.join(argv)} failed ({code}): {stdout.strip()[-500:]}")
+    fig: dict[str, Any] = {"command_wall_s": wall, "command_to_tables_s": tables_seen,
+                           "load_average": [load, load_average()]}
+    for key, pattern in _MAIN_JOB_FIGURES.items():
+        found = list(pattern.finditer(stdout))
+        fig[key] = float(found[-1]["v"]) if found else math.nan
+        if key == "graph_s" and found:
+            fig["graph_episodes"] = int(found[-1]["n"])
+            fig["graph_simulated_s"] = float(found[-1]["sim"])
+    fig["graph_episodes_per_s"] = fig.get("graph_episodes", math.nan) / fig["graph_s"]
+    fig["seeded_episodes_per_s"] = fig["seeded_episodes"] / fig["statistics_s"]
+    return fig
+
+
+def bench_main_job(args: argparse.Namespace, figures: dict[str, Any]) -> dict[str, Any]:
+    """The main job start to done (``./run.sh experiment``), per variant, repeated."""
+    unknown = [v for v in args.main_job_variants if v not in MAIN_JOB_VARIANTS]
+    if unknown:
+        raise BenchError(f"unknown main job variants {unknown}; known: "
+                         f"{sorted(MAIN_JOB_VARIANTS)}")
+    runs: dict[str, list[dict[str, Any]]] = {}
+    for repeat, name in itertools.product(range(args.main_job_repeats),
+                                          args.main_job_variants):
+        fig = run_main_job_once(Path(args.workdir) / f"main_job_{name}_{repeat}",
+                                MAIN_JOB_VARIANTS[name])
+        runs.setdefault(name, []).append(fig)
+        print(f"main job {name} run {repeat + 1}: command to exit {fig['command_wall_s']:.1f} s"
+              f", command to tables {fig['command_to_tables_s']:.1f} s, graph "
+              f"{fig['graph_s']:.1f} s ({fig.get('graph_episodes', 0)} episodes, "
+              f"{fig['graph_episodes_per_s']:.2f}/s), statistics {fig['statistics_s']:.1f} s "
+              f"({fig['seeded_episodes_per_s']:.2f} episodes/s); load {fig['load_average']}",
+              flush=True)
+    out: dict[str, Any] = {"command": " ".join(main_job_command()), "variants": {}}
+    rows = []
+    keys = ("command_wall_s", "command_to_tables_s", "graph_s", "graph_episodes_per_s",
+            "statistics_s", "seeded_episodes_per_s")
+    for name, group in runs.items():
+        summary: dict[str, Any] = {"runs": group, "extra_args": list(MAIN_JOB_VARIANTS[name])}
+        row: list[Any] = [name, len(group)]
+        for key in keys:
+            values = [r[key] for r in group]
+            summary[f"{key}_median"] = _median(values)
+            summary[f"{key}_range"] = [min(values), max(values)]
+            row += [f"{_median(values):.2f} ({min(values):.2f}-{max(values):.2f})"]
+        row.append(" / ".join(f"{r['load_average'][0]:.1f}" for r in group))
+        out["variants"][name] = summary
+        rows.append(row)
+    print_table(f"main job ({out['command']}), start to done: median (range) over "
+                f"{args.main_job_repeats} runs", ["variant", "runs", "command to exit [s]",
+                                                  "command to tables [s]",
+                                                  "graph, start-up to last bag [s]",
+                                                  "graph episodes/s",
+                                                  "statistics [s]", "seeded episodes/s",
+                                                  "load avg at start"], rows)
+    return out
+
+
 SECTIONS: dict[str, Callable[[argparse.Namespace, dict[str, Any]], dict[str, Any]]] = {
     "headless": bench_headless,
     "controller": bench_controller,
@@ -1220,6 +1416,7 @@ SECTIONS: dict[str, Callable[[argparse.Namespace, dict[str, Any]], dict[str, Any
     "realtime": bench_realtime,
     "recorder": bench_recorder,
     "analysis": bench_analysis,
+    "main_job": bench_main_job,
 }
 
 
@@ -1249,6 +1446,8 @@ def build_parser() -> argparse.ArgumentParser:
                         default=["default", "normal_scheduling"],
                         help="comma-separated, of: " + ", ".join(GRAPH_VARIANTS))
     parser.add_argument("--realtime-seconds", type=float, default=60.0)
+    parser.add_argument("--realtime-repeats", type=int, default=1,
+                        help="runs of each realtime variant (interleaved)")
     parser.add_argument("--realtime-no-recorder", action="store_true")
     parser.add_argument("--realtime-floor-seconds", type=float, default=30.0,
                         help="seconds of the bare 1 kHz timer loop measured first (0: skip)")
@@ -1269,6 +1468,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--recorder-profile", choices=("default", "large_shm", "both"),
                         default="both", help="Fast DDS settings of the recorder runs")
     parser.add_argument("--analysis-seconds", type=float, default=60.0)
+    parser.add_argument("--main-job-repeats", type=int, default=5)
+    parser.add_argument("--main-job-variants", type=lambda v: v.split(","),
+                        default=["default"],
+                        help="comma-separated, of: " + ", ".join(MAIN_JOB_VARIANTS))
     parser.add_argument("--workdir", default=None,
                         help="logs and bags of the runs (default: a temporary folder)")
     parser.add_argument("--json", default="runs/bench.json", help="where to write the figures")

@@ -462,6 +462,8 @@ class SimulatorNode:
             if (k + 1) % PROGRESS_EVERY_STEPS == 0:
                 self.progress(k + 1, started)
         self.flush_outputs()
+        self.log.info(f"realtime: done after {steps} steps"
+                      + (f" (fault: {self.fault})" if self.fault else ""))
         return 0
 
     def run(self) -> int:

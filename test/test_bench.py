@@ -103,3 +103,24 @@ def test_platform_floor_probe_measures_every_tick_of_a_bare_1khz_loop() -> None:
     assert 0 <= late["p50"] <= late["p99"] <= late["p99.9"] <= late["max"]
     assert 0 <= fig["late_over_700us_per_10000"] <= fig["late_over_300us_per_10000"] <= 1e4
     assert math.isnan(fig["steal_ms"]) or fig["steal_ms"] >= 0
+
+
+def test_compose_argvs_gives_each_parameter_to_its_node_in_one_process() -> None:
+    from delta_bench.suite import COMPOSED_PROCESS, compose_argvs
+    from delta_experiment.graph import START_ORDER, node_argv
+
+    argvs = {"simulator": node_argv("delta_sim.node", "steps:=5", "realtime_priority:=50"),
+             "controller": node_argv("delta_control.node", "law:=tdcfos"),
+             "recorder": node_argv("delta_bag.recorder_node", "bag_path:=/tmp/b")}
+    merged, order = compose_argvs(argvs, ("simulator", "controller", "trajectory"),
+                                  START_ORDER)
+    assert set(merged) == {COMPOSED_PROCESS, "recorder"}
+    assert merged["recorder"] == argvs["recorder"]
+    graph = merged[COMPOSED_PROCESS]
+    assert graph[1:5] == ["-m", "delta_common.compose", "simulator", "controller"]
+    assert graph[5:] == ["--ros-args", "-p", "delta_simulator:steps:=5",
+                         "-p", "delta_simulator:realtime_priority:=50",
+                         "-p", "delta_controller:law:=tdcfos"]
+    assert order[0] == COMPOSED_PROCESS and "recorder" in order
+    assert "simulator" not in order and "controller" not in order
+    assert compose_argvs(argvs, (), START_ORDER) == (argvs, START_ORDER)
