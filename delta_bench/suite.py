@@ -1337,7 +1337,10 @@ def main_job_command() -> list[str]:
 def run_main_job_once(out_dir: Path, extra: Sequence[str]) -> dict[str, Any]:
     """One main job, command to exit; the runner's own figures parsed from its output."""
     argv = [*main_job_command(), *extra, "--out", str(out_dir)]
+    import resource
+
     load = load_average()
+    cpu_before = resource.getrusage(resource.RUSAGE_CHILDREN)
     begun = time.perf_counter()
     tables_seen = math.nan  # when the tables' last line reached us: what the user sees
     lines: list[str] = []
@@ -1353,8 +1356,13 @@ def run_main_job_once(out_dir: Path, extra: Sequence[str]) -> dict[str, Any]:
     stdout = "".join(lines)
     if code != 0:
         raise BenchError(f"{' '.join(argv)} failed ({code}): {stdout.strip()[-500:]}")
+    cpu_after = resource.getrusage(resource.RUSAGE_CHILDREN)
     fig: dict[str, Any] = {"command_wall_s": wall, "command_to_tables_s": tables_seen,
-                           "load_average": [load, load_average()]}
+                           "load_average": [load, load_average()],
+                           # CPU seconds of the job's processes (user + system, those waited
+                           # for): against 2 cores x wall, how busy the machine was.
+                           "cpu_s": (cpu_after.ru_utime - cpu_before.ru_utime
+                                     + cpu_after.ru_stime - cpu_before.ru_stime)}
     for key, pattern in _MAIN_JOB_FIGURES.items():
         found = list(pattern.finditer(stdout))
         fig[key] = float(found[-1]["v"]) if found else math.nan
@@ -1387,7 +1395,7 @@ def bench_main_job(args: argparse.Namespace, figures: dict[str, Any]) -> dict[st
     out: dict[str, Any] = {"command": " ".join(main_job_command()), "variants": {}}
     rows = []
     keys = ("command_wall_s", "command_to_tables_s", "graph_s", "graph_episodes_per_s",
-            "statistics_s", "seeded_episodes_per_s")
+            "statistics_s", "seeded_episodes_per_s", "cpu_s")
     for name, group in runs.items():
         summary: dict[str, Any] = {"runs": group, "extra_args": list(MAIN_JOB_VARIANTS[name])}
         row: list[Any] = [name, len(group)]
@@ -1405,6 +1413,7 @@ def bench_main_job(args: argparse.Namespace, figures: dict[str, Any]) -> dict[st
                                                   "graph, start-up to last bag [s]",
                                                   "graph episodes/s",
                                                   "statistics [s]", "seeded episodes/s",
+                                                  "CPU of the job [s]",
                                                   "load avg at start"], rows)
     return out
 
