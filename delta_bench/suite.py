@@ -1381,10 +1381,16 @@ def bench_main_job(args: argparse.Namespace, figures: dict[str, Any]) -> dict[st
         raise BenchError(f"unknown main job variants {unknown}; known: "
                          f"{sorted(MAIN_JOB_VARIANTS)}")
     runs: dict[str, list[dict[str, Any]]] = {}
+    failures: dict[str, list[str]] = {}
     for repeat, name in itertools.product(range(args.main_job_repeats),
                                           args.main_job_variants):
-        fig = run_main_job_once(Path(args.workdir) / f"main_job_{name}_{repeat}",
-                                MAIN_JOB_VARIANTS[name])
+        try:
+            fig = run_main_job_once(Path(args.workdir) / f"main_job_{name}_{repeat}",
+                                    MAIN_JOB_VARIANTS[name])
+        except BenchError as exc:  # counted and reported; the other runs go on
+            failures.setdefault(name, []).append(str(exc))
+            print(f"main job {name} run {repeat + 1}: FAILED: {str(exc)[-300:]}", flush=True)
+            continue
         runs.setdefault(name, []).append(fig)
         print(f"main job {name} run {repeat + 1}: command to exit {fig['command_wall_s']:.1f} s"
               f", command to tables {fig['command_to_tables_s']:.1f} s, graph "
@@ -1397,8 +1403,11 @@ def bench_main_job(args: argparse.Namespace, figures: dict[str, Any]) -> dict[st
     keys = ("command_wall_s", "command_to_tables_s", "graph_s", "graph_episodes_per_s",
             "statistics_s", "seeded_episodes_per_s", "cpu_s")
     for name, group in runs.items():
-        summary: dict[str, Any] = {"runs": group, "extra_args": list(MAIN_JOB_VARIANTS[name])}
-        row: list[Any] = [name, len(group)]
+        failed = failures.get(name, [])
+        summary: dict[str, Any] = {"runs": group, "extra_args": list(MAIN_JOB_VARIANTS[name]),
+                                   "failed_runs": failed}
+        row: list[Any] = [name, f"{len(group)} ({len(failed)} failed)" if failed
+                          else len(group)]
         for key in keys:
             values = [r[key] for r in group]
             summary[f"{key}_median"] = _median(values)
@@ -1407,8 +1416,10 @@ def bench_main_job(args: argparse.Namespace, figures: dict[str, Any]) -> dict[st
         row.append(" / ".join(f"{r['load_average'][0]:.1f}" for r in group))
         out["variants"][name] = summary
         rows.append(row)
-    print_table(f"main job ({out['command']}), start to done: median (range) over "
-                f"{args.main_job_repeats} runs", ["variant", "runs", "command to exit [s]",
+    out["failed_runs"] = failures
+    print_table(f"main job ({out['command']}), start to done: median (range) over the "
+                f"successful runs of {args.main_job_repeats}", ["variant", "runs",
+                                                                 "command to exit [s]",
                                                   "command to tables [s]",
                                                   "graph, start-up to last bag [s]",
                                                   "graph episodes/s",
