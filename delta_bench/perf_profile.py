@@ -53,6 +53,10 @@ PARTS: tuple[tuple[str, str], ...] = (
     ("bag writer", "delta_bag/recorder.py"),
     ("housekeeping executor", "housekeeping (delta_common/fast_loop.py"),
     ("trajectory sample", "delta_traj/trajectory.py"),
+    # delta_compose: the hub's one wait set over the parked loops, and the hub itself
+    ("composed hub: wait set", "_poll (delta_common/cooperative.py"),
+    ("composed hub: scheduling", "run (delta_common/cooperative.py"),
+    ("visualiser markers", "delta_viz/"),
 )
 
 
