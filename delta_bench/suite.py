@@ -425,6 +425,10 @@ GRAPH_VARIANTS: dict[str, GraphVariant] = {
                                             "its own",
                                             composed=(*ALL_COMPOSED[:3], "visualizer"),
                                             recorder_only=True),
+    "composed_no_visualizer": GraphVariant("simulator, controller, trajectory, recorder in "
+                                           "one delta_compose process, no visualiser",
+                                           composed=ALL_COMPOSED[:4], visualizer=False,
+                                           recorder_only=True),
     "composed_loop_only": GraphVariant("simulator, controller, trajectory in one "
                                        "delta_compose process, recorder and visualiser in "
                                        "their own", composed=ALL_COMPOSED[:3],
