@@ -1318,6 +1318,7 @@ MAIN_JOB_VARIANTS: dict[str, tuple[str, ...]] = {
     "default": (),
     "paper_4": ("--laws", "tdcfos", "tdcios"),  # the paper's 4 (scenario, law) episodes
     "composed": ("--composed",),
+    "paper_4_composed": ("--laws", "tdcfos", "tdcios", "--composed"),
 }
 _MAIN_JOB_FIGURES = {
     "graph_s": re.compile(r"graph done, (?P<n>\d+) episodes \((?P<sim>[\d.]+) s simulated\) "
