@@ -1027,10 +1027,18 @@ def bench_realtime(args: argparse.Namespace, figures: dict[str, Any]) -> dict[st
         print("realtime: skipping the SCHED_FIFO variants: not permitted here", flush=True)
         names = [n for n in names if REALTIME_VARIANTS[n][0] == "off"]
     runs: dict[str, list[dict[str, Any]]] = {}
+    failures: dict[str, list[str]] = {}
+    out["failed_runs"] = failures
     with lease_domain_id(BENCH_DOMAINS) as domain:
         for repeat, name in itertools.product(range(args.realtime_repeats), names):
-            fig = run_realtime_once(domain, Path(args.workdir) / f"realtime_{name}_{repeat}",
-                                    args, REALTIME_VARIANTS[name])
+            try:
+                fig = run_realtime_once(domain, Path(args.workdir) /
+                                        f"realtime_{name}_{repeat}", args,
+                                        REALTIME_VARIANTS[name])
+            except BenchError as exc:  # counted and reported; the other runs go on
+                failures.setdefault(name, []).append(str(exc))
+                print(f"realtime {name} run {repeat + 1}: FAILED: {exc}", flush=True)
+                continue
             runs.setdefault(name, []).append(fig)
             out["variants"][name] = fig if args.realtime_repeats == 1 else {"runs": runs[name]}
             out.setdefault("bag", fig["bag"])
@@ -1040,7 +1048,8 @@ def bench_realtime(args: argparse.Namespace, figures: dict[str, Any]) -> dict[st
                   f"{fig['simulator_steps_reported']:.0f} ({fig['missed_cycles_per_10000']:.1f}"
                   f" per 10,000), watchdog trips {fig['watchdog_trips']:.0f}, plant fault "
                   f"{fig['plant_fault']}, latency over 1 ms {fig['latency_over_period']}, "
-                  f"states without command {fig['states_without_command']}; CPU share "
+                  f"states without command {fig['states_without_command']}; state -> "
+                  f"command arrival p50 {lat['p50']:.0f} / p99 {lat['p99']:.0f} us; CPU share "
                   + ", ".join(f"{n} {v:.2f}" for n, v in fig["cpu_share"].items())
                   + f"; other processes {fig['other_cores']:.2f} cores", flush=True)
             pub, transit = fig["latency_to_command_publish_us"], fig[
@@ -1068,14 +1077,18 @@ def bench_realtime(args: argparse.Namespace, figures: dict[str, Any]) -> dict[st
                 "latency_p99_us_range": [min(p99), max(p99)],
                 "missed_cycles_per_10000_median": _median(missed),
                 "missed_cycles_per_10000_range": [min(missed), max(missed)]})
-            summary.append([name, len(group), _median(p99), f"{min(p99):.0f}-{max(p99):.0f}",
+            failed = len(failures.get(name, []))
+            summary.append([name, f"{len(group)} ({failed} failed)" if failed else len(group),
+                            _median(p99), f"{min(p99):.0f}-{max(p99):.0f}",
                             _median(missed), f"{min(missed):.1f}-{max(missed):.1f}",
+                            sum(bool(r["plant_fault"]) for r in group),
                             " / ".join(f"{r['load_average'][0]:.1f}" for r in group)])
         print_table(f"realtime graph, median and range over {args.realtime_repeats} runs of "
                     f"{args.realtime_seconds:.0f} s (window: the whole run; missed cycles "
                     "from the simulator's /diagnostics totals)",
                     ["variant", "runs", "latency p99 [us] (median)", "range",
-                     "missed per 10,000 (median)", "range", "load avg at start"], summary)
+                     "missed per 10,000 (median)", "range", "runs with a plant fault",
+                     "load avg at start"], summary)
     return out
 
 
