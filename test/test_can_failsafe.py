@@ -318,6 +318,7 @@ def test_identity_mismatch_refuses_to_start(field: str, value: int) -> None:
     assert_configure_refused(ROBOT, ROBOT, "0x1018", **{field: value})
 
 
+@pytest.mark.slow  # waits on the drive's boot-up and the bridge's reset on the wall clock, ~5 s
 def test_a_rebooted_drive_trips_and_is_reconfigured_by_reset() -> None:
     # A consumer heartbeat too (60 s: a stepped test sends heartbeats only while stepping).
     with CanLoop(ROBOT, consumer_heartbeat_time=60.0) as running:
@@ -455,6 +456,7 @@ def test_hold_keeps_the_pose_after_a_watchdog_trip() -> None:
 
 
 # -- bring-up -----------------------------------------------------------------------------
+@pytest.mark.slow  # a bring-up on the wall clock, ~3 s
 def test_bringup_finds_direction_scale_and_offset() -> None:
     """Drives whose joint 2 counts backwards and whose encoders count from elsewhere: the
     bring-up, run with the bridge's defaults (direction +1, offset 0), tells the values.

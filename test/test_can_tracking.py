@@ -24,6 +24,7 @@ MAX_TRACKING_ERROR = 2e-3
 SETTLE_STEPS = 200
 
 
+@pytest.mark.slow  # a whole scenario through the CAN chain, ~2.5 s per plant
 @pytest.mark.parametrize("plant_name", ["independent", "pybullet"])
 def test_scenario1_tracks_through_the_can_chain(plant_name: str) -> None:
     robot = load_robot()
