@@ -185,7 +185,10 @@ def test_markers_over_the_can_bridge(bridge_graph) -> None:
 
     listener, procs = bridge_graph
     deadline = time.monotonic() + 200.0  # the bridge took 90 s to enable at load 15
-    while listener.counts["/robot_markers"] < 45 and time.monotonic() < deadline:
+    # Markers can come before this listener has matched the bridge's /joint_states writer
+    # (the visualiser matched it first): wait for both, then pair from the first state.
+    while ((listener.counts["/robot_markers"] < 45 or listener.counts["/joint_states"] < 2000)
+           and time.monotonic() < deadline):
         for proc in procs.exited():
             pytest.fail(f"{proc.name} exited: {proc.read_log()[-2000:]}")
         time.sleep(0.2)
@@ -196,6 +199,7 @@ def test_markers_over_the_can_bridge(bridge_graph) -> None:
     style = SceneStyle.from_config(load_robot_config())
     seen = sorted(states)
     intervals = []
+    assert seen, listener.counts
     for array in arrays[5:]:
         (plate,) = [m for m in array.markers if m.ns == "plate" and m.id == 0]
         stamp = _ns(plate.header.stamp)
