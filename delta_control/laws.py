@@ -221,19 +221,9 @@ class ControllerParams:
     )
     #: The fields a running controller takes (a parameter set switches the law): all but
     #: the plant's sampling period, torque limit and command watchdog.
-    RUN_TIME_FIELDS: ClassVar[tuple[str, ...]] = (
-        "law",
-        "k_d",
-        "k_p",
-        "m_bar",
-        "lambda_order",
-        "gl_memory",
-        "tdc_k_d",
-        "tdc_k_p",
-        "edot_source",
-        "tde_torque",
-        "tde_carry",
-    )
+    RUN_TIME_FIELDS: ClassVar[tuple[str, ...]] = tuple(
+        name for name in FIELD_NAMES
+        if name not in ("sampling_period", "torque_limit", "command_timeout"))
 
     def __post_init__(self) -> None:
         missing = [name for name in self.FIELD_NAMES if getattr(self, name) is None]
