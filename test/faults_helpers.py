@@ -43,6 +43,28 @@ def wait_until(predicate: Callable[[], bool], timeout_s: float, what: str,
         time.sleep(poll_s)
 
 
+@contextlib.contextmanager
+def logs_on_failure(procs: Iterable[Any], probe: GraphProbe | None = None,
+                    tail_chars: int = 1500) -> Iterator[None]:
+    """Re-raise an AssertionError of the block with what a reader needs to tell why: the
+    tail of every started process's log (its state: running or its return code) and the
+    probe's message counts. A fixture's failure is reported once per test of its module;
+    without the logs the cause (a node that exited, a stall, a discovery that never came)
+    is gone with the run."""
+    try:
+        yield
+    except AssertionError as exc:
+        parts = [str(exc)]
+        if probe is not None:
+            parts.append("probe counts: " + ", ".join(
+                f"{topic} {probe.count(topic)}" for topic in probe.raw))
+        for proc in procs:
+            state = "running" if proc.running() else f"exited {proc.returncode}"
+            parts.append(f"--- {proc.name} ({state}), log tail:\n"
+                         f"{proc.read_log()[-tail_chars:]}")
+        raise AssertionError("\n".join(parts)) from exc
+
+
 def joint_state(stamp_ns: int, *, effort: Sequence[float] = (), position: Sequence[float] = (),
                 velocity: Sequence[float] = (), names: Sequence[str] = JOINT_NAMES,
                 sec: int | None = None) -> JointState:

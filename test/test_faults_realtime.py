@@ -33,6 +33,7 @@ from faults_helpers import (
     GraphProbe,
     graph_probe,
     joint_state,
+    logs_on_failure,
     wait_for_report,
     wait_until,
 )
@@ -133,7 +134,8 @@ def realtime_rogue_run(tmp_path_factory):
     run: dict = {}
     record = ((qos.JOINT_STATES, JointState), (qos.DIAGNOSTICS, DiagnosticArray))
     with lease_domain_id(range(95, 100)) as domain, graph_probe(domain, record) as probe, \
-            ProcessSet(domain, logs, extra_env=fastdds_profile_env()) as procs:
+            ProcessSet(domain, logs, extra_env=fastdds_profile_env()) as procs, \
+            logs_on_failure(procs, probe):
         procs.start("simulator", node_argv(
             "delta_sim.node", "mode:=realtime", "expected_subscribers:=1",
             f"scenarios_config:={scenarios}", f"robot_config:={robot}"))
@@ -187,7 +189,8 @@ def realtime_run(tmp_path_factory):
     with lease_domain_id(range(95, 100)) as domain, \
             graph_probe(domain, record) as probe:
         run["probe"] = probe
-        with ProcessSet(domain, logs, extra_env=env) as procs:
+        with ProcessSet(domain, logs, extra_env=env) as procs, \
+                logs_on_failure(procs, probe):
             readers = 3  # controller, trajectory, probe
             if HAVE_RECORDER:
                 procs.start("recorder", node_argv("delta_bag.recorder_node",
