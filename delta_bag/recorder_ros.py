@@ -65,6 +65,9 @@ from delta_common.stop import STOP, StopRequested
 
 NODE_NAME = "delta_recorder"
 DIAGNOSTICS_PERIOD_S = 1.0
+#: Composed (``delta_compose``): the recorder lets the other loops run after every so many
+#: messages it takes (a take and its bookkeeping: ~5 µs each).
+COMPOSED_YIELD_EVERY = 8
 #: Longest wait of the loop, seconds (graph polls and diagnostics are served between).
 LOOP_WAIT_S = 0.05
 #: Default seconds between two takes (docs/benchmarks.md, "polling_recorder").
@@ -134,6 +137,7 @@ class TopicTap:
         self.transient_local = False
         self.added = False
         self.record = True
+        self.publishers_seen = -1  # publisher count at the last look at their QoS
         #: Latched topics: the last message (written again into every new bag).
         self.last: bytes | None = None
 
@@ -165,6 +169,7 @@ class Recorder:
         self.take_period_s = float(params.poll_period)
         self.queue_depth = int(params.queue_depth)
         self.poll_period_s = float(params.graph_poll_period)
+        self._recheck_turn = 0  # poll_graph: the tap whose QoS is read again in any case
         self.storage = params.storage
         self.flush_interval_s = float(params.flush_interval)
         self.recorder = self._new_bag()
@@ -242,9 +247,21 @@ class Recorder:
         tap.transient_local = qos.durability == DurabilityPolicy.TRANSIENT_LOCAL
 
     def poll_graph(self) -> None:
-        """Subscribe to topics whose type became known; adapt to best-effort publishers."""
+        """Subscribe to topics whose type became known; adapt to best-effort or volatile
+        publishers that join a subscribed topic.
+
+        Cheap when nothing changed: it runs every ``graph_poll_period``, and in a composed
+        process (``delta_compose``) on the loop's one thread. A subscribed topic's offered
+        QoS is read again only when its publisher count changed, and for one more topic
+        per poll in turn (a publisher that replaced another between two polls leaves the
+        count as it was). Reading every topic's QoS at each poll cost 0.4-0.7 ms, which
+        made a composed realtime graph miss one or two cycles every 0.5 s (22-36 per
+        10,000, docs/benchmarks.md)."""
         advertised: dict[str, list[str]] | None = None
-        for tap in self.taps.values():
+        taps = list(self.taps.values())
+        in_turn = taps[self._recheck_turn % len(taps)] if taps else None
+        self._recheck_turn += 1
+        for tap in taps:
             if tap.msgtype is None:
                 if advertised is None:
                     advertised = dict(self.node.get_topic_names_and_types())
@@ -254,8 +271,13 @@ class Recorder:
                 tap.msgtype = types[0]
                 self.node.get_logger().info(f"{tap.name}: type {tap.msgtype} from the graph")
             if tap.subscription is None:
+                tap.publishers_seen = self.node.count_publishers(tap.name)
                 self._subscribe(tap, self._offered(tap.name))
             elif not tap.best_effort or tap.transient_local:
+                count = self.node.count_publishers(tap.name)
+                if count == tap.publishers_seen and tap is not in_turn:
+                    continue
+                tap.publishers_seen = count
                 offered = self._offered(tap.name)
                 best_effort = not tap.best_effort and any(
                     p.reliability == ReliabilityPolicy.BEST_EFFORT for p in offered)
@@ -278,9 +300,14 @@ class Recorder:
         i = bisect.bisect_right(self._clock_received, received_ns)
         return self._clock_sim[i - 1] if i else self._batch_start_sim_ns
 
-    def take_all(self, order: list[tuple[TopicTap, Any]]) -> int:
+    def take_all(self, order: list[tuple[TopicTap, Any]], yield_every: int = 0) -> int:
         """Take every waiting message of every subscription; ``/clock`` comes first. The
-        batch goes to the bag writer at once (one wake-up of its thread per poll)."""
+        batch goes to the bag writer at once (one wake-up of its thread per poll).
+
+        ``yield_every`` > 0 (composed, :data:`COMPOSED_YIELD_EVERY`): let the process's other
+        loops run after every so many messages and before the batch is written, so that a
+        batch (60-70 messages, ~0.4 ms, every ``poll_period``) never holds the 1 kHz loop
+        for longer than a few of them."""
         taken = 0
         take = self.loop.take_with_info
         batch: list[tuple[str, int, bytes]] = []
@@ -298,6 +325,8 @@ class Recorder:
                     break
                 data, info = got
                 taken += 1
+                if yield_every and taken % yield_every == 0:
+                    pause(0.0)
                 received = info["received_timestamp"] or time.time_ns()
                 if is_clock and sim and len(data) >= 12:
                     self.sim_time_ns = stamp_ns(data)
@@ -314,6 +343,8 @@ class Recorder:
                 write((tap.name, stamp, data))
                 if tap.latched:
                     tap.last = data
+        if yield_every and batch:
+            pause(0.0)
         self.recorder.write_batch(batch)
         return taken
 
@@ -323,6 +354,7 @@ class Recorder:
         next_poll = time.monotonic() + self.poll_period_s
         next_diag = time.monotonic() + DIAGNOSTICS_PERIOD_S
         subs_seen = -1
+        yield_every = COMPOSED_YIELD_EVERY if cooperative.current() is not None else 0
         try:
             while self.recorder.error is None:
                 subs = self.loop.subscriptions
@@ -338,10 +370,12 @@ class Recorder:
                     self.loop.wait(0.0)  # raises StopRequested after a stop signal
                 else:
                     self.loop.wait(LOOP_WAIT_S)
-                taken = self.take_all(self.order)
+                taken = self.take_all(self.order, yield_every)
                 if taken > self.max_burst:
                     self.max_burst = taken
                 now = time.monotonic()
+                if yield_every and (now >= next_poll or now >= next_diag):
+                    pause(0.0)
                 if now >= next_poll:
                     self.poll_graph()
                     next_poll = now + self.poll_period_s

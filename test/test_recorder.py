@@ -266,6 +266,36 @@ def test_node_records_1khz_realtime_without_loss_and_stops_on_sigint(tmp_path, b
 
 
 @pytest.mark.nodes
+def test_node_adapts_to_a_best_effort_publisher_that_joins_later(tmp_path, bag_domain, dds_env):
+    """A best-effort publisher joining a topic the recorder already takes reliably is
+    recorded too: its publisher count changed, so the next graph poll (0.5 s) reads the
+    topic's QoS again and adds a best-effort subscription (``poll_graph`` reads a topic's
+    QoS only then, or in its turn, one topic per poll). The late publisher waits at most
+    2 s for a match: the turn alone would reach /joint_states within 6 s (12 topics)."""
+    bag = tmp_path / "late"
+    topics = [graph.JOINT_STATES]
+    with ProcessSet(bag_domain, tmp_path / "logs", extra_env=dds_env) as procs:
+        rec = procs.start("recorder", recorder_argv(bag))
+        first = procs.start("reliable", traffic_argv("--duration", "4", "--topics", *topics))
+        time.sleep(1.5)  # the recorder subscribed (reliable) and records the first one
+        late = procs.start("best_effort", traffic_argv(
+            "--duration", "1", "--topics", *topics, "--best-effort",
+            "--wait-subscribers", "2", "--settle", "0.2"))
+        assert late.wait(40) == 0, late.read_log()
+        assert first.wait(40) == 0, first.read_log()
+        counts_first, counts_late = published(first), published(late)
+        rec.send_signal(signal.SIGINT)
+        assert rec.wait(15) == 0, rec.read_log()
+    assert "adding a best_effort volatile subscription" in rec.read_log(), rec.read_log()
+    in_bag = bag_counts(bag)[graph.JOINT_STATES]
+    both = counts_first[graph.JOINT_STATES] + counts_late[graph.JOINT_STATES]
+    assert counts_late[graph.JOINT_STATES] == 1000
+    # Every sample of both (the first one's again through the new subscription too: the
+    # old reliable one is kept), none of the late one lost.
+    assert in_bag >= both, (in_bag, counts_first, counts_late)
+
+
+@pytest.mark.nodes
 def test_node_lockstep_sim_time_sqlite_best_effort(tmp_path, bag_domain, dds_env):
     bag = tmp_path / "ls"
     with ProcessSet(bag_domain, tmp_path / "logs", extra_env=dds_env) as procs:
