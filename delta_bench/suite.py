@@ -68,7 +68,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -192,6 +192,27 @@ def print_table(title: str, header: Sequence[str], rows: Sequence[Sequence[Any]]
     for row in rows:
         print("| " + " | ".join(cell(v) for v in row) + " |")
     print(flush=True)
+
+
+def repeated_runs(label: str, repeats: int, names: Sequence[str],
+                  run_once: Callable[[str, int], dict[str, Any]],
+                  runs: dict[str, list[dict[str, Any]]], failures: dict[str, list[str]],
+                  *, error_tail: int | None = None) -> Iterator[tuple[int, str, dict[str, Any]]]:
+    """Each of ``names`` run ``repeats`` times, a round of every name after the other
+    (``run_once(name, repeat)``), yielding ``(repeat, name, figures)`` of each run that
+    succeeded (also appended to ``runs[name]``). A run that raises :class:`BenchError` is
+    counted in ``failures[name]`` and reported as ``<label> <name> run <n>: FAILED: <error>``
+    (its last ``error_tail`` characters where given); the other runs go on."""
+    for repeat, name in itertools.product(range(repeats), names):
+        try:
+            fig = run_once(name, repeat)
+        except BenchError as exc:  # counted and reported; the other runs go on
+            failures.setdefault(name, []).append(str(exc))
+            error = str(exc) if error_tail is None else str(exc)[-error_tail:]
+            print(f"{label} {name} run {repeat + 1}: FAILED: {error}", flush=True)
+            continue
+        runs.setdefault(name, []).append(fig)
+        yield repeat, name, fig
 
 
 def _node_argv(module: str, *params: str) -> list[str]:
@@ -1030,16 +1051,12 @@ def bench_realtime(args: argparse.Namespace, figures: dict[str, Any]) -> dict[st
     failures: dict[str, list[str]] = {}
     out["failed_runs"] = failures
     with lease_domain_id(BENCH_DOMAINS) as domain:
-        for repeat, name in itertools.product(range(args.realtime_repeats), names):
-            try:
-                fig = run_realtime_once(domain, Path(args.workdir) /
-                                        f"realtime_{name}_{repeat}", args,
-                                        REALTIME_VARIANTS[name])
-            except BenchError as exc:  # counted and reported; the other runs go on
-                failures.setdefault(name, []).append(str(exc))
-                print(f"realtime {name} run {repeat + 1}: FAILED: {exc}", flush=True)
-                continue
-            runs.setdefault(name, []).append(fig)
+        def run_once(name: str, repeat: int) -> dict[str, Any]:
+            return run_realtime_once(domain, Path(args.workdir) / f"realtime_{name}_{repeat}",
+                                     args, REALTIME_VARIANTS[name])
+
+        for repeat, name, fig in repeated_runs("realtime", args.realtime_repeats, names,
+                                               run_once, runs, failures):
             out["variants"][name] = fig if args.realtime_repeats == 1 else {"runs": runs[name]}
             out.setdefault("bag", fig["bag"])
             j, lat = fig["jitter_us"], fig["latency_us"]
@@ -1400,16 +1417,13 @@ def bench_main_job(args: argparse.Namespace, figures: dict[str, Any]) -> dict[st
                          f"{sorted(MAIN_JOB_VARIANTS)}")
     runs: dict[str, list[dict[str, Any]]] = {}
     failures: dict[str, list[str]] = {}
-    for repeat, name in itertools.product(range(args.main_job_repeats),
-                                          args.main_job_variants):
-        try:
-            fig = run_main_job_once(Path(args.workdir) / f"main_job_{name}_{repeat}",
-                                    MAIN_JOB_VARIANTS[name])
-        except BenchError as exc:  # counted and reported; the other runs go on
-            failures.setdefault(name, []).append(str(exc))
-            print(f"main job {name} run {repeat + 1}: FAILED: {str(exc)[-300:]}", flush=True)
-            continue
-        runs.setdefault(name, []).append(fig)
+    def run_once(name: str, repeat: int) -> dict[str, Any]:
+        return run_main_job_once(Path(args.workdir) / f"main_job_{name}_{repeat}",
+                                 MAIN_JOB_VARIANTS[name])
+
+    for repeat, name, fig in repeated_runs("main job", args.main_job_repeats,
+                                           args.main_job_variants, run_once, runs, failures,
+                                           error_tail=300):
         print(f"main job {name} run {repeat + 1}: command to exit {fig['command_wall_s']:.1f} s"
               f", command to tables {fig['command_to_tables_s']:.1f} s, graph "
               f"{fig['graph_s']:.1f} s ({fig.get('graph_episodes', 0)} episodes, "

@@ -17,6 +17,7 @@ from delta_bench.suite import (
     platform_floor,
     realtime_figures,
     recorder_counts,
+    repeated_runs,
 )
 
 
@@ -38,6 +39,23 @@ def test_controller_section_writes_finite_figures_and_machine_info(tmp_path, cap
             assert math.isfinite(us) and us > 0, (law, memory, us)
         assert isinstance(controller[f"{law}_linearity"]["no_faster_than_linear"], bool)
     assert "grows no faster than linearly" in capsys.readouterr().out
+
+
+def test_repeated_runs_counts_failures_and_goes_on(capsys) -> None:
+    def run_once(name: str, repeat: int) -> dict:
+        if (name, repeat) == ("b", 0):
+            raise BenchError("x" * 10 + "the end")
+        return {"name": name, "repeat": repeat}
+
+    runs: dict = {}
+    failures: dict = {}
+    done = list(repeated_runs("main job", 2, ["a", "b"], run_once, runs, failures,
+                              error_tail=7))
+    assert [(r, n) for r, n, _ in done] == [(0, "a"), (1, "a"), (1, "b")]  # round by round
+    assert runs == {"a": [{"name": "a", "repeat": 0}, {"name": "a", "repeat": 1}],
+                    "b": [{"name": "b", "repeat": 1}]}
+    assert failures == {"b": ["x" * 10 + "the end"]}
+    assert capsys.readouterr().out == "main job b run 1: FAILED: the end\n"
 
 
 def test_linearity_verdicts() -> None:
