@@ -21,7 +21,7 @@ import argparse
 import os
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,7 +30,7 @@ import numpy as np
 
 from delta_bench.listener import LoopListener
 from delta_common.cdr import peek_stamp_ns
-from delta_common.processes import ProcessSet, lease_domain_id
+from delta_common.processes import NodeProcess, ProcessSet, lease_domain_id
 from delta_common.realtime import fifo_permitted
 from delta_control.metrics import TrackingMetrics, tracking_metrics
 from delta_experiment.graph import node_argv
@@ -165,25 +165,44 @@ def _priority() -> int:
     return 50 if fifo_permitted(50) else 0
 
 
-def run_simulator_graph(domain: int, logs: Path, steps: int) -> GraphRun:
-    """The realtime simulator graph over ``steps`` (+ a margin)."""
+def _run_graph(domain: int, logs: Path, steps: int, plant: str, module: str,
+               params: Sequence[str],
+               finish: Callable[[ProcessSet, NodeProcess, _Listener], str]) -> GraphRun:
+    """The controller and trajectory nodes, the plant node ``plant`` (``module`` with
+    ``params``; all at the realtime priority where permitted) and this process's listener.
+
+    ``finish(procs, plant_process, listener)`` waits for the run, stops the processes and
+    returns the plant's log, raising AssertionError when the run failed; then the states
+    and references over ``steps`` are paired.
+    """
     priority = _priority()
     listener = _Listener(domain)
     try:
         with ProcessSet(domain, logs) as procs:
             _controller_and_trajectory(procs, priority)
-            sim = procs.start("simulator", node_argv(
-                "delta_sim.node", "mode:=realtime", f"steps:={steps + 100}",
-                "expected_subscribers:=3", f"realtime_priority:={priority}"))
-            code = sim.wait(180)
-            log = sim.read_log()
-            procs.stop_all()
-        if code != 0:
-            raise AssertionError(f"simulator exited {code}: {log[-3000:]}")
+            node = procs.start(plant, node_argv(module, f"realtime_priority:={priority}",
+                                                *params))
+            log = finish(procs, node, listener)
         q, q_d = _pair(listener, steps)
+        values = listener.bridge_values()
     finally:
         listener.close()
-    return GraphRun(tracking_metrics(q_d, q), len(q), q, q_d, log=log)
+    return GraphRun(tracking_metrics(q_d, q), len(q), q, q_d, values, log)
+
+
+def run_simulator_graph(domain: int, logs: Path, steps: int) -> GraphRun:
+    """The realtime simulator graph over ``steps`` (+ a margin)."""
+    def finish(procs: ProcessSet, sim: NodeProcess, listener: _Listener) -> str:
+        code = sim.wait(180)
+        log = sim.read_log()
+        procs.stop_all()
+        if code != 0:
+            raise AssertionError(f"simulator exited {code}: {log[-3000:]}")
+        return log
+
+    return _run_graph(domain, logs, steps, "simulator", "delta_sim.node",
+                      ("mode:=realtime", f"steps:={steps + 100}", "expected_subscribers:=3"),
+                      finish)
 
 
 def run_bridge_graph(domain: int, logs: Path, steps: int,
@@ -193,34 +212,26 @@ def run_bridge_graph(domain: int, logs: Path, steps: int,
     Raises AssertionError (with the bridge's log) when the bridge trips, exits or the run
     does not cover the scenario within two minutes.
     """
-    priority = _priority()
-    listener = _Listener(domain)
-    try:
-        with ProcessSet(domain, logs) as procs:
-            _controller_and_trajectory(procs, priority)
-            bridge = procs.start("bridge", node_argv(
-                "delta_can.bridge_node", "interface:=virtual", "channel:=e2e",
-                "bus_options:=['']", "virtual_drives:=true", "virtual_plant:=pybullet",
-                f"realtime_priority:={priority}", "diagnostics_period:=0.5", *SHARED_VM,
-                *extra))
-            deadline = time.monotonic() + 120.0
-            while not _covered(listener, steps):
-                log = bridge.read_log()
-                if time.monotonic() > deadline or not bridge.running() or "TRIP" in log:
-                    raise AssertionError(log[-4000:])
-                time.sleep(0.25)
-            time.sleep(0.6)  # one more /diagnostics report
-            alive = {p.name: p.running() for p in procs}
-            results = procs.stop_all()
+    def finish(procs: ProcessSet, bridge: NodeProcess, listener: _Listener) -> str:
+        deadline = time.monotonic() + 120.0
+        while not _covered(listener, steps):
             log = bridge.read_log()
+            if time.monotonic() > deadline or not bridge.running() or "TRIP" in log:
+                raise AssertionError(log[-4000:])
+            time.sleep(0.25)
+        time.sleep(0.6)  # one more /diagnostics report
+        alive = {p.name: p.running() for p in procs}
+        results = procs.stop_all()
+        log = bridge.read_log()
         if not all(alive.values()) or results["bridge"].returncode != 0:
             raise AssertionError(f"{alive}, bridge exit {results['bridge'].returncode}: "
                                  f"{log[-3000:]}")
-        q, q_d = _pair(listener, steps)
-        values = listener.bridge_values()
-    finally:
-        listener.close()
-    return GraphRun(tracking_metrics(q_d, q), len(q), q, q_d, values, log)
+        return log
+
+    return _run_graph(domain, logs, steps, "bridge", "delta_can.bridge_node",
+                      ("interface:=virtual", "channel:=e2e", "bus_options:=['']",
+                       "virtual_drives:=true", "virtual_plant:=pybullet",
+                       "diagnostics_period:=0.5", *SHARED_VM, *extra), finish)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
