@@ -85,6 +85,11 @@ class FrameRecorder:
         with self._lock:
             return [(t, m) for t, m in self.frames if m.arbitration_id == cob_id and t >= since]
 
+    def messages(self) -> list[can.Message]:
+        """Every frame so far, in the order it came."""
+        with self._lock:
+            return [m for _, m in self.frames]
+
     def send(self, msg: can.Message) -> None:
         self.bus.send(msg)
 

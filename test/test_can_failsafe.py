@@ -6,6 +6,7 @@ the point is timing (loose bounds); the multi-process tests are test_can_failsaf
 
 from __future__ import annotations
 
+import struct
 import threading
 import time
 import uuid
@@ -428,6 +429,96 @@ def test_soft_start_moves_to_the_trajectory_start_before_running() -> None:
         for _ in range(300):
             feedback = chain.step()
         np.testing.assert_allclose(feedback.position, goal, atol=0.01)
+
+
+def _rpdo_cycles(recorder: FrameRecorder, cycles: int) -> list[dict[int, list[tuple[int, int]]]]:
+    """Per SYNC cycle, what every drive received by RPDO1 since the previous SYNC (the
+    cycle's own RPDO and any command sent on arrival): node ID -> [(controlword, target
+    torque per mille)], from the frames on the bus in their order."""
+    assert wait_for(lambda: len(recorder.of(SYNC_COB_ID)) >= cycles), "SYNCs missing"
+    out: list[dict[int, list[tuple[int, int]]]] = [{1: [], 2: [], 3: []}]
+    for msg in recorder.messages():
+        if msg.arbitration_id == SYNC_COB_ID:
+            out.append({1: [], 2: [], 3: []})
+        elif 0x201 <= msg.arbitration_id <= 0x203:
+            cw, torque = struct.unpack_from("<Hh", msg.data)
+            out[-1][msg.arbitration_id - 0x200].append((cw, torque))
+    return out[:cycles]
+
+
+def test_enable_and_soft_start_pace_the_torque_in() -> None:
+    """What the drives receive (RPDO1 frames on the bus) from the first cycle to the
+    first command, with a controller command of 90 % of the peak torque offered in every
+    cycle meanwhile:
+
+    * enabling: one CiA 402 controlword a cycle (0x0000 while no statusword has come, then
+      shutdown 0x0006, switch on 0x0007, enable operation 0x000F, once more in the cycle
+      that reads OPERATION ENABLED back: the state advances after the cycle's RPDOs), target
+      torque 0 throughout;
+    * soft start, from the next cycle: the PD follows
+      the cycloid from the measured pose, so its first torque is ~0 and the torque changes
+      by at most ``2 * hold_stiffness * soft_start_speed * sync_period`` a cycle (the PD's
+      answer to its reference and the arm each moving at the ramp's top speed for one
+      period; no step when the drives switch on, nor later), and no joint is faster than
+      the ramp's ``soft_start_speed``;
+    * the command is ignored (counted) until RUNNING: not one RPDO carries it (an accepted
+      command is sent on arrival, rpdo_transmission_type 255, and would make a second
+      frame in its cycle); the first one offered once RUNNING reaches the drives at once.
+    """
+    speed = 1.0
+    with CanLoop(ROBOT, q0=[1.6, 1.5, 1.7], soft_start=True, soft_start_speed=speed) as chain:
+        recorder = FrameRecorder(chain.channel)
+        try:
+            bridge, units = chain.bridge, chain.units
+            command = 0.9 * units.max_joint_torque * np.array([1.0, -1.0, 1.0])
+            command_permille = units.joint_torque_to_permille(command)[0]
+            planned: list[BridgeState] = []  # the state each cycle's RPDOs were planned in
+            top_speed = 0.0
+            while bridge.state is not BridgeState.RUNNING and len(planned) < 3000:
+                assert not bridge.set_command(command), bridge.state
+                planned.append(bridge.state)
+                feedback = chain.step()
+                if bridge.state is BridgeState.SOFT_START:
+                    top_speed = max(top_speed, float(np.max(np.abs(feedback.velocity))))
+            assert bridge.state is BridgeState.RUNNING, bridge.state
+            for _ in range(5):  # holding the goal, no command yet
+                planned.append(bridge.state)
+                chain.step()
+            assert bridge.set_command(command)
+            planned.append(bridge.state)
+            chain.step()
+            cycles = _rpdo_cycles(recorder, len(planned))
+        finally:
+            recorder.close()
+        assert bridge.counters["commands_ignored"] == len(planned) - 6
+        before_command = cycles[:-1]
+        for k, cycle in enumerate(before_command):
+            assert all(len(cycle[n]) == 1 for n in (1, 2, 3)), (k, planned[k], cycle)
+        torque = np.array([[cycle[n][0][1] for n in (1, 2, 3)] for cycle in before_command])
+        controlword = np.array([[cycle[n][0][0] for n in (1, 2, 3)]
+                                for cycle in before_command])
+        # The first cycle finds the bridge CONFIGURED and begins enabling before it plans.
+        enabling = [s in (BridgeState.CONFIGURED, BridgeState.ENABLING) for s in planned[:-1]]
+        soft = [s is BridgeState.SOFT_START for s in planned[:-1]]
+        first_soft = soft.index(True)
+        assert enabling[:first_soft] == [True] * first_soft
+        for n in range(3):
+            assert controlword[:first_soft, n].tolist() == [0x0000, 0x0006, 0x0007, 0x000F,
+                                                            0x000F]
+        assert np.all(torque[:first_soft] == 0)
+        assert np.all(controlword[first_soft:] == 0x000F)
+        assert sum(soft) >= 2 * np.max(np.abs(chain.q0 - bridge.soft_start_goal())) / speed \
+            / bridge.config.sync_period  # the ramp's duration, cycle by cycle
+        slew = units.joint_torque_to_permille(np.full(3, 2 * bridge.config.hold_stiffness *
+                                                      speed * bridge.config.sync_period))[0]
+        assert np.all(np.abs(torque[first_soft]) <= slew), torque[first_soft]
+        steps = np.abs(np.diff(torque, axis=0))
+        assert np.all(steps <= slew), (int(np.argmax(steps.max(axis=1))), steps.max(axis=0),
+                                       slew)
+        assert top_speed <= 1.05 * speed, top_speed
+        assert np.all(np.abs(torque) < np.abs(command_permille))
+        # Sent on arrival; the cycle does not send the same values again.
+        assert cycles[-1] == {n: [(0x000F, int(command_permille[n - 1]))] for n in (1, 2, 3)}
 
 
 def test_hold_keeps_the_pose_after_a_watchdog_trip() -> None:
