@@ -139,6 +139,7 @@ class NodeProcess:
         self._cwd = cwd
         self._popen: subprocess.Popen[bytes] | None = None
         self._log_file: IO[bytes] | None = None
+        self._sigint_sent_at: float | None = None
         self.stop_result: StopResult | None = None
 
     # -- life cycle -------------------------------------------------------------------------
@@ -200,6 +201,14 @@ class NodeProcess:
         with contextlib.suppress(ProcessLookupError, PermissionError):
             os.killpg(self._popen.pid, signum)
 
+    def request_stop(self) -> None:
+        """Send the SIGINT of :meth:`stop` now, without waiting (:meth:`stop` then only
+        waits for it): several processes can end at the same time. No-op once stopping."""
+        if self._popen is not None and self.stop_result is None and \
+                self._sigint_sent_at is None and self._popen.poll() is None:
+            self.send_signal(signal.SIGINT)
+            self._sigint_sent_at = time.monotonic()
+
     def stop(
         self,
         sigint_grace_s: float = DEFAULT_SIGINT_GRACE_S,
@@ -208,7 +217,9 @@ class NodeProcess:
         """End the process: SIGINT, wait, SIGTERM, wait, SIGKILL of its group.
 
         Idempotent: a second call returns the first result. Whatever happens, the group is
-        swept with SIGKILL at the end so that no child of the node outlives it.
+        swept with SIGKILL at the end so that no child of the node outlives it. After
+        :meth:`request_stop` the SIGINT is not sent again (a second one kills our nodes at
+        once, :mod:`delta_common.stop`); its grace counts from when it was sent.
         """
         if self.stop_result is not None:
             return self.stop_result
@@ -217,11 +228,17 @@ class NodeProcess:
             return self.stop_result
         used = "none"
         try:
-            if self._popen.poll() is None:
+            if self._popen.poll() is None or self._sigint_sent_at is not None:
                 for signum, grace, label in (
                     (signal.SIGINT, sigint_grace_s, "SIGINT"),
                     (signal.SIGTERM, sigterm_grace_s, "SIGTERM"),
                 ):
+                    if signum == signal.SIGINT and self._sigint_sent_at is not None:
+                        used = label
+                        left = grace - (time.monotonic() - self._sigint_sent_at)
+                        if self.wait(max(left, 0.0)) is not None:
+                            break
+                        continue
                     if signum == signal.SIGTERM and self._dump_stacks_on_stall:
                         # Our nodes dump every thread's Python stack to their log on
                         # SIGUSR1 (delta_common.stop): where the process hung, for the log.
@@ -326,10 +343,19 @@ class ProcessSet:
         """The processes that have already exited (a run checks this for crashed nodes)."""
         return [p for p in self._procs.values() if not p.running()]
 
-    def stop_all(self) -> dict[str, StopResult]:
-        """Stop every process, last started first; their :class:`StopResult` by name."""
+    def stop_all(self, *, together: bool = False) -> dict[str, StopResult]:
+        """Stop every process, last started first; their :class:`StopResult` by name.
+
+        ``together``: SIGINT to all of them first, then wait for each (they shut down at
+        the same time instead of one after the other; escalation as in
+        :meth:`NodeProcess.stop`, each on its own grace).
+        """
+        names = list(reversed(list(self._procs)))
+        if together:
+            for name in names:
+                self._procs[name].request_stop()
         results: dict[str, StopResult] = {}
-        for name in reversed(list(self._procs)):
+        for name in names:
             results[name] = self._procs[name].stop(*self._grace)
         return results
 

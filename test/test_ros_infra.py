@@ -419,6 +419,37 @@ def test_stubborn_process_group_is_killed(tmp_path, domain_id):
     assert not _alive(grandchild)
 
 
+@pytest.mark.nodes
+def test_stop_all_together_signals_every_process_once_before_waiting(tmp_path, domain_id):
+    # Each child ends a while after its SIGINT, as a node does; a second SIGINT kills it
+    # (the default action, as delta_common.stop), so a repeated signal shows as -SIGINT.
+    # "c" (stopped first) ends soonest: "a" and "b" are still ending when their turn comes.
+    code = """
+        import signal, sys, time
+        def first(signum, frame):
+            print("got", time.monotonic(), flush=True)
+            signal.signal(signal.SIGINT, signal.SIG_DFL)
+            time.sleep(float(sys.argv[1]))
+            print("exit", time.monotonic(), flush=True)
+            sys.exit(0)
+        signal.signal(signal.SIGINT, first)
+        print("ready", flush=True)
+        while True:
+            time.sleep(1)
+    """
+    with ProcessSet(domain_id, tmp_path) as procs:
+        for name, ends_after_s in (("a", "1.0"), ("b", "1.0"), ("c", "0.2")):
+            procs.start(name, [*_python_child(code), ends_after_s])
+        for name in ("a", "b", "c"):
+            _wait_for_output(procs[name], "ready")
+        results = procs.stop_all(together=True)
+    assert all(r.clean and r.signal_used == "SIGINT" for r in results.values()), results
+    logs = {name: procs[name].read_log().split() for name in ("a", "b", "c")}
+    got = [float(words[words.index("got") + 1]) for words in logs.values()]
+    exited = [float(words[words.index("exit") + 1]) for words in logs.values()]
+    assert max(got) < min(exited), (got, exited)  # all signalled before any had ended
+
+
 def _alive(pid: int) -> bool:
     try:
         with open(f"/proc/{pid}/stat") as stat:
