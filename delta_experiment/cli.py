@@ -16,6 +16,7 @@ reduction with its 95 % bootstrap interval (``--seeds 0`` skips them).
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 import time
 
@@ -114,8 +115,9 @@ def run_headless(args: argparse.Namespace) -> int:
 class SeedStatistics:
     """The seeded repeats (headless, a process pool), run in the background or at once.
 
-    In the background (:meth:`start` once the graph is done, :meth:`finish` after its
-    tables): the pool runs while the bags are analysed and the figures drawn. Started
+    In the background (:meth:`start` once the graph's last episode is done, :meth:`finish`
+    after its tables): the pool runs while the nodes stop, the bags are analysed and the
+    figures drawn. Started
     before the graph instead, its normal-scheduled workers were meant to take only the CPU
     the SCHED_FIFO loop leaves idle, but the graph ran about 1.5x slower (each of the
     loop's wake-ups then preempts a busy CPU; measured at load 4-10). Results are the same
@@ -162,14 +164,19 @@ class SeedStatistics:
         except BaseException as exc:  # reported by finish()
             self.error = exc
 
-    def start(self) -> None:
-        """Run in a thread from now on (progress kept quiet until :meth:`finish`)."""
+    def start(self, announce: bool = True) -> None:
+        """Run in a thread from now on (progress kept quiet until :meth:`finish`);
+        ``announce=False``: the line that says so comes with :meth:`announce`."""
         import threading
 
         self.quiet = True
-        print(f"delta_experiment: {self.describe()}, in the background", flush=True)
+        if announce:
+            self.announce()
         self._thread = threading.Thread(target=self._run, name="statistics", daemon=True)
         self._thread.start()
+
+    def announce(self) -> None:
+        print(f"delta_experiment: {self.describe()}, in the background", flush=True)
 
     def join(self) -> None:
         """Wait for the background run to end, printing nothing."""
@@ -272,9 +279,11 @@ def main(argv: list[str] | None = None) -> int:
         from delta_experiment.graph import run_graph
 
         if stats is not None:
-            # Once the graph is done, beside the analysis (tables, figures): run beside
-            # the lockstep graph instead, the pool slowed the SCHED_FIFO loop ~1.5x.
-            args.on_graph_done = stats.start
+            # From the last episode's end on (the graph is idle, its nodes stopping),
+            # beside the analysis (tables, figures): run beside the lockstep graph instead,
+            # the pool slowed the SCHED_FIFO loop ~1.5x.
+            args.on_last_episode = functools.partial(stats.start, announce=False)
+            args.on_graph_done = stats.announce
         code = run_graph(args)
     if code == 0 and stats is not None:
         code = stats.finish()

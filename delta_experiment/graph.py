@@ -10,7 +10,8 @@ runs through the same nodes: between two episodes the runner's own node
 a fresh plant, stamps from 0, so every episode is the same as in a graph of its own
 (bit-identical to the headless loop). The simulator reports the end of each episode on
 ``/diagnostics``. After the last one the recorder is stopped (SIGINT: the bag is closed
-cleanly), then the other nodes (SIGINT, SIGTERM, then SIGKILL of the process group).
+cleanly), then the other nodes all at once (SIGINT, SIGTERM, then SIGKILL of the process
+group).
 Progress comes from the simulator's log. At the end ``delta_analyze`` reads the bags and
 the runner prints Tables 3/4 from them.
 """
@@ -20,6 +21,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -275,6 +277,11 @@ class GraphProcesses:
             raise GraphRunError(f"{name} did not stop cleanly ({result}); log: "
                                 f"{self.procs[name].log_path}")
 
+    def stop_others(self) -> None:
+        """The other nodes, all at once (SIGINT to each, then each waited for): they have
+        nothing left to do, and one after the other took ~0.15 s each."""
+        self.procs.stop_all(together=True)
+
 
 def switch_episode(client: GraphClient, episode: Episode | None,
                    visualizer: bool) -> dict[str, float]:
@@ -321,8 +328,14 @@ def switch_episode(client: GraphClient, episode: Episode | None,
 
 def run_episodes(domain: int, episodes: list[Episode], run_dir: Path, env: dict[str, str],
                  priorities: dict[str, int], *, visualizer: bool = True,
-                 composed: bool = False, robot_config: str = "") -> dict[str, float]:
-    """Start the graph once, run every episode through it, stop it; wall times (s)."""
+                 composed: bool = False, robot_config: str = "",
+                 on_last_episode: Callable[[], None] | None = None) -> dict[str, float]:
+    """Start the graph once, run every episode through it, stop it; wall times (s).
+
+    ``on_last_episode`` is called once the last episode is done and the runner's own DDS
+    participant is closed, before the nodes are stopped (the seed statistics start there:
+    the loop is idle, and nothing forks beside a live participant).
+    """
     from delta_experiment.episodes import GraphClient, GraphClientError
 
     started = time.monotonic()
@@ -370,7 +383,10 @@ def run_episodes(domain: int, episodes: list[Episode], run_dir: Path, env: dict[
             raise GraphRunError(str(exc)) from None
         finally:
             client.close()
+        if on_last_episode is not None:
+            on_last_episode()
         graph.stop_recorder()
+        graph.stop_others()
     walls["graph_total"] = time.monotonic() - started
     return walls
 
@@ -404,7 +420,8 @@ def run_graph(args: argparse.Namespace) -> int:
             walls = run_episodes(domain, episodes, run_dir, env, priorities,
                                  visualizer=getattr(args, "visualizer", True),
                                  composed=composed,
-                                 robot_config=getattr(args, "robot_config", ""))
+                                 robot_config=getattr(args, "robot_config", ""),
+                                 on_last_episode=getattr(args, "on_last_episode", None))
     except GraphRunError as exc:
         print(f"delta_experiment: {exc}", file=sys.stderr, flush=True)
         return 1
