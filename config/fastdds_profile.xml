@@ -11,11 +11,18 @@
     a block of messages (the publisher's segment runs out of buffers, and a reliable
     keep-last writer cannot repair the gap).
   port_queue_capacity 16384 (default 512): descriptors a listening port can queue.
-  healthy_check_timeout_ms 10 (default 1000): how long a writer waits for a full port's
-    listener to show it is alive. A port stays full when its reader's process died
-    (SIGKILL): with the default, every write to that reader stalled the writer, and the
-    realtime simulator fell to 0.2x real time after its controller was killed
-    (test_faults_realtime).
+  healthy_check_timeout_ms 250 (default 1000): the shared-memory port watchdog. Every
+    process with a port open checks it at most every this long (and every 1 s at most): a
+    listener thread that waits for data must wake every third of it (its
+    port_wait_timeout) to show it is alive; one whose sign of life did not change between
+    two checks is taken for dead and its port is marked broken. A dead reader (SIGKILL) is
+    so found within ~1-2 s. It was 10 ms (every listener to wake every 3 ms, and a
+    listener held off ~10 ms, e.g. the SCHED_FIFO-1 visualiser or the runner's own node
+    behind the SCHED_FIFO loop on a busy machine, was taken for dead: that node then got
+    nothing more, no sample, no service request; 2 of 34 main jobs at load 4-8, and 2 of
+    6 with the visualiser's threads moved to the runner node's priority). The 10 ms came
+    from a killed controller with the default 1000 (the realtime simulator at 0.2x real
+    time, test_faults_realtime).
   leaseDuration 5 s, announced every 1 s (default 20 s): a killed node's readers are
     dropped after this, so its writers stop sending to them.
   heartbeatPeriod 50 ms (default 3 s): a reliable writer's periodic HEARTBEAT, which its
@@ -31,7 +38,7 @@
       <type>SHM</type>
       <segment_size>16777216</segment_size>
       <port_queue_capacity>16384</port_queue_capacity>
-      <healthy_check_timeout_ms>10</healthy_check_timeout_ms>
+      <healthy_check_timeout_ms>250</healthy_check_timeout_ms>
     </transport_descriptor>
     <transport_descriptor>
       <transport_id>delta_udp</transport_id>
