@@ -73,10 +73,11 @@ class GraphClient:
 
     ``priority`` (> 0): SCHED_FIFO for this node's threads only (the Fast DDS threads and
     its executor thread), not for the runner's own work. On a busy machine a starved
-    receive thread lets a writer's shared-memory port to it fill up; Fast DDS then takes
-    the reader for dead (the profile's ``healthy_check_timeout_ms``) and stops delivering
-    to it: a diagnostics report or a service answer lost, and the runner waited in vain
-    (seen twice at load 10 before this).
+    receive thread is taken for dead by Fast DDS's shared-memory port watchdog (a waiting
+    listener must show a sign of life between two checks, ``healthy_check_timeout_ms``
+    of config/fastdds_profile.xml apart at the least) and nothing is delivered to it any
+    more: a diagnostics report or a service answer lost, and the runner waited in vain
+    (seen twice at load 10 before this; with that timeout at 10 ms, also with it).
     """
 
     def __init__(self, domain_id: int, env: Mapping[str, str] | None = None,
