@@ -89,6 +89,11 @@ class BagRecorder:
     :meth:`write_batch`, once per batch). For a recorder composed with other nodes on one
     thread (``delta_compose``): a writer thread would take the GIL from their loops at
     every batch, and make them wait for it up to the interpreter's switch interval (5 ms).
+
+    ``flush_every``: flush also once the open chunk holds that many messages (None: by
+    time only). A flush builds the chunk's message index in Python, ~0.35 ms per 1,000
+    messages here; on a thread shared with a 1 kHz loop (``threaded=False``) a 0.5 s chunk
+    of the graph's ~6 messages per ms was a 1-1.5 ms hole in it every 0.5 s.
     """
 
     def __init__(
@@ -99,6 +104,7 @@ class BagRecorder:
         flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S,
         custom_data: Mapping[str, str] | None = None,
         threaded: bool = True,
+        flush_every: int | None = None,
     ) -> None:
         if storage not in STORAGE_PLUGINS:
             raise RecorderError(
@@ -106,6 +112,8 @@ class BagRecorder:
             )
         if not flush_interval_s > 0.0:
             raise RecorderError(f"flush interval must be > 0 s, got {flush_interval_s}")
+        if flush_every is not None and flush_every < 1:
+            raise RecorderError(f"flush_every must be >= 1 message, got {flush_every}")
         self.path = Path(path)
         self.storage = storage
         self.flush_interval_s = float(flush_interval_s)
@@ -121,6 +129,8 @@ class BagRecorder:
         self._closed = False
         self.threaded = threaded
         self._next_flush = 0.0
+        self.flush_every = flush_every
+        self._unflushed = 0  # messages handed to the writer since the last flush
         self.stats = RecordStats()
 
     # -- life cycle ---------------------------------------------------------------------
@@ -253,11 +263,18 @@ class BagRecorder:
                 self._handle(writer, message)
             if len(item[1]) > self.stats.max_queue_length:
                 self.stats.max_queue_length = len(item[1])
+            self._unflushed += len(item[1])
         else:
             self._handle(writer, item)
-        if time.monotonic() >= self._next_flush:
+            self._unflushed += 1
+        if self._flush_due(self._next_flush):
             self._flush(writer)
             self._next_flush = time.monotonic() + self.flush_interval_s
+
+    def _flush_due(self, next_flush: float) -> bool:
+        """The flush interval is over, or the open chunk holds ``flush_every`` messages."""
+        return time.monotonic() >= next_flush or (
+            self.flush_every is not None and self._unflushed >= self.flush_every)
 
     def close(self, timeout_s: float | None = None) -> RecordStats:
         """Drain the queue, close the bag (metadata.yaml written), stop the thread.
@@ -317,7 +334,8 @@ class BagRecorder:
                     item = None
             if batch > self.stats.max_queue_length:
                 self.stats.max_queue_length = batch
-            if time.monotonic() >= next_flush:
+            self._unflushed += batch
+            if self._flush_due(next_flush):
                 self._flush(writer)
                 next_flush = time.monotonic() + self.flush_interval_s
         self._finish(writer)
@@ -351,6 +369,7 @@ class BagRecorder:
         storage = writer.storage
         if storage is None or self._error is not None:
             return
+        self._unflushed = 0
         try:
             if hasattr(storage, "close_chunk"):
                 if storage.chunk.msgs:

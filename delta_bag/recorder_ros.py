@@ -68,6 +68,9 @@ DIAGNOSTICS_PERIOD_S = 1.0
 #: Composed (``delta_compose``): the recorder lets the other loops run after every so many
 #: messages it takes (a take and its bookkeeping: ~5 µs each).
 COMPOSED_YIELD_EVERY = 8
+#: Composed: the bag's chunk is also closed every so many messages (each flush is ~0.35 ms
+#: of Python per 1,000 messages on the loop's thread; BagRecorder's ``flush_every``).
+COMPOSED_FLUSH_EVERY = 500
 #: Longest wait of the loop, seconds (graph polls and diagnostics are served between).
 LOOP_WAIT_S = 0.05
 #: Default seconds between two takes (docs/benchmarks.md, "polling_recorder").
@@ -195,9 +198,11 @@ class Recorder:
         path = value("bag_path").value
         # Composed with other nodes on one thread (delta_compose): write in this loop, no
         # writer thread (BagRecorder, threaded=False).
+        composed = cooperative.current() is not None
         return BagRecorder(Path(path) if path else default_bag_path(), storage=self.storage,
                            flush_interval_s=self.flush_interval_s, custom_data=custom,
-                           threaded=cooperative.current() is None)
+                           threaded=not composed,
+                           flush_every=COMPOSED_FLUSH_EVERY if composed else None)
 
     def _on_next_bag(self, _request: Trigger.Request, response: Trigger.Response) -> Any:
         """Close the bag with everything waiting; open the next (see the module doc)."""

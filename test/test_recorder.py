@@ -104,6 +104,27 @@ def test_core_writes_every_message_with_types_qos_and_custom_data(tmp_path, stor
     assert_gap_free(steps_of(bag))
 
 
+def test_core_in_the_callers_thread_flushes_every_flush_every_messages(tmp_path):
+    """``threaded=False`` (the composed recorder) with ``flush_every``: a chunk is closed
+    each time that many messages came since the last flush, whatever the time, so no flush
+    (whose cost grows with the chunk) holds the shared thread for long; nothing is lost."""
+    bag = tmp_path / "chunks"
+    with pytest.raises(RecorderError, match="flush_every"):
+        BagRecorder(bag, threaded=False, flush_every=0)
+    rec = BagRecorder(bag, threaded=False, flush_interval_s=3600.0, flush_every=100)
+    rec.open()
+    rec.add_topic(graph.JOINT_STATES, "sensor_msgs/msg/JointState", [QOS])
+    flushes = []
+    for batch in range(7):
+        rec.write_batch([(graph.JOINT_STATES, k, joint_state_bytes(k))
+                         for k in range(batch * 50, batch * 50 + 50)])
+        flushes.append(rec.stats.flushes)
+    assert flushes == [0, 1, 1, 2, 2, 3, 3]
+    rec.close()
+    assert_gap_free(steps_of(bag))
+    assert steps_of(bag).size == 350
+
+
 def test_core_refuses_to_overwrite_and_reports_unwritable_folders(tmp_path):
     existing = tmp_path / "bag"
     existing.mkdir()
