@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import argparse
 import functools
+import multiprocessing
+import signal
 import sys
 import time
 
@@ -248,7 +250,37 @@ def run_effort(args: argparse.Namespace) -> int:
     return 0
 
 
+#: Signals that end the job as Ctrl-C does: a terminal's hang-up, and ``kill``'s default.
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
+EXIT_INTERRUPTED = 130
+
+
+def _interrupt(signum: int, _frame: object) -> None:
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Console script ``delta_experiment``.
+
+    SIGINT, SIGTERM and SIGHUP end the job the same way: the nodes it started are stopped
+    (SIGINT to each, then SIGTERM and SIGKILL of their process groups: ``ProcessSet``), so
+    the recorder closes the bag it writes and no node outlives the runner; the seeded
+    statistics' workers are ended; one line on stderr, exit status 130. (SIGTERM used to
+    end the runner at once and leave every node running.)"""
+    for signum in STOP_SIGNALS:
+        signal.signal(signum, _interrupt)
+    try:
+        return _main(argv)
+    except KeyboardInterrupt as exc:
+        for worker in multiprocessing.active_children():  # the statistics' pool
+            worker.kill()
+        print(f"delta_experiment: stopped by {exc or 'SIGINT'}: every node it started has "
+              "ended; the bags of the episodes done so far are kept", file=sys.stderr,
+              flush=True)
+        return EXIT_INTERRUPTED
+
+
+def _main(argv: list[str] | None) -> int:
     started = time.monotonic()
     args = build_parser().parse_args(argv)
     args.started = started

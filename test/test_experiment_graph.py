@@ -2,7 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -75,3 +82,64 @@ def test_bad_realtime_priority_is_refused_before_any_node_starts(tmp_path, capsy
                  "--out", str(tmp_path)]) == 2
     assert "--realtime-priority: 'auto', 'off' or an integer" in capsys.readouterr().err
     assert not list(tmp_path.iterdir())  # no run folder either
+
+
+def _children_of(pid: int) -> list[int]:
+    """The processes whose parent is ``pid`` (from /proc)."""
+    found = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                stat = Path(f"/proc/{entry}/stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                found.append(int(entry))
+    return found
+
+
+def _alive(pid: int) -> bool:
+    """Running (not gone, not a zombie waiting for a parent that does not reap)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
+def test_sigterm_ends_the_job_and_every_node_it_started(tmp_path) -> None:
+    """``kill <runner>`` in the middle of an episode: the runner stops every node it started
+    (none outlives it), the bag being written is closed (it reads back), exit status 130
+    and one line that says so. Before, SIGTERM ended the runner alone and left the nodes
+    running."""
+    log = tmp_path / "runner.log"
+    with open(log, "w") as out:
+        runner = subprocess.Popen(
+            [sys.executable, "-m", "delta_experiment.cli", "--scenarios", "scenario1",
+             "--laws", "tdcfos", "tdcios", "--seeds", "0", "--out", str(tmp_path / "runs")],
+            stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+    nodes: list[int] = []
+    try:
+        deadline = time.monotonic() + 120
+        while "starting" not in log.read_text() or " step " not in log.read_text():
+            assert runner.poll() is None, log.read_text()[-3000:]
+            assert time.monotonic() < deadline, log.read_text()[-3000:]
+            time.sleep(0.05)
+        nodes = _children_of(runner.pid)
+        assert len(nodes) >= 4, nodes  # simulator, controller, trajectory, recorder, ...
+        runner.send_signal(signal.SIGTERM)
+        code = runner.wait(90)
+        printed = log.read_text()
+        assert code == 130, printed[-3000:]
+        assert "stopped by SIGTERM" in printed, printed[-3000:]
+        assert not [pid for pid in nodes if _alive(pid)], printed[-3000:]
+        (bag,) = (tmp_path / "runs").glob("*/bags/scenario1_tdcfos")
+        with AnyReader([bag]) as reader:
+            counts = {c.topic: c.msgcount for c in reader.connections}
+        assert counts["/joint_states"] > 0, counts
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(runner.pid, signal.SIGKILL)
+        for pid in nodes:  # each node leads its own process group
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(pid, signal.SIGKILL)
