@@ -365,11 +365,12 @@ def _describe(label: str, figures: dict) -> str:
 
 
 @pytest.mark.xfail(strict=False, reason=(
-    "issue 13's flood bounds are not met on this 2-core VM: on a quiet machine "
-    "(2026-12-15 17:45, load 1.8, clean baseline 0.89 % missed) the /effort_command flood "
-    "gave a state period max of 6.59 ms (bound 5 ms) and 1.60 % of the cycles without their "
-    "command (bound 1 %); the rogue reached only 3.3-4.5k of the 5k msg/s /joint_states "
-    "flood asked for. Measured figures are printed; docs/reliability.md, section 10"))
+    "issue 13's flood bounds are not met every time on this 2-core VM: on 2026-12-15 "
+    "(17:45, load 1.8, clean baseline 0.89 % missed) the /effort_command flood gave a state "
+    "period max of 6.59 ms (bound 5 ms) and 1.60 % of the cycles without their command "
+    "(bound 1 %); on 2026-12-24 (a quiet, fast hour) 3 of 4 runs met both bounds (1.33-1.48 "
+    "ms, 0 %) and one had a 6.72 ms stall (0.35 %); the /joint_states flood met them in 4 of "
+    "4. Measured figures are printed; docs/reliability.md, section 10"))
 @pytest.mark.parametrize("index", [0, 1], ids=["effort_command", "joint_states"])
 def test_flood_does_not_stall_the_loop(flood_run, floor, index: int) -> None:
     rec, flood = flood_run["recording"], flood_run["floods"][index]
