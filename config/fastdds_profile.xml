@@ -11,18 +11,19 @@
     a block of messages (the publisher's segment runs out of buffers, and a reliable
     keep-last writer cannot repair the gap).
   port_queue_capacity 16384 (default 512): descriptors a listening port can queue.
-  healthy_check_timeout_ms 250 (default 1000): the shared-memory port watchdog. Every
+  healthy_check_timeout_ms 10 (default 1000): the shared-memory port watchdog. Every
     process with a port open checks it at most every this long (and every 1 s at most): a
-    listener thread that waits for data must wake every third of it (its
-    port_wait_timeout) to show it is alive; one whose sign of life did not change between
-    two checks is taken for dead and its port is marked broken. A dead reader (SIGKILL) is
-    so found within ~1-2 s. It was 10 ms (every listener to wake every 3 ms, and a
-    listener held off ~10 ms, e.g. the SCHED_FIFO-1 visualiser or the runner's own node
-    behind the SCHED_FIFO loop on a busy machine, was taken for dead: that node then got
-    nothing more, no sample, no service request; 2 of 34 main jobs at load 4-8, and 2 of
-    6 with the visualiser's threads moved to the runner node's priority). The 10 ms came
-    from a killed controller with the default 1000 (the realtime simulator at 0.2x real
-    time, test_faults_realtime).
+    listener thread that waits for data must wake every third of it to show it is alive;
+    one whose sign of life did not change between two checks is taken for dead and its
+    port is marked broken. 10 ms finds a SIGKILLed reader at once, so the writers stop
+    sending to it: with the default 1000 the realtime simulator fell to 0.2x real time
+    after a controller was killed (test_faults_realtime). The price: a listener held off
+    its CPU ~10 ms (the SCHED_FIFO-1 visualiser or the runner's own node behind the loop on
+    a busy machine) is taken for dead too and gets nothing more (the deaf visualiser: 2 of
+    34 main jobs beside two busy loops, docs/benchmarks.md). 250 ms cured that (0 of 41
+    runs) but was reverted the same day: after a SIGKILL the trajectory's writer stalled
+    on the dead port long enough to fall behind the states for good, and the restarted
+    controller got no reference (2 of 5 runs of test_faults_realtime). The trade-off is open.
   leaseDuration 5 s, announced every 1 s (default 20 s): a killed node's readers are
     dropped after this, so its writers stop sending to them.
   heartbeatPeriod 50 ms (default 3 s): a reliable writer's periodic HEARTBEAT, which its
@@ -38,7 +39,7 @@
       <type>SHM</type>
       <segment_size>16777216</segment_size>
       <port_queue_capacity>16384</port_queue_capacity>
-      <healthy_check_timeout_ms>250</healthy_check_timeout_ms>
+      <healthy_check_timeout_ms>10</healthy_check_timeout_ms>
     </transport_descriptor>
     <transport_descriptor>
       <transport_id>delta_udp</transport_id>
