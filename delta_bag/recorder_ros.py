@@ -175,6 +175,8 @@ class Recorder:
         self._recheck_turn = 0  # poll_graph: the tap whose QoS is read again in any case
         self.storage = params.storage
         self.flush_interval_s = float(params.flush_interval)
+        #: In a composed process (delta_compose): on the loops' one thread.
+        self.composed = cooperative.current() is not None
         self.recorder = self._new_bag()
         self.loop = FastLoop(self.node)
         self.diagnostics = self.node.create_publisher(DiagnosticArray, graph.DIAGNOSTICS, 10)
@@ -198,11 +200,10 @@ class Recorder:
         path = value("bag_path").value
         # Composed with other nodes on one thread (delta_compose): write in this loop, no
         # writer thread (BagRecorder, threaded=False).
-        composed = cooperative.current() is not None
         return BagRecorder(Path(path) if path else default_bag_path(), storage=self.storage,
                            flush_interval_s=self.flush_interval_s, custom_data=custom,
-                           threaded=not composed,
-                           flush_every=COMPOSED_FLUSH_EVERY if composed else None)
+                           threaded=not self.composed,
+                           flush_every=COMPOSED_FLUSH_EVERY if self.composed else None)
 
     def _on_next_bag(self, _request: Trigger.Request, response: Trigger.Response) -> Any:
         """Close the bag with everything waiting; open the next (see the module doc)."""
@@ -359,7 +360,7 @@ class Recorder:
         next_poll = time.monotonic() + self.poll_period_s
         next_diag = time.monotonic() + DIAGNOSTICS_PERIOD_S
         subs_seen = -1
-        yield_every = COMPOSED_YIELD_EVERY if cooperative.current() is not None else 0
+        yield_every = COMPOSED_YIELD_EVERY if self.composed else 0
         try:
             while self.recorder.error is None:
                 subs = self.loop.subscriptions

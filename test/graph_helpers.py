@@ -165,3 +165,28 @@ def assert_graph_equals_headless(graph: GraphArrays, record: Any) -> None:
     np.testing.assert_array_equal(graph.tau, record.tau)
     np.testing.assert_array_equal(graph.tau_drive, record.tau_drive)
     np.testing.assert_array_equal(graph.plate, record.plate)
+
+
+def _proc_stat_fields(pid: int) -> list[str] | None:
+    """The fields of /proc/<pid>/stat after the command name, None if the process is gone."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+
+
+def process_alive(pid: int) -> bool:
+    """Running (not gone, and not a zombie waiting for a parent that does not reap)."""
+    fields = _proc_stat_fields(pid)
+    return fields is not None and fields[0] != "Z"
+
+
+def children_of(pid: int) -> list[int]:
+    """The processes whose parent is ``pid``."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            fields = _proc_stat_fields(int(entry.name))
+            if fields is not None and int(fields[1]) == pid:
+                found.append(int(entry.name))
+    return found

@@ -9,10 +9,10 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
+from graph_helpers import children_of, process_alive
 from rosbags.highlevel import AnyReader
 
 from delta_bag.analysis import load_run
@@ -84,29 +84,6 @@ def test_bad_realtime_priority_is_refused_before_any_node_starts(tmp_path, capsy
     assert not list(tmp_path.iterdir())  # no run folder either
 
 
-def _children_of(pid: int) -> list[int]:
-    """The processes whose parent is ``pid`` (from /proc)."""
-    found = []
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                stat = Path(f"/proc/{entry}/stat").read_text()
-            except OSError:
-                continue
-            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-                found.append(int(entry))
-    return found
-
-
-def _alive(pid: int) -> bool:
-    """Running (not gone, not a zombie waiting for a parent that does not reap)."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return False
-    return stat.rsplit(")", 1)[1].split()[0] != "Z"
-
-
 def test_sigterm_ends_the_job_and_every_node_it_started(tmp_path) -> None:
     """``kill <runner>`` in the middle of an episode: the runner stops every node it started
     (none outlives it), the bag being written is closed (it reads back), exit status 130
@@ -125,14 +102,14 @@ def test_sigterm_ends_the_job_and_every_node_it_started(tmp_path) -> None:
             assert runner.poll() is None, log.read_text()[-3000:]
             assert time.monotonic() < deadline, log.read_text()[-3000:]
             time.sleep(0.05)
-        nodes = _children_of(runner.pid)
+        nodes = children_of(runner.pid)
         assert len(nodes) >= 4, nodes  # simulator, controller, trajectory, recorder, ...
         runner.send_signal(signal.SIGTERM)
         code = runner.wait(90)
         printed = log.read_text()
         assert code == 130, printed[-3000:]
         assert "stopped by SIGTERM" in printed, printed[-3000:]
-        assert not [pid for pid in nodes if _alive(pid)], printed[-3000:]
+        assert not [pid for pid in nodes if process_alive(pid)], printed[-3000:]
         (bag,) = (tmp_path / "runs").glob("*/bags/scenario1_tdcfos")
         with AnyReader([bag]) as reader:
             counts = {c.topic: c.msgcount for c in reader.connections}

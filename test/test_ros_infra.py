@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 import pytest
+from graph_helpers import process_alive
 
 from delta_common.processes import (
     NodeProcess,
@@ -414,9 +415,9 @@ def test_stubborn_process_group_is_killed(tmp_path, domain_id):
     assert result is not None and result.signal_used == "SIGKILL"
     assert result.returncode == -signal.SIGKILL
     deadline = time.monotonic() + 5.0
-    while time.monotonic() < deadline and _alive(grandchild):
+    while time.monotonic() < deadline and process_alive(grandchild):
         time.sleep(0.05)
-    assert not _alive(grandchild)
+    assert not process_alive(grandchild)
 
 
 @pytest.mark.nodes
@@ -448,14 +449,6 @@ def test_stop_all_together_signals_every_process_once_before_waiting(tmp_path, d
     got = [float(words[words.index("got") + 1]) for words in logs.values()]
     exited = [float(words[words.index("exit") + 1]) for words in logs.values()]
     assert max(got) < min(exited), (got, exited)  # all signalled before any had ended
-
-
-def _alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as stat:
-            return stat.read().split(")")[1].split()[0] != "Z"
-    except FileNotFoundError:
-        return False
 
 
 @pytest.mark.nodes
